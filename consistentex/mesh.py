@@ -1,0 +1,323 @@
+"""Mesh ingestion: load, validate and normalize triangle meshes.
+
+Every supported file (OBJ, PLY, STL, OFF, GLB, glTF) is read with trimesh and flattened into
+one :class:`Mesh`. A scene of several parts keeps each part's UVs and texture: parts are
+concatenated, ``face_material`` says which entry of ``textures`` a face samples, and a part
+with no texture image gets a 1x1 texture of its base colour.
+
+Rendering happens in an internal unit frame (bounding-box centre at the origin, bounding
+sphere of radius 1); :attr:`Mesh.to_unit` is the similarity that maps input coordinates
+there, and every output is written back in the input's own coordinates.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MeshError
+
+log = logging.getLogger(__name__)
+
+SUPPORTED_FORMATS = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+DEFAULT_MAX_FACES = 2_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A triangle mesh, optionally textured.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64
+        Vertex positions, in the input file's coordinates.
+    faces : (F, 3) int64
+        Vertex indices of each triangle, counter-clockwise seen from outside.
+    uv : (V, 2) float64 or None
+        Texture coordinates (OpenGL convention: v = 0 at the bottom row of the image).
+    textures : tuple of (H, W, 3) uint8 sRGB
+        One image per material; empty when the mesh has no texture.
+    face_material : (F,) int32 or None
+        Index into ``textures`` of each face; None when untextured.
+    to_unit : (4, 4) float64
+        Similarity from input coordinates to the unit frame used for rendering.
+    source : str
+        Where the mesh came from (path or a procedural name).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    textures: tuple = ()
+    face_material: np.ndarray | None = None
+    to_unit: np.ndarray = field(default_factory=lambda: np.eye(4))
+    source: str = ""
+
+    @property
+    def n_faces(self) -> int:
+        return int(len(self.faces))
+
+    @property
+    def has_texture(self) -> bool:
+        return self.uv is not None and len(self.textures) > 0 and self.face_material is not None
+
+    @property
+    def unit_vertices(self) -> np.ndarray:
+        """(V, 3) float64 vertices in the unit frame."""
+        return self.vertices @ self.to_unit[:3, :3].T + self.to_unit[:3, 3]
+
+    def from_unit(self, X: np.ndarray) -> np.ndarray:
+        """Map (..., 3) points from the unit frame back to input coordinates."""
+        inv = np.linalg.inv(self.to_unit)
+        return np.asarray(X) @ inv[:3, :3].T + inv[:3, 3]
+
+    def face_normals(self, unit: bool = True) -> np.ndarray:
+        """(F, 3) float64 unit face normals (in the unit frame by default)."""
+        V = self.unit_vertices if unit else self.vertices
+        tri = V[self.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return n / np.maximum(norm, 1e-30)
+
+    def face_areas(self, unit: bool = True) -> np.ndarray:
+        """(F,) float64 triangle areas."""
+        V = self.unit_vertices if unit else self.vertices
+        tri = V[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+    def fingerprint(self) -> str:
+        """A stable hash of geometry, UVs and textures (hex, 16 chars)."""
+        h = hashlib.sha256()
+        for a in (self.vertices, self.faces, self.uv, self.face_material, *self.textures):
+            if a is not None:
+                a = np.ascontiguousarray(a)
+                h.update(str(a.dtype).encode() + str(a.shape).encode())
+                h.update(a.tobytes())
+        return h.hexdigest()[:16]
+
+    def without_texture(self) -> "Mesh":
+        """The same geometry with UVs kept but textures dropped (what a user would texture)."""
+        return replace(self, textures=(), face_material=None)
+
+
+def load_mesh(
+    path: str | os.PathLike,
+    texture: str | os.PathLike | np.ndarray | None = None,
+    max_faces: int = DEFAULT_MAX_FACES,
+) -> Mesh:
+    """Load, validate and normalize a mesh file.
+
+    Parameters
+    ----------
+    path
+        OBJ, PLY, STL, OFF, GLB or glTF file.
+    texture
+        Optional image (path or (H, W, 3) uint8 sRGB) applied through the mesh's UVs, replacing
+        any texture of the file (spot's OBJ names no MTL: pass ``spot_texture.png`` here).
+    max_faces
+        Refuse meshes with more faces than this.
+
+    Raises
+    ------
+    MeshError
+        Missing or unreadable file, unsupported format, no faces, non-finite vertices, indices
+        out of range, all faces degenerate, more faces than ``max_faces``.
+    """
+    import trimesh
+
+    p = Path(path)
+    if not p.exists():
+        raise MeshError(f"mesh file not found: {p}")
+    if not p.is_file():
+        raise MeshError(f"mesh path is not a file: {p}")
+    ext = p.suffix.lower()
+    if ext not in SUPPORTED_FORMATS:
+        raise MeshError(f"unsupported mesh format {ext or '(none)'!r} for {p}; expected one of {', '.join(SUPPORTED_FORMATS)}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            scene = trimesh.load(str(p), force="scene", process=False)
+    except Exception as exc:  # trimesh raises many types; all mean "unreadable"
+        raise MeshError(f"cannot read mesh {p}: {type(exc).__name__}: {exc}") from None
+
+    names_mtl = True
+    if ext == ".obj":
+        with open(p, "rb") as fh:
+            names_mtl = b"mtllib" in fh.read()
+
+    parts = []
+    for node in scene.graph.nodes_geometry:
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry.get(geom_name)
+        if geom is None or not hasattr(geom, "faces") or geom.faces is None or len(geom.faces) == 0:
+            continue
+        parts.append((np.asarray(transform, dtype=np.float64), geom))
+    if not parts:
+        raise MeshError(f"mesh {p} has no faces")
+
+    verts, faces, uvs, fmat, textures = [], [], [], [], []
+    any_uv = False
+    offset = 0
+    for transform, geom in parts:
+        V = np.asarray(geom.vertices, dtype=np.float64)
+        F = np.asarray(geom.faces)
+        if F.ndim != 2 or F.shape[1] != 3:
+            raise MeshError(f"mesh {p}: faces must be triangles, got shape {F.shape}")
+        V = V @ transform[:3, :3].T + transform[:3, 3]
+        uv, img = _part_texture(geom, names_mtl)
+        any_uv |= uv is not None
+        verts.append(V)
+        faces.append(F.astype(np.int64) + offset)
+        uvs.append(uv if uv is not None else np.zeros((len(V), 2)))
+        fmat.append(np.full(len(F), len(textures), dtype=np.int32))
+        textures.append(img)
+        offset += len(V)
+
+    V = np.concatenate(verts)
+    F = np.concatenate(faces)
+    if texture is not None:
+        if not any_uv:
+            raise MeshError(f"mesh {p} has no UV coordinates, so a texture image cannot be applied")
+        img = load_image_rgb(texture) if not isinstance(texture, np.ndarray) else _as_rgb8(texture)
+        textures = [img for _ in textures]
+    has_tex = any_uv and any(t is not None for t in textures)
+    uv = np.concatenate(uvs) if any_uv else None
+    if has_tex:
+        textures = [t if t is not None else np.full((1, 1, 3), 200, np.uint8) for t in textures]
+        face_material = np.concatenate(fmat)
+    else:
+        textures, face_material = [], None
+    return validate_mesh(V, F, uv=uv, textures=tuple(textures), face_material=face_material, max_faces=max_faces, source=str(p))
+
+
+def _part_texture(geom, names_mtl: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """UVs (V, 2) and texture image (H, W, 3) uint8 of one trimesh part, or Nones."""
+    visual = getattr(geom, "visual", None)
+    if visual is None or getattr(visual, "kind", None) != "texture":
+        return None, None
+    uv = getattr(visual, "uv", None)
+    mat = getattr(visual, "material", None)
+    img = None
+    if mat is not None and names_mtl:
+        img = getattr(mat, "baseColorTexture", None)
+        if img is None:
+            img = getattr(mat, "image", None)
+        if img is None:
+            color = getattr(mat, "baseColorFactor", None)
+            if color is None:
+                color = getattr(mat, "diffuse", None)
+            if color is not None:
+                c = np.asarray(color, dtype=np.float64).reshape(-1)[:3]
+                c = c * 255.0 if c.max() <= 1.0 and c.dtype.kind == "f" else c
+                img = np.clip(c, 0, 255).astype(np.uint8).reshape(1, 1, 3)
+    if img is not None and not isinstance(img, np.ndarray):
+        img = np.asarray(img.convert("RGB"))
+    if uv is not None:
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.shape != (len(geom.vertices), 2):
+            uv = None
+    return uv, img
+
+
+def validate_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray | None = None,
+    textures: tuple = (),
+    face_material: np.ndarray | None = None,
+    max_faces: int = DEFAULT_MAX_FACES,
+    source: str = "",
+) -> Mesh:
+    """Check arrays, drop degenerate faces (with a warning) and compute the unit transform.
+
+    Raises :class:`MeshError` naming ``source`` for every refused input.
+    """
+    where = source or "mesh"
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces)
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+        raise MeshError(f"{where}: vertices must have shape (V, 3) with V > 0, got {V.shape}")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise MeshError(f"{where}: no faces (faces array has shape {F.shape})")
+    if F.dtype.kind not in "iu":
+        raise MeshError(f"{where}: face indices must be integers, got dtype {F.dtype}")
+    F = F.astype(np.int64)
+    if len(F) > max_faces:
+        raise MeshError(f"{where}: {len(F)} faces exceeds the limit of {max_faces} (raise max_faces to allow it)")
+    bad = ~np.isfinite(V).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{where}: {int(bad.sum())} vertices are not finite (first at index {int(np.flatnonzero(bad)[0])})")
+    if F.min() < 0 or F.max() >= len(V):
+        raise MeshError(f"{where}: face indices out of range [0, {len(V) - 1}]: min {F.min()}, max {F.max()}")
+    if uv is not None:
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.shape != (len(V), 2) or not np.isfinite(uv).all():
+            raise MeshError(f"{where}: UVs must be finite with shape ({len(V)}, 2), got {uv.shape}")
+
+    tri = V[F]
+    extent = float(np.linalg.norm(V.max(0) - V.min(0)))
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    degenerate = repeated | (area2 <= (1e-12 * max(extent, 1e-300) ** 2))
+    if degenerate.all():
+        raise MeshError(f"{where}: all {len(F)} faces are degenerate (zero area)")
+    if degenerate.any():
+        n = int(degenerate.sum())
+        msg = f"{where}: dropped {n} degenerate face(s) of {len(F)}"
+        warnings.warn(msg, stacklevel=2)
+        log.warning(msg)
+        F = F[~degenerate]
+        if face_material is not None:
+            face_material = np.asarray(face_material)[~degenerate]
+
+    lo, hi = V.min(0), V.max(0)
+    center = 0.5 * (lo + hi)
+    radius = float(np.linalg.norm(V - center, axis=1).max())
+    if radius <= 0:
+        raise MeshError(f"{where}: all vertices coincide")
+    to_unit = np.eye(4)
+    to_unit[:3, :3] *= 1.0 / radius
+    to_unit[:3, 3] = -center / radius
+    fm = None if face_material is None else np.asarray(face_material, dtype=np.int32)
+    tex = tuple(_as_rgb8(t) for t in textures)
+    if fm is not None and (len(tex) == 0 or fm.min() < 0 or fm.max() >= len(tex)):
+        raise MeshError(f"{where}: face_material indexes {len(tex)} textures out of range")
+    return Mesh(V, F, uv=uv, textures=tex, face_material=fm, to_unit=to_unit, source=source)
+
+
+def load_image_rgb(path: str | os.PathLike, max_pixels: int | None = None) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 sRGB; raise :class:`MeshError` when unreadable."""
+    from PIL import Image
+
+    p = Path(path)
+    if not p.is_file():
+        raise MeshError(f"image file not found: {p}")
+    try:
+        with Image.open(p) as im:
+            if max_pixels is not None and im.width * im.height > max_pixels:
+                raise MeshError(f"image {p} has {im.width}x{im.height} pixels, over the limit of {max_pixels}")
+            return np.asarray(im.convert("RGB"))
+    except MeshError:
+        raise
+    except Exception as exc:
+        raise MeshError(f"cannot decode image {p}: {exc}") from None
+
+
+def _as_rgb8(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise MeshError(f"texture must be (H, W, 3) or (H, W, 4), got {a.shape}")
+    a = a[..., :3]
+    if a.dtype != np.uint8:
+        if a.dtype.kind == "f":
+            a = np.clip(np.round(a * 255.0), 0, 255)
+        a = a.astype(np.uint8)
+    return np.ascontiguousarray(a)

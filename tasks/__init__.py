@@ -1,0 +1,1 @@
+"""Prefect tasks of consistentex (installed as consistentex.tasks)."""
