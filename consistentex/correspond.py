@@ -1,0 +1,178 @@
+"""Correspondences between views from geometry: the paper's ground-truth maps g_ij, overlap
+masks I_ij, per-vertex visibility and the face-by-view coverage data of Stage II.
+
+Direction convention (used everywhere in consistentex): ``correspondence(gb, cams, i, j)``
+returns, for every pixel ``p`` of view ``i``, the sub-pixel position ``g(p)`` in view ``j`` that
+sees the same surface point, and the mask of pixels of ``i`` whose point is visible in ``j``
+(the overlap ``I_ij`` in view ``i``'s frame). The paper's g_ij (which maps view-j pixels into
+view i) is ``correspondence(gb, cams, j, i)`` under this naming.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cameras import Camera
+from .mesh import Mesh
+from .render import GBuffers, surface_points
+
+# A point is visible in a view when its depth there agrees with the view's depth buffer within
+# this fraction of the bounding-sphere radius (1 in the unit frame), and it faces the camera.
+DEPTH_TOLERANCE = 0.01
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of (H, W) or (H, W, C) ``img`` at float coordinates (no bounds check)."""
+    H, W = img.shape[:2]
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 2)
+    fx = (x - x0)[..., None] if img.ndim == 3 else x - x0
+    fy = (y - y0)[..., None] if img.ndim == 3 else y - y0
+    a = img[y0, x0]
+    b = img[y0, x0 + 1]
+    c = img[y0 + 1, x0]
+    d = img[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def visible_in(points: np.ndarray, normals: np.ndarray | None, cam: Camera, gb_depth: np.ndarray, gb_mask: np.ndarray,
+               tol: float = DEPTH_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Which unit-frame ``points (N, 3)`` a camera sees, by a depth test against its depth map.
+
+    Returns ``uv (N, 2) float64`` pixel positions in ``cam`` and ``visible (N,) bool``. A point is
+    visible when it projects inside the image onto a foreground pixel, its depth matches the
+    nearest depth sample within ``tol``, and (when ``normals`` are given) it faces the camera.
+    """
+    uv, z = cam.project(points)
+    H, W = gb_depth.shape
+    x, y = uv[:, 0], uv[:, 1]
+    inside = (z > 1e-6) & (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5)
+    xi = np.clip(np.round(x), 0, W - 1).astype(np.int64)
+    yi = np.clip(np.round(y), 0, H - 1).astype(np.int64)
+    fg = gb_mask[yi, xi]
+    dz = np.abs(gb_depth[yi, xi] - z)
+    vis = inside & fg & (dz < tol)
+    if normals is not None:
+        to_cam = cam.center[None] - points
+        vis &= np.einsum("ij,ij->i", normals, to_cam) > 0
+    return uv, vis
+
+
+def correspondence(mesh: Mesh, gb: GBuffers, cameras: list[Camera], i: int, j: int,
+                   tol: float = DEPTH_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth correspondence from view ``i`` to view ``j``.
+
+    Returns
+    -------
+    coords : (H, W, 2) float32
+        ``(x, y)`` position in view ``j`` of the surface point seen at each pixel of view ``i``;
+        ``-1`` where the point is not visible in ``j``.
+    overlap : (H, W) bool
+        Pixels of view ``i`` whose point view ``j`` sees (the overlap I_ij, in view i).
+    """
+    H, W = gb.face_id.shape[1:]
+    coords = np.full((H, W, 2), -1.0, dtype=np.float32)
+    overlap = np.zeros((H, W), dtype=bool)
+    m = gb.mask[i]
+    if not m.any():
+        return coords, overlap
+    pts = surface_points(mesh, gb.face_id[i], gb.bary[i])[m]
+    nrm = gb.normal[i][m].astype(np.float64)
+    uv, vis = visible_in(pts, nrm, cameras[j], gb.depth[j], gb.mask[j], tol)
+    sub = np.zeros(len(pts), dtype=np.float32).reshape(-1, 1).repeat(2, 1) - 1
+    sub[vis] = uv[vis]
+    coords[m] = sub
+    overlap[m] = vis
+    return coords, overlap
+
+
+def overlap_fractions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], tol: float = DEPTH_TOLERANCE) -> np.ndarray:
+    """(n, n) float64: fraction of view i's foreground that view j also sees (diagonal 1)."""
+    n = gb.n_views
+    out = np.eye(n)
+    for i in range(n):
+        m = gb.mask[i]
+        if not m.any():
+            continue
+        pts = surface_points(mesh, gb.face_id[i], gb.bary[i])[m]
+        nrm = gb.normal[i][m].astype(np.float64)
+        for j in range(n):
+            if j != i:
+                out[i, j] = visible_in(pts, nrm, cameras[j], gb.depth[j], gb.mask[j], tol)[1].mean()
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class FaceVisibility:
+    """Face-by-view visibility, the raw data of Stage II's coverage matrix C.
+
+    Attributes
+    ----------
+    area_px : (F, n) float32
+        Visible projected area of each face in each view, in pixels (pixel count of its id).
+    cos_angle : (F, n) float32
+        Cosine between the face normal and the direction to the camera (negative: back-facing).
+    """
+
+    area_px: np.ndarray
+    cos_angle: np.ndarray
+
+    def covered(self, min_area_px: float = 1.0, min_cos: float = 0.1) -> np.ndarray:
+        """(F, n) bool: face visible enough in the view."""
+        return (self.area_px >= min_area_px) & (self.cos_angle >= min_cos)
+
+
+def face_visibility(mesh: Mesh, gb: GBuffers, cameras: list[Camera]) -> FaceVisibility:
+    """Projected visible area and viewing angle of every face in every view."""
+    F = mesh.n_faces
+    n = gb.n_views
+    area = np.zeros((F, n), dtype=np.float32)
+    cos = np.zeros((F, n), dtype=np.float32)
+    V = mesh.unit_vertices
+    centroid = V[mesh.faces].mean(axis=1)
+    fn = mesh.face_normals()
+    for k, cam in enumerate(cameras):
+        ids = gb.face_id[k][gb.mask[k]]
+        area[:, k] = np.bincount(ids, minlength=F)[:F]
+        to_cam = cam.center[None] - centroid
+        to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
+        cos[:, k] = np.einsum("ij,ij->i", fn, to_cam)
+    return FaceVisibility(area, cos)
+
+
+def vertex_observations(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray,
+                        tol: float = DEPTH_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Colour of every mesh vertex in every view, for Stage II's image scores.
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8 sRGB
+
+    Returns
+    -------
+    colors : (n, V, 3) float32 sRGB in [0, 1] (0 where not visible)
+    visible : (n, V) bool
+    """
+    V = mesh.unit_vertices
+    vn = _vertex_normals(mesh)
+    n = len(cameras)
+    colors = np.zeros((n, len(V), 3), dtype=np.float32)
+    visible = np.zeros((n, len(V)), dtype=bool)
+    H, W = gb.mask.shape[1:]
+    for k, cam in enumerate(cameras):
+        uv, vis = visible_in(V, vn, cam, gb.depth[k], gb.mask[k], tol)
+        x = np.clip(uv[vis, 0], 0, W - 1)
+        y = np.clip(uv[vis, 1], 0, H - 1)
+        colors[k, vis] = _bilinear(images[k].astype(np.float32) / 255.0, x, y)
+        visible[k] = vis
+    return colors, visible
+
+
+def _vertex_normals(mesh: Mesh) -> np.ndarray:
+    fn = mesh.face_normals() * mesh.face_areas()[:, None]
+    vn = np.zeros((len(mesh.vertices), 3))
+    for c in range(3):
+        np.add.at(vn, mesh.faces[:, c], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
