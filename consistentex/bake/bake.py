@@ -1,0 +1,471 @@
+"""Bake views into a UV atlas texture: one labelled view per face (the stitched texture) or the
+angle-weighted mean of all views (the ``average`` baseline).
+
+Every texel whose centre lies inside a face of the atlas (:func:`texel_points`) is mapped to its
+3D point on the surface (unit frame), projected into a view and sampled bilinearly there. Pixel
+samples are mask-weighted (background pixels do not blend into silhouette texels). Then:
+
+1. texels no view sees (occluded everywhere, or outside every image) are filled from their
+   nearest seen neighbours *on the surface*: a k-d tree over the seen texels' 3D points,
+   augmented by their normals so the other side of a thin part is not picked; this fills
+   across UV seams as well as inside islands;
+2. islands are padded with a gutter of ``gutter`` texels by repeated masked dilation (each ring
+   takes the mean of its already-coloured 3x3 neighbours), so bilinear and mip-mapped lookups
+   at island borders do not fetch background;
+3. the rest of the texture (beyond the gutter) is filled by a masked pull-push, a smooth
+   extension of the island colours, so coarse mip levels do not darken either.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..cameras import Camera
+from ..correspond import DEPTH_TOLERANCE, visible_in
+from ..errors import InputError
+from ..mesh import Mesh
+from ..render import GBuffers, remap_points
+from .atlas import Atlas, rasterize_uv
+
+ColorFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+WarpFn = Callable[[int, np.ndarray], np.ndarray]
+
+# Weight of the normal in the 6-D (point, normal) k-d tree that fills unseen texels: an opposite
+# normal adds 2 * this to the distance, more than the thickness of thin parts in the unit frame.
+_FILL_NORMAL_WEIGHT = 0.1
+_FILL_NEIGHBOURS = 4
+
+
+@dataclass(frozen=True, eq=False)
+class TexelPoints:
+    """The texels of an atlas texture that lie on the surface.
+
+    Attributes
+    ----------
+    size : int
+        Texture side ``T`` (texels).
+    rows, cols : (N,) int64
+        Texel of each surface sample (row 0 is the top of the image, ``v = 1``).
+    face : (N,) int64
+        Atlas (= mesh) face the texel centre lies in.
+    bary : (N, 3) float64
+        Barycentrics of the texel centre in that face.
+    points : (N, 3) float64
+        3D point of the texel centre, in the atlas vertices' frame (input coordinates unless
+        ``to_unit`` was given).
+    """
+
+    size: int
+    rows: np.ndarray
+    cols: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    points: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(len(self.face))
+
+    def mask(self) -> np.ndarray:
+        """(T, T) bool coverage of the texture."""
+        m = np.zeros((self.size, self.size), dtype=bool)
+        m[self.rows, self.cols] = True
+        return m
+
+
+@dataclass(frozen=True, eq=False)
+class BakeResult:
+    """A baked texture and what went into it.
+
+    Attributes
+    ----------
+    texture : (T, T, 3) uint8 sRGB
+        The texture, islands padded and the background filled.
+    coverage_mask : (T, T) bool
+        Texels whose centre lies on the surface (inside a face of the atlas).
+    n_unseen_texels : int
+        Covered texels no view saw, filled from their neighbours on the surface.
+    n_texels : int
+        Covered texels (``coverage_mask.sum()``).
+    label_texel_counts : (k,) int64
+        Texels sampled from each view (for ``bake_texture``, including fallbacks; for
+        ``average_texture``, texels each view contributed to).
+    n_fallback_texels : int
+        Texels whose face's labelled view did not see them (or whose face had no label) and
+        that were sampled from another view.
+    seconds : float
+        Wall time of the bake.
+    """
+
+    texture: np.ndarray
+    coverage_mask: np.ndarray
+    n_unseen_texels: int
+    n_texels: int
+    label_texel_counts: np.ndarray
+    n_fallback_texels: int
+    seconds: float
+
+
+def texel_points(atlas: Atlas, size: int, to_unit: np.ndarray | None = None) -> TexelPoints:
+    """Texel -> (face, barycentric, 3D point) for every texel centre on the surface of ``atlas``.
+
+    Texel ``(r, c)`` has its centre at ``u = (c + 0.5) / size``, ``v = 1 - (r + 0.5) / size``.
+    Where UV triangles touch or overlap, a texel belongs to the last face containing it.
+
+    Parameters
+    ----------
+    to_unit : (4, 4) float64, optional
+        Similarity applied to the points (``mesh.to_unit`` gives unit-frame points).
+    """
+    size = _check_size(size)
+    tri = atlas.uv[atlas.faces]
+    face, bary, rows, cols = rasterize_uv(tri, size, size, eps=1e-9)
+    # one sample per texel: keep the last face that covers it (deterministic)
+    key = rows * size + cols
+    rev = len(key) - 1 - np.unique(key[::-1], return_index=True)[1]
+    rev.sort()
+    face, bary, rows, cols = face[rev], bary[rev], rows[rev], cols[rev]
+    V = atlas.vertices
+    if to_unit is not None:
+        T = np.asarray(to_unit, dtype=np.float64)
+        V = V @ T[:3, :3].T + T[:3, 3]
+    pts = np.einsum("nk,nkc->nc", bary, V[atlas.faces[face]])
+    return TexelPoints(size, rows, cols, face, bary, pts)
+
+
+def bake_texture(
+    mesh: Mesh,
+    atlas: Atlas,
+    cameras: list[Camera],
+    views: np.ndarray,
+    gbuffers: GBuffers,
+    labels: np.ndarray,
+    size: int = 1024,
+    gutter: int = 4,
+    color_fn: ColorFn | None = None,
+    warp_fn: WarpFn | None = None,
+    depth_tol: float = DEPTH_TOLERANCE,
+) -> BakeResult:
+    """Bake one view per face into the atlas texture.
+
+    Parameters
+    ----------
+    mesh
+        The mesh (its ``to_unit`` places the atlas in the cameras' unit frame).
+    atlas
+        UV atlas of ``mesh`` (same face order).
+    cameras
+        The ``k`` cameras of ``views`` (unit frame, OpenCV).
+    views : (k, H, W, 3) uint8 sRGB
+        Images of ``cameras``.
+    gbuffers
+        G-buffers of ``cameras`` (depth and mask are used for occlusion tests).
+    labels : (F,) int
+        View index per face, ``-1`` for none.
+    size
+        Texture side ``T`` in texels.
+    gutter
+        Texels of island padding.
+    color_fn
+        ``color_fn(view_index, xy (N, 2) float64, rgb (N, 3) float32 sRGB in [0, 1]) -> rgb``,
+        applied to each view's samples (colour correction of Stage III a); identity by default.
+    warp_fn
+        ``warp_fn(view_index, xy (N, 2) float64) -> xy (N, 2)``: where in the view image to
+        sample a point that projects to ``xy`` (the FFD warp of Stage III c); identity by
+        default. The occlusion test uses the unwarped projection.
+    depth_tol
+        Depth-test tolerance in unit-frame units.
+
+    Returns
+    -------
+    BakeResult
+        A texel whose labelled view does not see it (depth test, facing, inside the image), or
+        whose face has no label, is sampled from the view that sees it with the largest cosine
+        between the face normal and the direction to the camera; a texel no view sees is
+        filled from its surface neighbours and counted in ``n_unseen_texels``.
+    """
+    t0 = time.perf_counter()
+    size = _check_size(size)
+    gutter = _check_gutter(gutter)
+    k = _check_views(mesh, atlas, cameras, views, gbuffers)
+    labels = np.asarray(labels)
+    if labels.shape != (atlas.n_faces,) or labels.dtype.kind not in "iu":
+        raise InputError(f"labels must be an integer array of shape ({atlas.n_faces},), got {labels.dtype} {labels.shape}")
+    if labels.size and (labels.min() < -1 or labels.max() >= k):
+        raise InputError(f"labels must be in [-1, {k - 1}] (view indices or -1), got range [{labels.min()}, {labels.max()}]")
+    tp = texel_points(atlas, size, mesh.to_unit)
+    normals = _face_normals_unit(mesh, atlas)[tp.face]
+    sampler = _ViewSampler(cameras, views, gbuffers, color_fn, warp_fn, depth_tol)
+
+    N = tp.n
+    colors = np.zeros((N, 3), dtype=np.float32)
+    done = np.zeros(N, dtype=bool)
+    source = np.full(N, -1, dtype=np.int64)
+    lab = labels[tp.face].astype(np.int64)
+    for v in np.unique(lab[lab >= 0]):
+        idx = np.flatnonzero(lab == v)
+        vis, rgb = sampler.sample(int(v), tp.points[idx], normals[idx])
+        colors[idx[vis]] = rgb
+        done[idx[vis]] = True
+        source[idx[vis]] = v
+    rest = np.flatnonzero(~done)
+    n_fallback = 0
+    if len(rest):
+        best_cos = np.full(len(rest), -np.inf)
+        best_view = np.full(len(rest), -1, dtype=np.int64)
+        for v in range(k):
+            _, vis = sampler.visible(v, tp.points[rest], normals[rest])
+            c = _cos_to_camera(cameras[v], tp.points[rest], normals[rest])
+            better = vis & (c > best_cos)
+            best_cos[better] = c[better]
+            best_view[better] = v
+        for v in np.unique(best_view[best_view >= 0]):
+            sel = rest[best_view == v]
+            vis, rgb = sampler.sample(int(v), tp.points[sel], normals[sel], check=False)
+            colors[sel] = rgb
+            done[sel] = True
+            source[sel] = v
+        n_fallback = int((best_view >= 0).sum())
+    counts = np.bincount(source[source >= 0], minlength=k).astype(np.int64)
+    texture, n_unseen = _finish(tp, colors, done, normals, gutter)
+    return BakeResult(texture, tp.mask(), n_unseen, N, counts, n_fallback, time.perf_counter() - t0)
+
+
+def average_texture(
+    mesh: Mesh,
+    atlas: Atlas,
+    cameras: list[Camera],
+    views: np.ndarray,
+    gbuffers: GBuffers,
+    size: int = 1024,
+    gutter: int = 4,
+    color_fn: ColorFn | None = None,
+    warp_fn: WarpFn | None = None,
+    depth_tol: float = DEPTH_TOLERANCE,
+    power: float = 2.0,
+) -> BakeResult:
+    """The ``average`` baseline: every texel is the weighted mean over all views that see it.
+
+    The weight of a view is ``cos(theta) ** power`` (``power=2`` by default), with ``theta``
+    the angle between the face normal and the direction from the point to the camera, so
+    grazing views count little. The mean is taken on sRGB values in ``[0, 1]`` (what the
+    paper's baseline blends). Unseen texels, gutter and background are filled as in
+    :func:`bake_texture`; ``label_texel_counts`` counts the texels each view contributed to.
+    """
+    t0 = time.perf_counter()
+    size = _check_size(size)
+    gutter = _check_gutter(gutter)
+    k = _check_views(mesh, atlas, cameras, views, gbuffers)
+    if not np.isfinite(power) or power < 0:
+        raise InputError(f"power must be a finite number >= 0, got {power!r}")
+    tp = texel_points(atlas, size, mesh.to_unit)
+    normals = _face_normals_unit(mesh, atlas)[tp.face]
+    sampler = _ViewSampler(cameras, views, gbuffers, color_fn, warp_fn, depth_tol)
+    N = tp.n
+    acc = np.zeros((N, 3), dtype=np.float64)
+    wsum = np.zeros(N, dtype=np.float64)
+    counts = np.zeros(k, dtype=np.int64)
+    for v in range(k):
+        vis, rgb = sampler.sample(v, tp.points, normals)
+        if not vis.any():
+            continue
+        c = np.clip(_cos_to_camera(cameras[v], tp.points[vis], normals[vis]), 0.0, 1.0)
+        w = c**power + 1e-12
+        acc[vis] += w[:, None] * rgb
+        wsum[vis] += w
+        counts[v] = int(vis.sum())
+    done = wsum > 0
+    colors = np.zeros((N, 3), dtype=np.float32)
+    colors[done] = (acc[done] / wsum[done, None]).astype(np.float32)
+    texture, n_unseen = _finish(tp, colors, done, normals, gutter)
+    return BakeResult(texture, tp.mask(), n_unseen, N, counts, 0, time.perf_counter() - t0)
+
+
+class _ViewSampler:
+    """Visibility tests and mask-weighted bilinear samples of the views, hooks applied."""
+
+    def __init__(self, cameras, views, gbuffers, color_fn, warp_fn, depth_tol):
+        self.cameras = cameras
+        self.views = views
+        self.gb = gbuffers
+        self.color_fn = color_fn
+        self.warp_fn = warp_fn
+        self.tol = depth_tol
+        self._premult: dict[int, np.ndarray] = {}
+
+    def visible(self, v: int, pts: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return visible_in(pts, nrm, self.cameras[v], self.gb.depth[v], self.gb.mask[v], self.tol)
+
+    def _image(self, v: int) -> np.ndarray:
+        img = self._premult.get(v)
+        if img is None:
+            m = self.gb.mask[v].astype(np.float32)[..., None]
+            img = np.concatenate([self.views[v].astype(np.float32) / 255.0 * m, m], axis=2)
+            self._premult[v] = img
+        return img
+
+    def sample(self, v: int, pts: np.ndarray, nrm: np.ndarray, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``visible (N,) bool`` and ``rgb (n_visible, 3) float32`` sRGB in [0, 1]."""
+        import cv2
+
+        if check:
+            uv, vis = self.visible(v, pts, nrm)
+        else:
+            uv, _ = self.cameras[v].project(pts)
+            vis = np.ones(len(pts), dtype=bool)
+        xy = uv[vis]
+        if len(xy) == 0:
+            return vis, np.zeros((0, 3), dtype=np.float32)
+        if self.warp_fn is not None:
+            xy = np.asarray(self.warp_fn(v, xy), dtype=np.float64)
+            if xy.shape != (int(vis.sum()), 2):
+                raise InputError(f"warp_fn must return xy of shape ({int(vis.sum())}, 2), got {xy.shape}")
+        s = remap_points(self._image(v), xy[:, 0], xy[:, 1], cv2.BORDER_CONSTANT)
+        a = s[:, 3:4]
+        # mask-weighted bilinear: background never blends in; a warp that lands fully on
+        # background falls back to the nearest pixel's colour
+        rgb = np.where(a > 1e-6, s[:, :3] / np.maximum(a, 1e-6), 0.0).astype(np.float32)
+        lost = a[:, 0] <= 1e-6
+        if lost.any():
+            H, W = self.views[v].shape[:2]
+            xi = np.clip(np.round(xy[lost, 0]), 0, W - 1).astype(np.int64)
+            yi = np.clip(np.round(xy[lost, 1]), 0, H - 1).astype(np.int64)
+            rgb[lost] = self.views[v][yi, xi].astype(np.float32) / 255.0
+        if self.color_fn is not None:
+            out = np.asarray(self.color_fn(v, xy, rgb), dtype=np.float32)
+            if out.shape != rgb.shape:
+                raise InputError(f"color_fn must return rgb of shape {rgb.shape}, got {out.shape}")
+            rgb = out
+        return vis, np.clip(rgb, 0.0, 1.0)
+
+
+def _finish(tp: TexelPoints, colors: np.ndarray, done: np.ndarray, normals: np.ndarray, gutter: int) -> tuple[np.ndarray, int]:
+    """Fill unseen texels, pad the islands, fill the background; (T, T, 3) uint8 and n unseen."""
+    T = tp.size
+    unseen = np.flatnonzero(~done)
+    n_unseen = int(len(unseen))
+    colors = colors.copy()
+    if n_unseen:
+        seen = np.flatnonzero(done)
+        if len(seen) == 0:
+            colors[unseen] = 0.5  # nothing seen at all: neutral grey
+        else:
+            colors[unseen] = _surface_fill(tp.points, normals, colors, seen, unseen)
+    img = np.zeros((T, T, 3), dtype=np.float32)
+    img[tp.rows, tp.cols] = colors
+    known = tp.mask()
+    img, known = _dilate(img, known, gutter)
+    img = _pull_push(img, known)
+    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8), n_unseen
+
+
+def _surface_fill(points, normals, colors, seen, unseen) -> np.ndarray:
+    """Colours of ``unseen`` texels as the inverse-distance mean of their nearest seen texels in
+    (point, normal) space: neighbours on the surface, across UV seams."""
+    from scipy.spatial import cKDTree
+
+    feat = np.concatenate([points, _FILL_NORMAL_WEIGHT * normals], axis=1)
+    tree = cKDTree(feat[seen])
+    kk = min(_FILL_NEIGHBOURS, len(seen))
+    d, j = tree.query(feat[unseen], k=kk)
+    if kk == 1:
+        d, j = d[:, None], j[:, None]
+    w = 1.0 / np.maximum(d, 1e-9)
+    w /= w.sum(1, keepdims=True)
+    return np.einsum("nk,nkc->nc", w, colors[seen][j]).astype(np.float32)
+
+
+def _dilate(img: np.ndarray, known: np.ndarray, rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grow the known region by ``rings`` texels; each new texel is the mean of its known 3x3
+    neighbours."""
+    import cv2
+
+    img = img.copy()
+    known = known.copy()
+    kernel = np.ones((3, 3), np.float32)
+    for _ in range(rings):
+        k = known.astype(np.float32)
+        s = cv2.filter2D(img * k[..., None], -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        c = cv2.filter2D(k, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        new = (~known) & (c > 0.5)
+        if not new.any():
+            break
+        img[new] = s[new] / c[new][:, None]
+        known |= new
+    return img, known
+
+
+def _pull_push(img: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Fill the unknown texels with a smooth extension of the known ones (masked pull-push:
+    2x2 weighted means down to 1x1, then coarse values pushed into the holes going up)."""
+    if known.all() or not known.any():
+        return img
+    levels = [(img * known[..., None], known.astype(np.float32))]
+    while max(levels[-1][1].shape) > 1:
+        c, w = levels[-1]
+        H, W = w.shape
+        ph, pw = H % 2, W % 2
+        c = np.pad(c, ((0, ph), (0, pw), (0, 0)))
+        w = np.pad(w, ((0, ph), (0, pw)))
+        cs = c[0::2, 0::2] + c[1::2, 0::2] + c[0::2, 1::2] + c[1::2, 1::2]
+        ws = w[0::2, 0::2] + w[1::2, 0::2] + w[0::2, 1::2] + w[1::2, 1::2]
+        # normalize to a weight in [0, 1] so each level is a premultiplied image
+        wn = np.minimum(ws, 1.0)
+        cn = np.where(ws[..., None] > 0, cs / np.maximum(ws, 1e-12)[..., None] * wn[..., None], 0.0)
+        levels.append((cn, wn))
+    c, w = levels[-1]
+    col = np.where(w[..., None] > 0, c / np.maximum(w, 1e-12)[..., None], 0.0)
+    for c, w in reversed(levels[:-1]):
+        H, W = w.shape
+        up = np.repeat(np.repeat(col, 2, axis=0), 2, axis=1)[:H, :W]
+        col = c + (1.0 - w)[..., None] * up  # premultiplied over the coarser estimate
+    out = img.copy()
+    out[~known] = col[~known]
+    return out.astype(np.float32)
+
+
+def _face_normals_unit(mesh: Mesh, atlas: Atlas) -> np.ndarray:
+    T = mesh.to_unit
+    V = atlas.vertices @ T[:3, :3].T + T[:3, 3]
+    tri = V[atlas.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def _cos_to_camera(cam: Camera, pts: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    d = cam.center[None] - pts
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-30)
+    return np.einsum("ij,ij->i", nrm, d)
+
+
+def _check_size(size) -> int:
+    if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or not (8 <= size <= 16384):
+        raise InputError(f"texture size must be an integer in [8, 16384] texels, got {size!r}")
+    return int(size)
+
+
+def _check_gutter(gutter) -> int:
+    if not isinstance(gutter, (int, np.integer)) or isinstance(gutter, bool) or gutter < 0:
+        raise InputError(f"gutter must be an integer >= 0 texels, got {gutter!r}")
+    return int(gutter)
+
+
+def _check_views(mesh: Mesh, atlas: Atlas, cameras, views, gbuffers) -> int:
+    if atlas.n_faces != mesh.n_faces:
+        raise InputError(f"atlas has {atlas.n_faces} faces but the mesh has {mesh.n_faces}; build the atlas from this mesh")
+    k = len(cameras)
+    if k == 0:
+        raise InputError("no cameras given; expected at least one view")
+    views = np.asarray(views)
+    if views.ndim != 4 or views.shape[0] != k or views.shape[3] != 3 or views.dtype != np.uint8:
+        raise InputError(f"views must be ({k}, H, W, 3) uint8 sRGB for {k} cameras, got {views.dtype} {views.shape}")
+    if gbuffers.depth.shape != views.shape[:3]:
+        raise InputError(f"gbuffers must match the views: depth {gbuffers.depth.shape} vs views {views.shape[:3]}")
+    for c in cameras:
+        if (c.height, c.width) != views.shape[1:3]:
+            raise InputError(f"camera {c.name!r} is {c.width}x{c.height} but views are {views.shape[2]}x{views.shape[1]}")
+    return k
