@@ -143,6 +143,8 @@ def load_mesh(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             scene = trimesh.load(str(p), force="scene", process=False)
+    except IndexError as exc:
+        raise MeshError(f"cannot read mesh {p}: face indices out of range ({exc})") from None
     except Exception as exc:  # trimesh raises many types; all mean "unreadable"
         raise MeshError(f"cannot read mesh {p}: {type(exc).__name__}: {exc}") from None
 

@@ -239,6 +239,18 @@ def remap_points(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> 
 AlbedoFn = Callable[[np.ndarray], np.ndarray]
 
 
+def albedo_of(mesh: Mesh, face_id: np.ndarray, bary: np.ndarray, albedo: str | AlbedoFn) -> np.ndarray:
+    """Unlit colour ``(H, W, 3) uint8 sRGB`` of one view: the mesh texture (``"texture"``) or a
+    solid-texture callable ``points (N, 3) float64 -> (N, 3) float32 sRGB in [0, 1]``."""
+    if callable(albedo):
+        out = np.zeros(face_id.shape + (3,), dtype=np.uint8)
+        m = face_id >= 0
+        pts = surface_points(mesh, face_id, bary)[m]
+        out[m] = np.clip(np.round(np.asarray(albedo(pts)) * 255.0), 0, 255).astype(np.uint8)
+        return out
+    return sample_texture(mesh, face_id, bary)
+
+
 def render_gbuffers(mesh: Mesh, cameras: list[Camera], albedo: str | AlbedoFn | None = "texture") -> GBuffers:
     """Render the G-buffers of ``cameras`` (unit frame).
 
@@ -255,18 +267,14 @@ def render_gbuffers(mesh: Mesh, cameras: list[Camera], albedo: str | AlbedoFn | 
     depth = np.zeros((n, H, W), dtype=np.float32)
     normal = np.zeros((n, H, W, 3), dtype=np.float32)
     fn = mesh.face_normals()
-    want_tex = albedo == "texture" and mesh.has_texture
-    want_fn = callable(albedo)
-    alb = np.zeros((n, H, W, 3), dtype=np.uint8) if (want_tex or want_fn) else None
+    shade = callable(albedo) or (albedo == "texture" and mesh.has_texture)
+    alb = np.zeros((n, H, W, 3), dtype=np.uint8) if shade else None
     for k, cam in enumerate(cameras):
         b, d = ray_barycentrics(mesh, cam, fid[k])
         bary[k] = b
         depth[k] = d
         m = fid[k] >= 0
         normal[k][m] = fn[fid[k][m]]
-        if want_tex:
-            alb[k] = sample_texture(mesh, fid[k], b)
-        elif want_fn:
-            pts = surface_points(mesh, fid[k], b)[m]
-            alb[k][m] = np.clip(np.round(np.asarray(albedo(pts)) * 255.0), 0, 255).astype(np.uint8)
+        if shade:
+            alb[k] = albedo_of(mesh, fid[k], b, albedo)
     return GBuffers(fid, bary, depth, normal, fid >= 0, alb)

@@ -1,0 +1,73 @@
+"""Shared fixtures: real meshes from ../shared/data/meshes and small renders of them."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# One thread per process for BLAS/torch/numba: two workers on two cores must not fight.
+for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+REPO = Path(__file__).resolve().parents[1]
+MESHES = Path(os.environ.get("CONSISTENTEX_MESHES", REPO.parent / "shared" / "data" / "meshes"))
+
+
+def mesh_path(*parts: str) -> Path:
+    p = MESHES.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"shared mesh data not found: {p}")
+    return p
+
+
+@pytest.fixture(scope="session")
+def spot():
+    from consistentex.mesh import load_mesh
+
+    return load_mesh(mesh_path("spot", "spot_triangulated.obj"), texture=mesh_path("spot", "spot_texture.png"))
+
+
+@pytest.fixture(scope="session")
+def spot_render(spot):
+    """spot seen by the default rig at 96x96: (mesh, cameras, gbuffers)."""
+    from consistentex.render import render_gbuffers
+    from consistentex.rig import RigConfig, default_rig
+
+    cams = default_rig(RigConfig(width=96, height=96))
+    return spot, cams, render_gbuffers(spot, cams)
+
+
+@pytest.fixture(scope="session")
+def duck():
+    from consistentex.mesh import load_mesh
+
+    return load_mesh(mesh_path("duck", "Duck.glb"))
+
+
+def brute_force_face_ids(mesh, cam) -> np.ndarray:
+    """Independent reference: nearest ray-triangle hit of every pixel ray, all triangles tested."""
+    o, d = cam.pixel_rays()
+    d = d.reshape(-1, 3)
+    tri = mesh.unit_vertices[mesh.faces]
+    A, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    fid = np.full(len(d), -1)
+    for s in range(0, len(d), 256):
+        dd = d[s : s + 256][:, None, :]
+        p = np.cross(dd, e2[None])
+        det = (e1[None] * p).sum(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(np.abs(det) < 1e-15, np.nan, det)
+            tv = (o - A)[None]
+            u = (tv * p).sum(-1) * inv
+            q = np.cross(tv, e1[None])
+            v = (dd * q).sum(-1) * inv
+            t = (e2[None] * q).sum(-1) * inv
+            ok = (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
+        t = np.where(ok, t, np.inf)
+        j = np.argmin(t, axis=1)
+        hit = np.isfinite(t[np.arange(len(j)), j])
+        fid[s : s + 256][hit] = j[hit]
+    return fid.reshape(cam.height, cam.width)
