@@ -1,0 +1,154 @@
+"""Dense SIFT descriptors at every pixel, as in Ce Liu's SIFT Flow code (``mexDenseSIFT``).
+
+One 128-D descriptor per pixel (grid spacing 1): 4x4 spatial cells of ``cell_size`` pixels,
+8 orientation bins. The steps follow the released ``ImageFeature::imSIFT``:
+
+1. the image (float in [0, 1]) is smoothed with a 7x7 Gaussian of sigma 1 (the demo's
+   ``imfilter(im, fspecial('gaussian', 7, 1))``);
+2. Sobel derivatives per channel; per pixel the channel with the largest gradient magnitude wins;
+3. soft orientation binning: band k gets ``max(cos(theta - 2 pi k / 8), 0) ** 9 * magnitude``
+   (the original's "alpha = 9" weighting);
+4. each band is filtered with the original's separable cell filter ``[.25, 1, ..., 1, .25]``
+   (``cell_size`` ones), by convolution, so a cell histogram is one look-up;
+5. the 16 cells sit at offsets ``{-1, 0, 1, 2} * cell_size`` in y and x (clamped at the border);
+6. the 128-vector is normalized by ``norm + 0.01`` (the original's regularizer: flat, noise-free
+   regions get near-zero descriptors instead of amplified noise, and a constant image gets
+   exactly zero, never NaN), truncated at 0.2 (Lowe's rule; the released code skips this step)
+   and rescaled to its pre-truncation norm, then stored as ``uint8`` ``min(255 * v, 255)``.
+
+The flow code treats descriptors in units of ``uint8 / 255`` (see ``sift_flow``).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+from consistentex.errors import InputError
+
+N_BINS = 8
+N_CELLS = 4
+SIFT_DIM = N_BINS * N_CELLS * N_CELLS
+_ORIENTATION_POWER = 9  # the original's "alpha": decay of a gradient's energy away from a bin
+_NORM_EPS = 0.01  # the original's regularizer in v / (|v| + 0.01)
+
+_SOBEL_X = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], dtype=np.float32)
+_SOBEL_Y = _SOBEL_X.T.copy()
+
+
+def _cell_filter(cell_size: int) -> np.ndarray:
+    """The released code's 1-D cell filter, length ``2 * cell_size + 1``, anchored at its centre."""
+    f = np.zeros(2 * cell_size + 1, dtype=np.float32)
+    f[0] = f[cell_size + 1] = 0.25
+    f[1 : cell_size + 1] = 1.0
+    return f
+
+
+def orientation_bands(image: np.ndarray, presmooth_sigma: float = 1.0) -> np.ndarray:
+    """Per-pixel orientation energies before cell pooling.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) uint8 (sRGB) or float32 in [0, 1]
+    presmooth_sigma : sigma of the 7x7 Gaussian applied first (0 disables it).
+
+    Returns
+    -------
+    (H, W, 8) float32 band energies ``max(cos(theta - theta_k), 0) ** 9 * |grad|``.
+    """
+    img = image.astype(np.float32)
+    if image.dtype == np.uint8:
+        img *= 1.0 / 255.0
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if presmooth_sigma > 0:
+        img = cv2.GaussianBlur(img, (7, 7), presmooth_sigma, borderType=cv2.BORDER_REPLICATE)
+        if img.ndim == 2:
+            img = img[:, :, None]
+    dx = cv2.filter2D(img, cv2.CV_32F, _SOBEL_X, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.filter2D(img, cv2.CV_32F, _SOBEL_Y, borderType=cv2.BORDER_REPLICATE)
+    if dx.ndim == 2:
+        dx, dy = dx[:, :, None], dy[:, :, None]
+    mag_c = np.sqrt(dx * dx + dy * dy)
+    best = np.argmax(mag_c, axis=2)[:, :, None]  # first channel wins ties, as in the original
+    gx = np.take_along_axis(dx, best, axis=2)[:, :, 0]
+    gy = np.take_along_axis(dy, best, axis=2)[:, :, 0]
+    mag = np.take_along_axis(mag_c, best, axis=2)[:, :, 0]
+    safe = np.where(mag > 0, mag, 1.0).astype(np.float32)
+    nx, ny = gx / safe, gy / safe
+    theta = 2.0 * np.pi / N_BINS
+    bands = np.empty(img.shape[:2] + (N_BINS,), dtype=np.float32)
+    for k in range(N_BINS):
+        r = np.maximum(nx * np.float32(np.cos(theta * k)) + ny * np.float32(np.sin(theta * k)), 0)
+        bands[:, :, k] = r**_ORIENTATION_POWER * mag
+    return bands
+
+
+@njit(parallel=True, cache=True)
+def _assemble(cells, cell_size, truncation):
+    H, W, B = cells.shape
+    out = np.empty((H, W, 16 * B), dtype=np.uint8)
+    for y in prange(H):
+        v = np.empty(16 * B, dtype=np.float32)
+        for x in range(W):
+            n = 0
+            for ii in range(-1, 3):
+                yy = min(max(y + ii * cell_size, 0), H - 1)
+                for jj in range(-1, 3):
+                    xx = min(max(x + jj * cell_size, 0), W - 1)
+                    for b in range(B):
+                        v[n] = cells[yy, xx, b]
+                        n += 1
+            ss = 0.0
+            for k in range(n):
+                ss += v[k] * v[k]
+            scale = 1.0 / (np.sqrt(ss) + _NORM_EPS)
+            ss1 = 0.0
+            ss2 = 0.0
+            for k in range(n):
+                a = v[k] * scale
+                ss1 += a * a
+                if a > truncation:
+                    a = truncation
+                ss2 += a * a
+                v[k] = a
+            # rescale to the pre-truncation norm (<= 1; ~0 on flat regions)
+            re = np.sqrt(ss1 / ss2) if ss2 > 0 else 0.0
+            for k in range(n):
+                a = v[k] * re * 255.0 + 0.5
+                out[y, x, k] = np.uint8(a if a < 255.0 else 255.0)
+    return out
+
+
+def dense_sift(
+    image: np.ndarray,
+    cell_size: int = 3,
+    presmooth_sigma: float = 1.0,
+    truncation: float = 0.2,
+) -> np.ndarray:
+    """Dense SIFT: one descriptor per pixel.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8 sRGB (or float32 in [0, 1]).
+    cell_size : side of one of the 4x4 spatial cells, pixels (original: 3).
+    presmooth_sigma : sigma of the 7x7 Gaussian smoothing applied first (original: 1).
+    truncation : clamp of the normalized descriptor entries (Lowe's 0.2).
+
+    Returns
+    -------
+    (H, W, 128) uint8, entry ``min(255 * v, 255)`` of the normalized descriptor ``v``;
+    layout cell-row, cell-column, orientation (fastest).
+    """
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+        raise InputError(
+            f"dense_sift: received {type(image).__name__} with shape {getattr(image, 'shape', None)};"
+            " expected an (H, W) or (H, W, C) array"
+        )
+    if cell_size < 1:
+        raise InputError(f"dense_sift: received cell_size={cell_size}; expected an integer >= 1")
+    bands = orientation_bands(image, presmooth_sigma)
+    f = _cell_filter(int(cell_size))
+    cells = cv2.sepFilter2D(bands, cv2.CV_32F, f, f, borderType=cv2.BORDER_REPLICATE)
+    return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation))

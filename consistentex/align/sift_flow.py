@@ -1,0 +1,672 @@
+"""SIFT Flow: dense correspondence between two images (Liu, Yuen, Torralba, PAMI 2011).
+
+The flow ``w(p) = (u(p), v(p))`` minimizes the paper's energy (Eq. 3)::
+
+    E(w) = sum_p min(|s1(p) - s2(p + w(p))|_1, t)                      data (truncated L1)
+         + sum_p eta * (|u(p)| + |v(p)|)                                small displacement
+         + sum_(p,q) min(alpha |u(p) - u(q)|, d) + min(alpha |v(p) - v(q)|, d)   smoothness
+
+over integer flows, by dual-layer loopy belief propagation (a u-layer and a v-layer of nodes
+per pixel, coupled through the data term) on a coarse-to-fine pyramid of SIFT images, followed
+by a sub-pixel refinement.
+
+Units. Descriptors are 128-D ``uint8`` (``dense_sift``); the energy measures them in units of
+``uint8 / 255``. The released code feeds ``im2double`` SIFT images to a matcher that works in
+``0..255`` units with ``alpha = 2*255, d = 40*255, gamma = 0.005*255``; dividing every term by
+255 gives this module's defaults ``alpha = 2, d = 40, eta = 0.005``: the same energy up to a
+constant factor, so the same minimizer.
+
+What follows the released code (``SIFTflowc2f.m``, ``BPFlow.cpp``):
+
+- pyramid of SIFT images (5x5 Gaussian of sigma 0.67, then half size), ``n_levels = 4``;
+- top level: search window ``+-top_wsize`` (10) around 0, ``n_top_iterations`` (60);
+  lower levels: ``+-wsize`` (2) around the bicubically upsampled, doubled, rounded coarser flow,
+  ``round(linspace(n_iterations, 0.6 n_iterations, n_levels))`` iterations (30, 26, 22, ...);
+- ``eta`` is multiplied by ``2**level`` (a coarse pixel spans ``2**level`` fine pixels);
+- data truncation ``t`` defaults to the median of all window costs of the level, the value the
+  released code gives to matches that fall outside the target image;
+- message schedule ``BP_S``: iteration ``c`` updates plane ``c % 2``, forward sweeps (messages to
+  the right and down) when ``c % 4 < 2`` else backward, and the plane's message to the other
+  plane when ``c % 8 < 4``; messages are distance transforms of truncated L1 (O(window)).
+
+What differs (documented shortcuts):
+
+- a forward sweep is done as a horizontal pass (rows in parallel) then a vertical pass (column
+  strips in parallel) instead of one raster scan; same messages, slightly different order;
+- the released code's extra in-level "hierarchy" of BP (messages initialized on 2x2 blocks) is
+  not implemented; both dual messages are initialized from the data term before the first sweep;
+- the final labels are the joint argmin of the (u, v) pair belief at each pixel (the released
+  code takes the argmin of each plane's belief separately);
+- a sub-pixel refinement (not in the original): Gauss-Newton on the descriptor images around the
+  integer solution, normal equations pooled over a small window, at most ``subpixel_max_shift``
+  away from the integer flow.
+
+Convention: ``flow[y, x] = (dx, dy)``: source pixel ``(x, y)`` matches target pixel
+``(x + dx, y + dy)``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numba import get_num_threads, njit, prange
+from pydantic import BaseModel, ConfigDict, Field
+from scipy import ndimage
+
+from consistentex.align.dense_sift import dense_sift
+from consistentex.errors import InputError
+
+__all__ = ["SiftFlowConfig", "sift_flow", "sift_flow_energy"]
+
+
+class SiftFlowConfig(BaseModel):
+    """Parameters of SIFT Flow; the defaults are those of the released code (see module doc)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    cell_size: int = Field(3, ge=1, description="Side of one of the 4x4 SIFT cells, pixels (original: cellsize=3).")
+    presmooth_sigma: float = Field(
+        1.0, ge=0.0, description="Sigma of the 7x7 Gaussian applied to the image before SIFT (original: 1)."
+    )
+    sift_truncation: float = Field(
+        0.2, gt=0.0, le=1.0, description="Clamp of normalized descriptor entries before renormalization (Lowe: 0.2)."
+    )
+    n_levels: int = Field(
+        4, ge=1, le=8, description="Pyramid levels (original: 4); fewer are used when the top would be too small."
+    )
+    min_top_size: int = Field(8, ge=2, description="Smallest side, pixels, the pyramid top may have.")
+    alpha: float = Field(
+        2.0, ge=0.0, description="Weight of the truncated-L1 smoothness per pixel of flow difference (original: 2*255 in 0..255 units)."
+    )
+    d: float = Field(
+        40.0, ge=0.0, description="Truncation of each smoothness term alpha*|du| (original: 40*255 in 0..255 units)."
+    )
+    eta: float = Field(
+        0.005, ge=0.0, description="Weight of the small-displacement term eta*(|u|+|v|) at full resolution (original gamma: 0.005*255)."
+    )
+    data_threshold: float | None = Field(
+        None,
+        gt=0.0,
+        description="Truncation t of the L1 data term, in uint8/255 units; None: the median window cost of each level (as the released code's default score).",
+    )
+    wsize: int = Field(2, ge=1, description="Search radius around the upsampled coarse flow at lower levels, pixels (original: 2).")
+    top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
+    n_top_iterations: int = Field(60, ge=1, description="BP iterations at the top level (original: 60).")
+    n_iterations: int = Field(
+        30, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
+    )
+    subpixel: bool = Field(True, description="Refine the integer flow to sub-pixel precision (not in the original).")
+    subpixel_iterations: int = Field(3, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
+    subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
+    subpixel_max_shift: float = Field(
+        1.0, gt=0.0, description="Largest change, pixels per component, the refinement may make to the integer flow."
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(parallel=True, cache=True)
+def _data_cost(s1, s2, cu, cv, ru, rv, active):
+    """Raw L1 costs (H, W, Lv, Lu) float32 in uint8/255 units; -1 where the match leaves s2."""
+    H, W, C = s1.shape
+    H2, W2 = s2.shape[0], s2.shape[1]
+    Lu, Lv = 2 * ru + 1, 2 * rv + 1
+    D = np.zeros((H, W, Lv, Lu), dtype=np.float32)
+    inv = np.float32(1.0 / 255.0)
+    for y in prange(H):
+        for x in range(W):
+            if not active[y, x]:
+                continue
+            for j in range(Lv):
+                yy = y + cv[y, x] + j - rv
+                for i in range(Lu):
+                    xx = x + cu[y, x] + i - ru
+                    if yy < 0 or yy >= H2 or xx < 0 or xx >= W2:
+                        D[y, x, j, i] = -1.0
+                        continue
+                    acc = 0
+                    for c in range(C):
+                        acc += abs(np.int32(s1[y, x, c]) - np.int32(s2[yy, xx, c]))
+                    D[y, x, j, i] = acc * inv
+    return D
+
+
+@njit(parallel=True, cache=True)
+def _truncate(D, t, active):
+    H, W, Lv, Lu = D.shape
+    for y in prange(H):
+        for x in range(W):
+            if not active[y, x]:
+                continue
+            for j in range(Lv):
+                for i in range(Lu):
+                    v = D[y, x, j, i]
+                    if v < 0 or v > t:
+                        D[y, x, j, i] = t
+
+
+@njit(cache=True, fastmath=True)
+def _send(h, r, c_src, c_dst, s, d, out):
+    """Min-sum message through truncated L1 ``min(s |a - b|, d)`` (distance transform, O(L)).
+
+    ``h`` (L,) is the sender's cost over its labels ``c_src - r .. c_src + r`` (overwritten);
+    ``out`` (L,) receives the message over the receiver's labels ``c_dst - r .. c_dst + r``.
+    """
+    L = h.shape[0]
+    mn = h[0]
+    for l in range(1, L):
+        if h[l] < mn:
+            mn = h[l]
+    for l in range(1, L):
+        if h[l - 1] + s < h[l]:
+            h[l] = h[l - 1] + s
+    for l in range(L - 2, -1, -1):
+        if h[l + 1] + s < h[l]:
+            h[l] = h[l + 1] + s
+    cap = mn + d
+    shift = c_dst - c_src
+    omin = np.inf
+    for l in range(L):
+        i = l + shift
+        if i < 0:
+            v = h[0] - s * i
+        elif i >= L:
+            v = h[L - 1] + s * (i - L + 1)
+        else:
+            v = h[i]
+        if v > cap:
+            v = cap
+        out[l] = v
+        if v < omin:
+            omin = v
+    for l in range(L):
+        out[l] -= omin
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _pass_h(M, U, c, active, r, s, d, forward):
+    """One horizontal sweep of one plane: rows in parallel, sequential along x.
+
+    ``M`` (H, W, 4, L): incoming messages from the left, right, top, bottom neighbour;
+    ``U`` (H, W, L): the plane's unary (small-displacement term + message from the dual node).
+    """
+    H, W, L = U.shape
+    excl = 1 if forward else 0  # do not echo back the message that came from the receiver
+    dst = 0 if forward else 1
+    for y in prange(H):
+        h = np.empty(L, dtype=np.float32)
+        for t in range(W - 1):
+            if forward:
+                x, x1 = t, t + 1
+            else:
+                x, x1 = W - 1 - t, W - 2 - t
+            if not (active[y, x] and active[y, x1]):
+                continue
+            for l in range(L):
+                h[l] = U[y, x, l] + M[y, x, 0, l] + M[y, x, 1, l] + M[y, x, 2, l] + M[y, x, 3, l] - M[y, x, excl, l]
+            _send(h, r, c[y, x], c[y, x1], s, d, M[y, x1, dst])
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _pass_v(M, U, c, active, r, s, d, forward, n_strips):
+    """One vertical sweep of one plane: column strips in parallel, sequential along y."""
+    H, W, L = U.shape
+    excl = 3 if forward else 2
+    dst = 2 if forward else 3
+    width = (W + n_strips - 1) // n_strips
+    for b in prange(n_strips):
+        x0 = b * width
+        x1e = min(W, x0 + width)
+        h = np.empty(L, dtype=np.float32)
+        for t in range(H - 1):
+            if forward:
+                y, y1 = t, t + 1
+            else:
+                y, y1 = H - 1 - t, H - 2 - t
+            for x in range(x0, x1e):
+                if not (active[y, x] and active[y1, x]):
+                    continue
+                for l in range(L):
+                    h[l] = U[y, x, l] + M[y, x, 0, l] + M[y, x, 1, l] + M[y, x, 2, l] + M[y, x, 3, l] - M[y, x, excl, l]
+                _send(h, r, c[y, x], c[y1, x], s, d, M[y1, x, dst])
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _dual_update(D, R, M, R_dst, U_dst, active, from_u):
+    """Message between the two nodes of a pixel, through the data term (O(Lu * Lv)).
+
+    ``from_u``: u-node -> v-node, ``m[j] = min_i D[p, j, i] + Ru[p, i] + sum_k Mu[p, k, i]``;
+    otherwise v-node -> u-node with the axes swapped. Writes ``U_dst = R_dst + m - min m``.
+    """
+    H, W, Lv, Lu = D.shape
+    for y in prange(H):
+        b = np.empty(max(Lu, Lv), dtype=np.float32)
+        m = np.empty(max(Lu, Lv), dtype=np.float32)
+        for x in range(W):
+            if not active[y, x]:
+                continue
+            if from_u:
+                for i in range(Lu):
+                    b[i] = R[y, x, i] + M[y, x, 0, i] + M[y, x, 1, i] + M[y, x, 2, i] + M[y, x, 3, i]
+                omin = np.inf
+                for j in range(Lv):
+                    mm = np.inf
+                    for i in range(Lu):
+                        mm = min(mm, D[y, x, j, i] + b[i])
+                    m[j] = mm
+                    omin = min(omin, mm)
+                for j in range(Lv):
+                    U_dst[y, x, j] = R_dst[y, x, j] + m[j] - omin
+            else:
+                for j in range(Lv):
+                    b[j] = R[y, x, j] + M[y, x, 0, j] + M[y, x, 1, j] + M[y, x, 2, j] + M[y, x, 3, j]
+                for i in range(Lu):
+                    m[i] = np.inf
+                for j in range(Lv):
+                    bj = b[j]
+                    for i in range(Lu):
+                        m[i] = min(m[i], D[y, x, j, i] + bj)
+                omin = np.inf
+                for i in range(Lu):
+                    omin = min(omin, m[i])
+                for i in range(Lu):
+                    U_dst[y, x, i] = R_dst[y, x, i] + m[i] - omin
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _decode(D, Ru, Rv, Mu, Mv, active):
+    """Joint argmin of the pair belief ``D + Bu + Bv`` at each pixel -> (label_u, label_v)."""
+    H, W, Lv, Lu = D.shape
+    lab_u = np.zeros((H, W), dtype=np.int32)
+    lab_v = np.zeros((H, W), dtype=np.int32)
+    for y in prange(H):
+        bu = np.empty(Lu, dtype=np.float32)
+        bv = np.empty(Lv, dtype=np.float32)
+        for x in range(W):
+            if not active[y, x]:
+                lab_u[y, x] = Lu // 2
+                lab_v[y, x] = Lv // 2
+                continue
+            for i in range(Lu):
+                bu[i] = Ru[y, x, i] + Mu[y, x, 0, i] + Mu[y, x, 1, i] + Mu[y, x, 2, i] + Mu[y, x, 3, i]
+            for j in range(Lv):
+                bv[j] = Rv[y, x, j] + Mv[y, x, 0, j] + Mv[y, x, 1, j] + Mv[y, x, 2, j] + Mv[y, x, 3, j]
+            best = np.inf
+            bi, bj = 0, 0
+            for j in range(Lv):
+                for i in range(Lu):
+                    v = D[y, x, j, i] + bu[i] + bv[j]
+                    if v < best:
+                        best = v
+                        bi, bj = i, j
+            lab_u[y, x] = bi
+            lab_v[y, x] = bj
+    return lab_u, lab_v
+
+
+@njit(cache=True)
+def _energy(D, Ru, Rv, cu, cv, lab_u, lab_v, active, s, d):
+    H, W, Lv, Lu = D.shape
+    ru, rv = (Lu - 1) // 2, (Lv - 1) // 2
+    e = 0.0
+    for y in range(H):
+        for x in range(W):
+            if not active[y, x]:
+                continue
+            i, j = lab_u[y, x], lab_v[y, x]
+            e += D[y, x, j, i] + Ru[y, x, i] + Rv[y, x, j]
+            u = cu[y, x] + i - ru
+            v = cv[y, x] + j - rv
+            if x + 1 < W and active[y, x + 1]:
+                u1 = cu[y, x + 1] + lab_u[y, x + 1] - ru
+                v1 = cv[y, x + 1] + lab_v[y, x + 1] - rv
+                e += min(s * abs(u - u1), d) + min(s * abs(v - v1), d)
+            if y + 1 < H and active[y + 1, x]:
+                u1 = cu[y + 1, x] + lab_u[y + 1, x] - ru
+                v1 = cv[y + 1, x] + lab_v[y + 1, x] - rv
+                e += min(s * abs(u - u1), d) + min(s * abs(v - v1), d)
+    return e
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _gauss_newton_terms(s1, s2, fu, fv, active):
+    """Per-pixel normal-equation terms (H, W, 5) = (gx gx, gx gy, gy gy, gx r, gy r).
+
+    ``r = s2(p + f) - s1(p)`` with ``s2`` bilinearly interpolated (clamped at the border) and
+    ``g`` the exact gradient of that interpolant, summed over the 128 channels (uint8/255 units).
+    """
+    H, W, C = s1.shape
+    H2, W2 = s2.shape[0], s2.shape[1]
+    out = np.zeros((H, W, 5), dtype=np.float32)
+    for y in prange(H):
+        for x in range(W):
+            if not active[y, x]:
+                continue
+            px = min(max(x + fu[y, x], 0.0), W2 - 1.0)
+            py = min(max(y + fv[y, x], 0.0), H2 - 1.0)
+            x0 = min(int(px), W2 - 2) if W2 > 1 else 0
+            y0 = min(int(py), H2 - 2) if H2 > 1 else 0
+            x1 = min(x0 + 1, W2 - 1)
+            y1 = min(y0 + 1, H2 - 1)
+            ax = px - x0
+            ay = py - y0
+            a00, a01, a10, a11 = 0.0, 0.0, 0.0, 0.0
+            b0, b1 = 0.0, 0.0
+            for c in range(C):
+                c00 = np.float32(s2[y0, x0, c])
+                c10 = np.float32(s2[y0, x1, c])
+                c01 = np.float32(s2[y1, x0, c])
+                c11 = np.float32(s2[y1, x1, c])
+                top = c00 + ax * (c10 - c00)
+                bot = c01 + ax * (c11 - c01)
+                val = top + ay * (bot - top)
+                gx = (c10 - c00) + ay * ((c11 - c01) - (c10 - c00))
+                gy = bot - top
+                r = val - np.float32(s1[y, x, c])
+                a00 += gx * gx
+                a01 += gx * gy
+                a11 += gy * gy
+                b0 += gx * r
+                b1 += gy * r
+            k = np.float32(1.0 / (255.0 * 255.0))
+            out[y, x, 0] = a00 * k
+            out[y, x, 1] = a01 * k
+            out[y, x, 2] = a11 * k
+            out[y, x, 3] = b0 * k
+            out[y, x, 4] = b1 * k
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the solver on one level
+# ---------------------------------------------------------------------------------------------
+
+
+def _range_term(c: np.ndarray, r: int, eta: float) -> np.ndarray:
+    labels = np.arange(-r, r + 1, dtype=np.float32)
+    return (np.float32(eta) * np.abs(c[:, :, None].astype(np.float32) + labels)).astype(np.float32)
+
+
+def _dual_layer_bp(
+    D: np.ndarray,
+    Ru: np.ndarray,
+    Rv: np.ndarray,
+    cu: np.ndarray,
+    cv: np.ndarray,
+    active: np.ndarray,
+    alpha: float,
+    d: float,
+    n_iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Dual-layer min-sum BP on one level.
+
+    Parameters
+    ----------
+    D : (H, W, Lv, Lu) float32 data cost of label pair (v index j, u index i).
+    Ru, Rv : (H, W, Lu), (H, W, Lv) float32 unary (small-displacement) terms of each plane.
+    cu, cv : (H, W) int32 window centres; label i of u means ``u = cu + i - (Lu - 1) / 2``.
+    active : (H, W) bool; inactive pixels and their edges are not part of the graph.
+
+    Returns
+    -------
+    (label_u, label_v) : (H, W) int32 label indices.
+    """
+    H, W, Lv, Lu = D.shape
+    ru, rv = (Lu - 1) // 2, (Lv - 1) // 2
+    Mu = np.zeros((H, W, 4, Lu), dtype=np.float32)  # spatial messages into the u-node
+    Mv = np.zeros((H, W, 4, Lv), dtype=np.float32)
+    Uu = np.empty((H, W, Lu), dtype=np.float32)  # Ru + message from the v-node
+    Uv = np.empty((H, W, Lv), dtype=np.float32)
+    s, dd = np.float32(alpha), np.float32(d)
+    strips = max(1, min(W, 4 * get_num_threads()))
+    _dual_update(D, Ru, Mu, Rv, Uv, active, True)
+    _dual_update(D, Rv, Mv, Ru, Uu, active, False)
+    for count in range(n_iterations):
+        forward = count % 4 < 2
+        if count % 2 == 0:
+            _pass_h(Mu, Uu, cu, active, ru, s, dd, forward)
+            _pass_v(Mu, Uu, cu, active, ru, s, dd, forward, strips)
+            if count % 8 < 4:
+                _dual_update(D, Ru, Mu, Rv, Uv, active, True)
+        else:
+            _pass_h(Mv, Uv, cv, active, rv, s, dd, forward)
+            _pass_v(Mv, Uv, cv, active, rv, s, dd, forward, strips)
+            if count % 8 < 4:
+                _dual_update(D, Rv, Mv, Ru, Uu, active, False)
+    return _decode(D, Ru, Rv, Mu, Mv, active)
+
+
+def sift_flow_energy(
+    D: np.ndarray,
+    Ru: np.ndarray,
+    Rv: np.ndarray,
+    cu: np.ndarray,
+    cv: np.ndarray,
+    label_u: np.ndarray,
+    label_v: np.ndarray,
+    active: np.ndarray,
+    alpha: float,
+    d: float,
+) -> float:
+    """Energy (Eq. 3) of a labeling on one level, with the arrays of ``_dual_layer_bp``."""
+    return float(
+        _energy(D, Ru, Rv, cu.astype(np.int32), cv.astype(np.int32), label_u.astype(np.int32),
+                label_v.astype(np.int32), active, np.float32(alpha), np.float32(d))
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# pyramid and driver
+# ---------------------------------------------------------------------------------------------
+
+
+def _half_kernel() -> np.ndarray:
+    """6 taps: the released code's 5x5 Gaussian (sigma 0.67) convolved with the 2-tap average of
+    a 0.5 resize, so output pixel X sits at input 2X + 0.5 (cv2.resize's convention)."""
+    g = cv2.getGaussianKernel(5, 0.67).ravel()
+    return np.convolve(g, [0.5, 0.5]).astype(np.float32)
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _half_sift(s, k):
+    """Smooth and halve a (H, W, C) uint8 SIFT image (separable, decimated, border clamped)."""
+    H, W, C = s.shape
+    H2, W2 = (H + 1) // 2, (W + 1) // 2
+    tmp = np.empty((H, W2, C), dtype=np.float32)
+    for y in prange(H):
+        for X in range(W2):
+            for c in range(C):
+                tmp[y, X, c] = 0.0
+            for t in range(6):
+                x = min(max(2 * X + t - 2, 0), W - 1)
+                w = k[t]
+                for c in range(C):
+                    tmp[y, X, c] += w * s[y, x, c]
+    out = np.empty((H2, W2, C), dtype=np.uint8)
+    for Y in prange(H2):
+        acc = np.empty(C, dtype=np.float32)
+        for X in range(W2):
+            for c in range(C):
+                acc[c] = 0.0
+            for t in range(6):
+                y = min(max(2 * Y + t - 2, 0), H - 1)
+                w = k[t]
+                for c in range(C):
+                    acc[c] += w * tmp[y, X, c]
+            for c in range(C):
+                v = acc[c] + 0.5
+                out[Y, X, c] = np.uint8(min(max(v, 0.0), 255.0))
+    return out
+
+
+def _downsample_sift(s: np.ndarray) -> np.ndarray:
+    return _half_sift(s, _half_kernel())
+
+
+def _downsample_mask(m: np.ndarray) -> np.ndarray:
+    H, W = m.shape
+    p = np.zeros((H + (H & 1), W + (W & 1)), dtype=bool)
+    p[:H, :W] = m
+    return p.reshape(p.shape[0] // 2, 2, p.shape[1] // 2, 2).any(axis=(1, 3))
+
+
+def _fill_outside(flow: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Copy each inactive pixel's flow from its nearest active pixel (before upsampling)."""
+    if active.all():
+        return flow
+    idx = ndimage.distance_transform_edt(~active, return_distances=False, return_indices=True)
+    return flow[idx[0], idx[1]]
+
+
+def _upsample_flow(flow: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    H, W = shape
+    up = cv2.resize(flow.astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC) * 2.0
+    return np.rint(up).astype(np.int32)
+
+
+def _solve_level(s1, s2, active, cu, cv, r, eta, cfg: SiftFlowConfig, n_iter) -> np.ndarray:
+    D = _data_cost(s1, s2, cu, cv, r, r, active)
+    if cfg.data_threshold is not None:
+        t = np.float32(cfg.data_threshold)
+    else:
+        vals = D[active].ravel()[::7]
+        vals = vals[vals >= 0]
+        t = np.float32(np.median(vals)) if vals.size else np.float32(1.0)
+        t = max(t, np.float32(1e-3))
+    _truncate(D, t, active)
+    Ru = _range_term(cu, r, eta)
+    Rv = _range_term(cv, r, eta)
+    lab_u, lab_v = _dual_layer_bp(D, Ru, Rv, cu, cv, active, cfg.alpha, cfg.d, n_iter)
+    flow = np.stack([cu + lab_u - r, cv + lab_v - r], axis=-1).astype(np.float32)
+    flow[~active] = 0.0
+    return flow
+
+
+def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
+    fu = flow[:, :, 0].astype(np.float32).copy()
+    fv = flow[:, :, 1].astype(np.float32).copy()
+    iu, iv = fu.copy(), fv.copy()
+    k = 2 * cfg.subpixel_radius + 1
+    lim = np.float32(cfg.subpixel_max_shift)
+    for _ in range(cfg.subpixel_iterations):
+        terms = _gauss_newton_terms(s1, s2, fu, fv, active)
+        if k > 1:
+            for ch in range(5):
+                terms[:, :, ch] = cv2.boxFilter(terms[:, :, ch], -1, (k, k), normalize=False,
+                                                borderType=cv2.BORDER_CONSTANT)
+        a, b, c, e, f = (terms[:, :, i] for i in range(5))
+        lam = np.float32(1e-3) * (a + c) + np.float32(1e-6)
+        a, c = a + lam, c + lam
+        det = a * c - b * b
+        det = np.where(det > 0, det, np.float32(1.0))
+        du = -(c * e - b * f) / det
+        dv = -(a * f - b * e) / det
+        fu = np.clip(fu + du, iu - lim, iu + lim)
+        fv = np.clip(fv + dv, iv - lim, iv + lim)
+    out = np.stack([fu, fv], axis=-1).astype(np.float32)
+    out[~active] = 0.0
+    return out
+
+
+def _as_image(name: str, a) -> np.ndarray:
+    if not isinstance(a, np.ndarray):
+        raise InputError(f"sift_flow: {name} is a {type(a).__name__}; expected a numpy (H, W, 3) or (H, W) uint8 array")
+    if a.dtype != np.uint8:
+        raise InputError(f"sift_flow: {name} has dtype {a.dtype}; expected uint8 (sRGB 0..255)")
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
+        raise InputError(f"sift_flow: {name} has shape {a.shape}; expected (H, W, 3) or (H, W)")
+    if a.shape[0] < 4 or a.shape[1] < 4:
+        raise InputError(f"sift_flow: {name} has shape {a.shape}; expected at least 4x4 pixels")
+    return np.ascontiguousarray(a)
+
+
+def _validate(source, target, mask, config) -> tuple[np.ndarray, np.ndarray, np.ndarray, SiftFlowConfig]:
+    source = _as_image("source", source)
+    target = _as_image("target", target)
+    if source.shape != target.shape:
+        raise InputError(
+            f"sift_flow: source has shape {source.shape} and target {target.shape}; expected equal shapes"
+        )
+    H, W = source.shape[:2]
+    if mask is None:
+        mask = np.ones((H, W), dtype=bool)
+    else:
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
+            raise InputError(
+                f"sift_flow: mask is {type(mask).__name__} of dtype {getattr(mask, 'dtype', None)}; expected a bool array"
+            )
+        if mask.shape != (H, W):
+            raise InputError(f"sift_flow: mask has shape {mask.shape}; expected {(H, W)} (the images' height and width)")
+        if not mask.any():
+            raise InputError("sift_flow: mask is all False; expected at least one pixel inside the mask")
+        mask = np.ascontiguousarray(mask)
+    if config is None:
+        config = SiftFlowConfig()
+    elif not isinstance(config, SiftFlowConfig):
+        raise InputError(f"sift_flow: config is a {type(config).__name__}; expected SiftFlowConfig or None")
+    return source, target, mask, config
+
+
+def sift_flow(
+    source: np.ndarray,
+    target: np.ndarray,
+    mask: np.ndarray | None = None,
+    config: SiftFlowConfig | None = None,
+) -> np.ndarray:
+    """Dense SIFT Flow from ``source`` to ``target``.
+
+    Parameters
+    ----------
+    source, target : (H, W, 3) uint8 sRGB, or (H, W) uint8 grayscale; equal shapes.
+    mask : (H, W) bool or None. Only pixels inside count in the energy; the flow outside is 0.
+        An all-False mask raises ``InputError``.
+    config : SiftFlowConfig or None (defaults of the released code).
+
+    Returns
+    -------
+    (H, W, 2) float32 flow, ``flow[y, x] = (dx, dy)``: source pixel ``(x, y)`` matches target
+    pixel ``(x + dx, y + dy)``. Never NaN. Texture-less (e.g. constant) images give zero
+    descriptors, a zero data term, and hence the zero flow preferred by the ``eta`` term.
+
+    Raises
+    ------
+    InputError
+        Wrong type, dtype or shape, different image sizes, a mask of the wrong shape or dtype,
+        an all-False mask, or a config that is not a ``SiftFlowConfig``.
+    """
+    source, target, mask, cfg = _validate(source, target, mask, config)
+    s1 = dense_sift(source, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation)
+    s2 = dense_sift(target, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation)
+
+    pyr = [(s1, s2, mask)]
+    while len(pyr) < cfg.n_levels:
+        a, b, m = pyr[-1]
+        if min(a.shape[0], a.shape[1]) // 2 < cfg.min_top_size:
+            break
+        pyr.append((_downsample_sift(a), _downsample_sift(b), _downsample_mask(m)))
+    n = len(pyr)
+    iters = np.rint(np.linspace(cfg.n_iterations, cfg.n_iterations * 0.6, max(n, 1))).astype(int)
+
+    flow = None
+    for level in range(n - 1, -1, -1):
+        a, b, m = pyr[level]
+        H, W = a.shape[:2]
+        if flow is None:
+            cu = np.zeros((H, W), dtype=np.int32)
+            cv = np.zeros((H, W), dtype=np.int32)
+            r, n_iter = cfg.top_wsize, cfg.n_top_iterations
+        else:
+            up = _upsample_flow(_fill_outside(flow, pyr[level + 1][2]), (H, W))
+            cu = np.ascontiguousarray(up[:, :, 0])
+            cv = np.ascontiguousarray(up[:, :, 1])
+            r, n_iter = cfg.wsize, int(iters[level])
+        flow = _solve_level(a, b, m, cu, cv, r, cfg.eta * 2.0**level, cfg, n_iter)
+
+    if cfg.subpixel and cfg.subpixel_iterations > 0:
+        flow = _refine_subpixel(s1, s2, flow, mask, cfg)
+    flow = np.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    flow[~mask] = 0.0
+    return flow
