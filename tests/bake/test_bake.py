@@ -1,0 +1,240 @@
+"""Baking: UV atlases, texel rasterization, labelled and average bakes against ground truth.
+
+Ground truth: a textured mesh rendered unlit (``gb.albedo``) is its own perfectly consistent set
+of views, so baking those views back must reproduce the mesh's texture (existing UVs) or its
+renders from viewpoints that took no part in the bake (xatlas UVs).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from consistentex.bake.atlas import rasterize_uv, uv_atlas, uv_overlap
+from consistentex.bake.bake import average_texture, bake_texture, texel_points
+from consistentex.correspond import face_visibility, visible_in
+from consistentex.errors import InputError
+from consistentex.mesh import load_mesh, validate_mesh
+from consistentex.render import render_gbuffers
+from consistentex.rig import RigConfig, default_rig
+from tests.conftest import mesh_path
+
+pytestmark = pytest.mark.gl
+
+VIEW = 256
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    d = a.astype(np.float64)[mask] - b.astype(np.float64)[mask]
+    return float(10 * np.log10(255.0**2 / max(np.mean(d**2), 1e-12)))
+
+
+def best_area_labels(mesh, gb, cams) -> np.ndarray:
+    fv = face_visibility(mesh, gb, cams)
+    labels = fv.area_px.argmax(1).astype(np.int64)
+    labels[fv.area_px.max(1) == 0] = -1
+    return labels
+
+
+def held_out_cameras() -> list:
+    """Rings at elevations and azimuths the default rig does not use."""
+    cfg = RigConfig(width=VIEW, height=VIEW, elevations_deg=(-10.0, 20.0, 55.0), n_azimuth=5, stagger=False,
+                    top=False, bottom=False)
+    return default_rig(cfg)
+
+
+def rerender_psnr(mesh, atlas, texture, cams) -> float:
+    baked = validate_mesh(atlas.vertices, atlas.faces, uv=atlas.uv, textures=(texture,),
+                          face_material=np.zeros(atlas.n_faces, np.int32), source="baked")
+    g0 = render_gbuffers(mesh, cams)
+    g1 = render_gbuffers(baked, cams)
+    return psnr(g1.albedo, g0.albedo, g0.mask & g1.mask)
+
+
+@pytest.fixture(scope="module")
+def fuze_setup():
+    mesh = load_mesh(mesh_path("fuze", "fuze.obj"))
+    cams = default_rig(RigConfig(width=VIEW, height=VIEW))
+    gb = render_gbuffers(mesh, cams)
+    return mesh, cams, gb, best_area_labels(mesh, gb, cams)
+
+
+@pytest.fixture(scope="module")
+def spot_setup(spot):
+    cams = default_rig(RigConfig(width=VIEW, height=VIEW))
+    gb = render_gbuffers(spot, cams)
+    atlas = uv_atlas(spot, size=512)
+    return spot, cams, gb, best_area_labels(spot, gb, cams), atlas
+
+
+# ---------------------------------------------------------------- atlas
+
+
+def test_rasterize_unit_square_covers_every_texel_once():
+    # two triangles tiling [0, 1]^2: every texel centre lies in at least one, and the interior
+    # of each in exactly one (the diagonal's centres are shared)
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    tri = uv[np.array([[0, 1, 2], [0, 2, 3]])]
+    face, bary, rows, cols = rasterize_uv(tri, 16, 16)
+    key = np.unique(rows * 16 + cols)
+    assert len(key) == 256
+    assert np.allclose(bary.sum(1), 1.0) and (bary > -1e-9).all()
+    # barycentrics reproduce the texel centre's UV (row 0 is v = 1)
+    uvc = np.einsum("nk,nkc->nc", bary, tri[face])
+    assert np.allclose(uvc[:, 0], (cols + 0.5) / 16)
+    assert np.allclose(uvc[:, 1], 1 - (rows + 0.5) / 16)
+    assert uv_overlap(uv, np.array([[0, 1, 2], [0, 2, 3]]), 32) == 0.0
+    # the same square twice overlaps everywhere
+    assert uv_overlap(uv, np.array([[0, 1, 2], [0, 2, 3], [0, 1, 2], [0, 2, 3]]), 32) > 0.9
+
+
+def test_atlas_keeps_valid_existing_uvs(fuze_setup):
+    mesh = fuze_setup[0]
+    a = uv_atlas(mesh, size=512)
+    assert a.source == "existing"
+    assert np.array_equal(a.faces, mesh.faces) and np.array_equal(a.vmap, np.arange(len(mesh.vertices)))
+    assert np.allclose(a.uv, mesh.uv)
+
+
+def test_atlas_reunwraps_invalid_uvs(spot, duck):
+    # spot's UVs reach u = -0.05 (they rely on repeat wrap); Duck's are mirrored (overlap)
+    for mesh in (spot, duck):
+        a = uv_atlas(mesh, size=256)
+        assert a.source == "xatlas"
+        assert a.faces.shape == mesh.faces.shape
+        assert np.array_equal(a.vmap[a.faces], mesh.faces)  # same face order, same corners
+        assert np.array_equal(a.vertices, mesh.vertices[a.vmap])
+        assert a.uv.min() >= 0 and a.uv.max() <= 1
+        assert uv_overlap(a.uv, a.faces, 256) < 0.01
+    assert uv_atlas(duck, size=256).overlap > 0.5
+    assert uv_atlas(spot, use_existing_uv=False, size=256).source == "xatlas"
+
+
+def test_atlas_rejects_bad_parameters(spot):
+    with pytest.raises(InputError, match="size"):
+        uv_atlas(spot, size=0)
+    with pytest.raises(InputError, match="padding"):
+        uv_atlas(spot, padding=-1)
+
+
+def test_texel_points_lie_on_their_faces(spot_setup):
+    mesh, _, _, _, atlas = spot_setup
+    tp = texel_points(atlas, 128, mesh.to_unit)
+    assert tp.n == len(np.unique(tp.rows * 128 + tp.cols))  # one sample per texel
+    tri = mesh.unit_vertices[mesh.faces[tp.face]]
+    assert np.allclose(np.einsum("nk,nkc->nc", tp.bary, tri), tp.points)
+    assert tp.mask().sum() == tp.n
+
+
+# ---------------------------------------------------------------- bake
+
+
+def test_existing_uv_bake_reproduces_ground_truth_texture(fuze_setup):
+    mesh, cams, gb, labels = fuze_setup
+    T = 512
+    atlas = uv_atlas(mesh, size=T)
+    assert atlas.source == "existing"
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=T)
+    gt = cv2.resize(mesh.textures[0], (T, T), interpolation=cv2.INTER_AREA)
+    p = psnr(res.texture, gt, res.coverage_mask)
+    assert p > 30.0, p  # measured 37.7 dB (256 px views, 512 texture)
+    assert res.n_texels == int(res.coverage_mask.sum()) > 10_000
+    assert res.texture.shape == (T, T, 3) and res.texture.dtype == np.uint8
+    assert res.label_texel_counts.sum() == res.n_texels - res.n_unseen_texels
+    avg = average_texture(mesh, atlas, cams, gb.albedo, gb, size=T)
+    assert psnr(avg.texture, gt, avg.coverage_mask) > 30.0  # measured 37.3 dB
+
+
+def test_xatlas_bake_rerenders_held_out_views(spot_setup):
+    mesh, cams, gb, labels, atlas = spot_setup
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=512)
+    held = held_out_cameras()
+    p = rerender_psnr(mesh, atlas, res.texture, held)
+    assert p > 28.0, p  # measured 34.1 dB
+    avg = average_texture(mesh, atlas, cams, gb.albedo, gb, size=512)
+    assert rerender_psnr(mesh, atlas, avg.texture, held) > 28.0  # measured 33.2 dB
+
+
+def test_hooks_are_applied(spot_setup):
+    mesh, cams, gb, labels, atlas = spot_setup
+    calls = []
+
+    def color_fn(v, xy, rgb):
+        calls.append(v)
+        return np.zeros_like(rgb) + np.float32(0.25)
+
+    def warp_fn(v, xy):
+        return xy + 0.0
+
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=64, color_fn=color_fn, warp_fn=warp_fn)
+    assert calls
+    assert np.abs(res.texture.astype(int) - 64).max() <= 1  # every texel, padding included
+
+
+def test_gutter_pads_islands(spot_setup):
+    mesh, cams, gb, labels, atlas = spot_setup
+    T, g = 256, 4
+    # constant views: the whole texture (islands, gutters, background) must come out that colour
+    views = np.zeros_like(gb.albedo)
+    views[gb.mask] = (200, 120, 40)
+    res = bake_texture(mesh, atlas, cams, views, gb, labels, size=T, gutter=g)
+    assert np.abs(res.texture.astype(int) - (200, 120, 40)).max() <= 1
+    # real views: the ring just outside the islands copies the nearest island colours
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=T, gutter=g)
+    cov = res.coverage_mask.astype(np.uint8)
+    ring = (cv2.dilate(cov, np.ones((3, 3), np.uint8), iterations=2) > 0) & ~res.coverage_mask
+    assert ring.sum() > 100
+    assert (res.texture[ring].max(1) > 0).all()  # nothing black
+    # nearest covered texel of each ring texel (distance transform labels)
+    _, lab = cv2.distanceTransformWithLabels(1 - cov, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    src_r, src_c = np.nonzero(cov)
+    order = lab[cov > 0]
+    lut = np.zeros((lab.max() + 1, 2), int)
+    lut[order] = np.stack([src_r, src_c], 1)
+    rr, cc = np.nonzero(ring)
+    near = res.texture[lut[lab[rr, cc], 0], lut[lab[rr, cc], 1]].astype(int)
+    diff = np.abs(res.texture[rr, cc].astype(int) - near).mean()
+    assert diff < 20, diff
+
+
+def test_unseen_face_is_counted_and_filled(spot):
+    # a triangle hidden inside spot's body: no camera sees it
+    V = spot.unit_vertices
+    inner = np.array([[-0.1, -0.05, 0.0], [0.1, -0.05, 0.0], [0.0, 0.1, 0.0]])
+    mesh = validate_mesh(np.concatenate([V, inner]), np.concatenate([spot.faces, [[len(V), len(V) + 1, len(V) + 2]]]),
+                         source="spot+hidden")
+    cams = default_rig(RigConfig(width=128, height=128))
+    gb = render_gbuffers(mesh, cams, albedo=lambda p: np.clip(0.5 + 0.4 * p, 0, 1))
+    hidden = mesh.n_faces - 1
+    assert not (gb.face_id == hidden).any()
+    labels = best_area_labels(mesh, gb, cams)
+    assert labels[hidden] == -1
+    atlas = uv_atlas(mesh, size=256)
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=256)
+    tp = texel_points(atlas, 256, mesh.to_unit)
+    n_hidden = int((tp.face == hidden).sum())
+    assert n_hidden > 0
+    # independent count: texels whose point no camera sees
+    nrm = mesh.face_normals()[tp.face]
+    seen = np.zeros(tp.n, bool)
+    for k, c in enumerate(cams):
+        seen |= visible_in(tp.points, nrm, c, gb.depth[k], gb.mask[k])[1]
+    assert res.n_unseen_texels == int((~seen).sum()) >= n_hidden
+    assert res.n_unseen_texels < 0.2 * res.n_texels
+    filled = res.texture[tp.rows[tp.face == hidden], tp.cols[tp.face == hidden]]
+    assert filled.min() > 0  # filled from surface neighbours, not left black
+
+
+def test_bake_rejects_bad_inputs(spot_setup):
+    mesh, cams, gb, labels, atlas = spot_setup
+    with pytest.raises(InputError, match="labels"):
+        bake_texture(mesh, atlas, cams, gb.albedo, gb, labels[:-1], size=64)
+    with pytest.raises(InputError, match="labels"):
+        bake_texture(mesh, atlas, cams, gb.albedo, gb, np.full_like(labels, len(cams)), size=64)
+    with pytest.raises(InputError, match="views"):
+        bake_texture(mesh, atlas, cams, gb.albedo.astype(np.float32), gb, labels, size=64)
+    with pytest.raises(InputError, match="size"):
+        bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=3)
+    with pytest.raises(InputError, match="gutter"):
+        average_texture(mesh, atlas, cams, gb.albedo, gb, size=64, gutter=-2)
