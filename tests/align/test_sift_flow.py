@@ -1,0 +1,333 @@
+"""Tests of SIFT Flow (consistentex.align.sift_flow) against known ground truth and brute force."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from consistentex.align.dense_sift import _cell_filter, dense_sift
+from consistentex.align.sift_flow import (
+    SiftFlowConfig,
+    _dual_layer_bp,
+    _range_term,
+    sift_flow,
+    sift_flow_energy,
+)
+from consistentex.errors import InputError
+
+DATA = Path("/work/shared/data/meshes")
+N = 128
+
+
+def _photo(name: str, size: int = N) -> np.ndarray:
+    if name == "mug":
+        img = cv2.cvtColor(cv2.imread(str(DATA / "mug/mug.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    elif name == "spot":
+        img = cv2.cvtColor(cv2.imread(str(DATA / "spot/spot_texture.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    else:
+        img = getattr(skimage.data, name)()
+    if img.ndim == 2:
+        img = np.stack([img] * 3, axis=-1)
+    h, w = img.shape[:2]
+    side = min(h, w)
+    img = img[(h - side) // 2 : (h - side) // 2 + side, (w - side) // 2 : (w - side) // 2 + side]
+    return cv2.resize(np.ascontiguousarray(img[:, :, :3]), (size, size), interpolation=cv2.INTER_AREA)
+
+
+def _smooth_field(h: int, w: int, amp: float, seed: int, cells: int = 3) -> np.ndarray:
+    """A random low-frequency (H, W, 2) float32 displacement field with max |component| = amp."""
+    rng = np.random.default_rng(seed)
+    g = rng.standard_normal((cells, cells, 2)).astype(np.float32)
+    f = cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+    return f * np.float32(amp / max(float(np.abs(f).max()), 1e-6))
+
+
+def _warp_pair(target: np.ndarray, flow: np.ndarray):
+    """source(x) = target(x + flow(x)): then ``flow`` is the exact source->target ground truth."""
+    h, w = target.shape[:2]
+    xx, yy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx, my = xx + flow[..., 0], yy + flow[..., 1]
+    source = cv2.remap(target, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    return source, valid
+
+
+def _epe(flow, gt, valid):
+    return float(np.linalg.norm(flow - gt, axis=-1)[valid].mean())
+
+
+def _informative(img: np.ndarray) -> np.ndarray:
+    """Pixels within the descriptor support of some image structure. Flat regions (large parts
+    of the mug and spot textures, the sky of rocket) carry no information about the flow, so
+    ground truth there is not recoverable by any matcher; those cases are scored here only."""
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    g = g.astype(np.float32)
+    m = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)) > 20
+    return cv2.dilate(m.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+
+
+def _appearance_change(img: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth gain field, tone curve, blur, noise and a channel permutation."""
+    rng = np.random.default_rng(seed)
+    h, w = img.shape[:2]
+    f = img.astype(np.float32) / 255.0
+    gain = cv2.resize(rng.uniform(0.6, 1.4, (3, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    f = np.clip(f * gain[..., None], 0, 1) ** 0.6
+    f = cv2.GaussianBlur(f, (0, 0), 1.0)
+    f = f[:, :, [2, 0, 1]] + rng.normal(0, 0.02, f.shape).astype(np.float32)
+    return np.clip(f * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------
+# accuracy against known smooth warps
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name,amp,seed,informative_only,limit",
+    [
+        ("astronaut", 8, 0, False, 1.0),
+        ("coffee", 10, 1, False, 1.2),
+        ("chelsea", 12, 2, False, 1.0),
+        ("spot", 8, 4, True, 1.0),
+        ("mug", 8, 3, True, 2.6),  # mostly straight edges: aperture-limited
+    ],
+)
+def test_recovers_smooth_warp(name, amp, seed, informative_only, limit):
+    target = _photo(name)
+    gt = _smooth_field(N, N, amp, seed)
+    source, valid = _warp_pair(target, gt)
+    flow = sift_flow(source, target)
+    assert flow.shape == (N, N, 2) and flow.dtype == np.float32
+    assert np.isfinite(flow).all()
+    if informative_only:
+        valid &= _informative(source)
+    assert _epe(flow, gt, valid) < limit
+
+
+@pytest.mark.parametrize("name,seed,informative_only,limit", [("astronaut", 5, False, 1.0), ("rocket", 6, True, 1.2)])
+def test_bounded_under_appearance_change(name, seed, informative_only, limit):
+    target = _photo(name)
+    gt = _smooth_field(N, N, 8, seed)
+    source, valid = _warp_pair(target, gt)
+    flow = sift_flow(source, _appearance_change(target, seed))
+    if informative_only:
+        valid &= _informative(source)
+    assert _epe(flow, gt, valid) < limit
+
+
+def test_subpixel_refinement_lowers_epe():
+    target = _photo("astronaut")
+    gt = _smooth_field(N, N, 3, 7) + np.array([0.45, -0.35], dtype=np.float32)
+    source, valid = _warp_pair(target, gt)
+    integer = sift_flow(source, target, config=SiftFlowConfig(subpixel=False))
+    refined = sift_flow(source, target)
+    assert np.all(integer == np.round(integer))
+    e_int, e_ref = _epe(integer, gt, valid), _epe(refined, gt, valid)
+    assert e_ref < 0.75 * e_int, (e_int, e_ref)
+    assert e_ref < 0.35
+
+
+def test_grayscale_input():
+    target = cv2.cvtColor(_photo("coffee"), cv2.COLOR_RGB2GRAY)
+    gt = _smooth_field(N, N, 6, 8)
+    source, valid = _warp_pair(target, gt)
+    assert _epe(sift_flow(source, target), gt, valid) < 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# dense SIFT against a brute-force per-pixel reference
+# ---------------------------------------------------------------------------------------------
+
+
+def _sift_bruteforce(image: np.ndarray, y: int, x: int, cell: int = 3) -> np.ndarray:
+    """Descriptor at one pixel by explicit loops (independent of the vectorized path)."""
+    f = image.astype(np.float64) / 255.0
+    f = cv2.GaussianBlur(f, (7, 7), 1.0, borderType=cv2.BORDER_REPLICATE)
+    if f.ndim == 2:
+        f = f[:, :, None]
+    H, W, C = f.shape
+
+    def px(yy, xx, c):
+        return f[min(max(yy, 0), H - 1), min(max(xx, 0), W - 1), c]
+
+    def bands_at(yy, xx):
+        yy, xx = min(max(yy, 0), H - 1), min(max(xx, 0), W - 1)
+        best = (-1.0, 0.0, 0.0)
+        for c in range(C):
+            gx = sum(wy * (px(yy + dy, xx + 1, c) - px(yy + dy, xx - 1, c)) for dy, wy in ((-1, 1), (0, 2), (1, 1)))
+            gy = sum(wx * (px(yy + 1, xx + dx, c) - px(yy - 1, xx + dx, c)) for dx, wx in ((-1, 1), (0, 2), (1, 1)))
+            m = np.hypot(gx, gy)
+            if m > best[0]:
+                best = (m, gx, gy)
+        m, gx, gy = best
+        out = np.zeros(8)
+        if m > 0:
+            for k in range(8):
+                t = 2 * np.pi * k / 8
+                out[k] = max(gx / m * np.cos(t) + gy / m * np.sin(t), 0.0) ** 9 * m
+        return out
+
+    filt = _cell_filter(cell).astype(np.float64)  # anchored at its centre, correlation
+
+    def cell_at(yy, xx):
+        acc = np.zeros(8)
+        for a in range(2 * cell + 1):
+            for b in range(2 * cell + 1):
+                w = filt[a] * filt[b]
+                if w:
+                    acc += w * bands_at(min(max(yy + a - cell, 0), H - 1), min(max(xx + b - cell, 0), W - 1))
+        return acc
+
+    v = np.concatenate(
+        [cell_at(min(max(y + i * cell, 0), H - 1), min(max(x + j * cell, 0), W - 1)) for i in range(-1, 3) for j in range(-1, 3)]
+    )
+    v = v / (np.linalg.norm(v) + 0.01)
+    n0 = np.linalg.norm(v)
+    t = np.minimum(v, 0.2)
+    nt = np.linalg.norm(t)
+    t = t * (n0 / nt) if nt > 0 else t
+    return np.minimum(t * 255.0, 255.0)
+
+
+@pytest.mark.parametrize("gray", [False, True])
+def test_dense_sift_matches_bruteforce(gray):
+    img = _photo("astronaut", 48)
+    if gray:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    desc = dense_sift(img)
+    assert desc.shape == (48, 48, 128) and desc.dtype == np.uint8
+    for y, x in [(0, 0), (5, 40), (24, 24), (47, 13), (30, 47)]:
+        ref = _sift_bruteforce(img, y, x)
+        np.testing.assert_allclose(desc[y, x].astype(np.float64), ref, atol=1.01)
+
+
+def test_dense_sift_gain_invariance_and_constant_image():
+    img = _photo("chelsea", 96)
+    dark = np.clip(img.astype(np.float32) * 0.6 + 0.5, 0, 255).astype(np.uint8)
+    a, b = dense_sift(img).astype(np.float32), dense_sift(dark).astype(np.float32)
+    textured = a.sum(axis=-1) > 0.5 * np.median(a.sum(axis=-1))
+    assert np.abs(a - b)[textured].mean() < 1.5  # entries span 0..~80
+    const = dense_sift(np.full((32, 32, 3), 128, np.uint8))
+    assert not const.any()
+
+
+# ---------------------------------------------------------------------------------------------
+# dual-layer BP against brute-force enumeration
+# ---------------------------------------------------------------------------------------------
+
+
+def _bruteforce_min(D, Ru, Rv, cu, cv, alpha, d):
+    H, W, Lv, Lu = D.shape
+    active = np.ones((H, W), bool)
+    best = np.inf
+    pairs = list(itertools.product(range(Lu), range(Lv)))
+    for combo in itertools.product(range(len(pairs)), repeat=H * W):
+        lu = np.array([pairs[k][0] for k in combo], np.int32).reshape(H, W)
+        lv = np.array([pairs[k][1] for k in combo], np.int32).reshape(H, W)
+        best = min(best, sift_flow_energy(D, Ru, Rv, cu, cv, lu, lv, active, alpha, d))
+    return best
+
+
+def _random_problem(H, W, Lu, Lv, seed, spread=1):
+    rng = np.random.default_rng(seed)
+    D = (rng.random((H, W, Lv, Lu)) * 6).astype(np.float32)
+    cu = rng.integers(-spread, spread + 1, (H, W)).astype(np.int32)
+    cv = rng.integers(-spread, spread + 1, (H, W)).astype(np.int32)
+    Ru = _range_term(cu, (Lu - 1) // 2, 0.3)
+    Rv = _range_term(cv, (Lv - 1) // 2, 0.3)
+    return D, Ru, Rv, cu, cv
+
+
+@pytest.mark.parametrize("shape,Lu,Lv", [((1, 6), 5, 1), ((6, 1), 1, 5), ((1, 5), 3, 1), ((1, 1), 5, 5)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bp_exact_on_chain(shape, Lu, Lv, seed):
+    """With one plane of one label the graph is a chain (or, for one pixel, the single u-v
+    edge through the data term): trees, on which min-sum BP is exact."""
+    H, W = shape
+    D, Ru, Rv, cu, cv = _random_problem(H, W, Lu, Lv, seed)
+    alpha, d = 1.5, 2.5  # truncation active: |du| >= 2 costs the cap
+    active = np.ones((H, W), bool)
+    lu, lv = _dual_layer_bp(D, Ru, Rv, cu, cv, active, alpha, d, 8)
+    e_bp = sift_flow_energy(D, Ru, Rv, cu, cv, lu, lv, active, alpha, d)
+    assert e_bp == pytest.approx(_bruteforce_min(D, Ru, Rv, cu, cv, alpha, d), abs=1e-4)
+
+
+def test_bp_on_tiny_loopy_grid_close_to_bruteforce():
+    """2x2 pixels x (3 x 3) labels: both layers, every message type, window offsets. The graph
+    has cycles, so min-sum BP is not guaranteed exact: measured, it reaches the brute-force
+    minimum on 6 of these 8 instances and stays within 25% on the other two."""
+    alpha, d = 1.0, 2.0
+    active = np.ones((2, 2), bool)
+    exact = 0
+    for seed in range(8):
+        D, Ru, Rv, cu, cv = _random_problem(2, 2, 3, 3, seed)
+        lu, lv = _dual_layer_bp(D, Ru, Rv, cu, cv, active, alpha, d, 16)
+        e_bp = sift_flow_energy(D, Ru, Rv, cu, cv, lu, lv, active, alpha, d)
+        e_min = _bruteforce_min(D, Ru, Rv, cu, cv, alpha, d)
+        assert e_min - 1e-4 <= e_bp <= 1.25 * e_min
+        exact += e_bp <= e_min + 1e-4
+    assert exact >= 6
+
+
+# ---------------------------------------------------------------------------------------------
+# mask, degenerate and bad inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def test_mask_zero_outside_and_accurate_inside():
+    target = _photo("astronaut")
+    gt = _smooth_field(N, N, 8, 9)
+    source, valid = _warp_pair(target, gt)
+    yy, xx = np.mgrid[:N, :N]
+    mask = (yy - 64) ** 2 + (xx - 60) ** 2 < 45**2
+    mask[60:70, 55:65] = False  # a hole
+    flow = sift_flow(source, target, mask=mask)
+    assert np.all(flow[~mask] == 0.0)
+    assert _epe(flow, gt, valid & mask) < 1.0
+
+
+def test_constant_images_give_zero_flow():
+    img = np.full((64, 64, 3), 77, np.uint8)
+    flow = sift_flow(img, img.copy())
+    assert np.isfinite(flow).all() and not flow.any()
+    flow = sift_flow(img, np.full((64, 64, 3), 200, np.uint8))
+    assert np.isfinite(flow).all()
+
+
+def test_bad_inputs_raise_input_error():
+    a = np.zeros((32, 32, 3), np.uint8)
+    with pytest.raises(InputError, match=r"source has shape \(32, 32, 3\) and target \(32, 40, 3\)"):
+        sift_flow(a, np.zeros((32, 40, 3), np.uint8))
+    with pytest.raises(InputError, match="dtype float32; expected uint8"):
+        sift_flow(a.astype(np.float32), a)
+    with pytest.raises(InputError, match=r"shape \(32, 32, 4\); expected \(H, W, 3\) or \(H, W\)"):
+        sift_flow(np.zeros((32, 32, 4), np.uint8), a)
+    with pytest.raises(InputError, match="target is a list"):
+        sift_flow(a, [[0]])
+    with pytest.raises(InputError, match="expected at least 4x4"):
+        sift_flow(np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8))
+    with pytest.raises(InputError, match=r"mask has shape \(16, 16\); expected \(32, 32\)"):
+        sift_flow(a, a, mask=np.ones((16, 16), bool))
+    with pytest.raises(InputError, match="expected a bool array"):
+        sift_flow(a, a, mask=np.ones((32, 32), np.uint8))
+    with pytest.raises(InputError, match="mask is all False"):
+        sift_flow(a, a, mask=np.zeros((32, 32), bool))
+    with pytest.raises(InputError, match="config is a dict; expected SiftFlowConfig"):
+        sift_flow(a, a, config={"alpha": 1.0})
+    assert issubclass(InputError, ValueError)
+
+
+def test_config_defaults_frozen_documented():
+    cfg = SiftFlowConfig()
+    assert (cfg.alpha, cfg.d, cfg.eta, cfg.n_levels, cfg.wsize, cfg.top_wsize) == (2.0, 40.0, 0.005, 4, 2, 10)
+    assert (cfg.n_top_iterations, cfg.n_iterations, cfg.cell_size) == (60, 30, 3)
+    with pytest.raises(Exception):
+        cfg.alpha = 3.0  # frozen
+    for name, field in SiftFlowConfig.model_fields.items():
+        assert field.description, name
