@@ -57,6 +57,8 @@ class Atlas:
         existing UVs when they were considered, else 0).
     seconds : float
         Time spent building the atlas.
+    reason : str
+        Why the existing UVs were not kept (empty when they were, or were not asked for).
     """
 
     vertices: np.ndarray
@@ -66,6 +68,7 @@ class Atlas:
     source: str
     overlap: float = 0.0
     seconds: float = 0.0
+    reason: str = ""
 
     @property
     def n_faces(self) -> int:
@@ -113,6 +116,7 @@ def uv_atlas(
         raise InputError(f"max_overlap must be in [0, 1], got {max_overlap!r}")
     t0 = time.perf_counter()
     overlap = 0.0
+    reason = ""
     if use_existing_uv:
         reason, uv, overlap = _existing_uv_problem(mesh, max_overlap, overlap_grid)
         if reason is None:
@@ -121,7 +125,7 @@ def uv_atlas(
                          overlap, time.perf_counter() - t0)
         log.info("%s: re-unwrapping with xatlas: %s", mesh.source or "mesh", reason)
     vmap, faces, uv = _xatlas_unwrap(mesh, size, padding, max_chart_iterations)
-    return Atlas(mesh.vertices[vmap], faces, uv, vmap, "xatlas", overlap, time.perf_counter() - t0)
+    return Atlas(mesh.vertices[vmap], faces, uv, vmap, "xatlas", overlap, time.perf_counter() - t0, reason or "")
 
 
 def existing_uv_problem(mesh: Mesh, max_overlap: float = 0.02, overlap_grid: int = 256) -> str | None:

@@ -92,7 +92,7 @@ def test_rasterize_unit_square_covers_every_texel_once():
 def test_atlas_keeps_valid_existing_uvs(fuze_setup):
     mesh = fuze_setup[0]
     a = uv_atlas(mesh, size=512)
-    assert a.source == "existing"
+    assert a.source == "existing" and a.reason == ""
     assert np.array_equal(a.faces, mesh.faces) and np.array_equal(a.vmap, np.arange(len(mesh.vertices)))
     assert np.allclose(a.uv, mesh.uv)
 
@@ -108,7 +108,14 @@ def test_atlas_reunwraps_invalid_uvs(spot, duck):
         assert a.uv.min() >= 0 and a.uv.max() <= 1
         assert uv_overlap(a.uv, a.faces, 256) < 0.01
     assert uv_atlas(duck, size=256).overlap > 0.5
+    assert "outside [0, 1]" in uv_atlas(spot, size=256).reason
     assert uv_atlas(spot, use_existing_uv=False, size=256).source == "xatlas"
+
+
+def test_atlas_reunwraps_several_materials():
+    truck = load_mesh(mesh_path("milk_truck", "CesiumMilkTruck.glb"))
+    a = uv_atlas(truck, size=256)
+    assert a.source == "xatlas" and "materials" in a.reason
 
 
 def test_atlas_rejects_bad_parameters(spot):
