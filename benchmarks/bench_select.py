@@ -103,14 +103,16 @@ def simulate_candidates(
     seed: int = 0,
     noise: float = 0.02,
     gain: float = 0.03,
+    cap_deg: float = 38.0,
 ):
     """Synthetic candidate views of a textured sphere.
 
     Views on rings around a unit sphere (distance 2.5); a point is visible when its normal
     faces the camera (``n . c > 1``, the dot-product test for a sphere); its color is the
     ground truth times a per-view gain (1 +- ``gain``) plus Gaussian noise. ``n_corrupted``
-    views carry changed content: a cap around a point near the view's center (about 40% of its
-    visible vertices) gets another texture.
+    views carry changed content: a cap of angular radius ``cap_deg`` around a point near the
+    view's center gets another texture (38 degrees: about 35% of the view's visible surface;
+    22 degrees: about 12%).
 
     Returns
     -------
@@ -138,7 +140,7 @@ def simulate_candidates(
     for i in corrupted:
         center = D[i] + rng.normal(0, 0.25, 3)
         center /= np.linalg.norm(center)
-        cap = (P @ center) > np.cos(np.deg2rad(38))
+        cap = (P @ center) > np.cos(np.deg2rad(cap_deg))
         region = cap & visible[i]
         colors[i, region] = texture(P[region], 2.0 + rng.uniform(0, 3)) + rng.normal(0, noise, (region.sum(), 3))
     colors = np.clip(colors, 0.0, 1.0).astype(np.float32)
@@ -253,12 +255,13 @@ def bench_speed(n_views: int, seed: int, solvers: tuple[str, ...], masked: bool)
 # (c) rejection of corrupted views
 
 
-def bench_rejection(seeds: range, n_views: int = 24, n_corrupted: int = 4) -> dict:
+def bench_rejection(seeds: range, n_views: int = 24, n_corrupted: int = 4, cap_deg: float = 38.0) -> dict:
     cfg = SelectConfig()
     tallies = {m: dict(tp=0, fp=0, fn=0, selected=0, selected_clean=0) for m in ("sdp", "greedy", "scores_only")}
     per_seed = []
     for seed in seeds:
-        d = simulate_candidates(n_views, n_vertices=6000, n_faces=8000, n_corrupted=n_corrupted, seed=seed)
+        d = simulate_candidates(n_views, n_vertices=6000, n_faces=8000, n_corrupted=n_corrupted, seed=seed,
+                                cap_deg=cap_deg)
         modes = vertex_color_modes(d["colors"], d["visible"], cfg.bandwidth, sigma_min=cfg.sigma_min)
         s = image_scores(d["colors"], d["visible"], modes, cfg.percentile)
         S = consistency_matrix(d["colors"], d["visible"], min_overlap=cfg.min_overlap)
@@ -289,7 +292,7 @@ def bench_rejection(seeds: range, n_views: int = 24, n_corrupted: int = 4) -> di
             mean_selected=tl["selected"] / len(seeds),
         )
     chance = 1 - n_corrupted / n_views
-    return dict(n_views=n_views, n_corrupted=n_corrupted, seeds=len(seeds),
+    return dict(n_views=n_views, n_corrupted=n_corrupted, seeds=len(seeds), cap_deg=cap_deg,
                 chance_clean_fraction=chance, summary=summary, per_seed=per_seed)
 
 
@@ -328,7 +331,8 @@ def main(argv=None) -> int:
         bench_speed(24, 1, ("SCS", "CLARABEL"), masked=True),
         bench_speed(48, 2, ("SCS",) if args.quick else ("SCS", "CLARABEL"), masked=True),
     ]
-    res["rejection"] = bench_rejection(range(4 if args.quick else 12))
+    seeds = range(4 if args.quick else 12)
+    res["rejection"] = [bench_rejection(seeds, cap_deg=38.0), bench_rejection(seeds, cap_deg=22.0)]
     write_json(args.out, res)
 
     o = res["optimality"]
@@ -348,12 +352,14 @@ def main(argv=None) -> int:
             print(f"      {k:18s} rounds {v['rounds']:2d} total {v['sdp_total_s']:7.3f}  obj {v['objective']:.4f}  "
                   f"sel {v['indices']}")
         print(f"      greedy obj {sp['greedy']:.4f}; corrupted {sp['corrupted']}")
-    rj = res["rejection"]
-    print(f"(c) rejection of corrupted views: {rj['seeds']} seeds, n = {rj['n_views']}, {rj['n_corrupted']} corrupted "
-          f"(chance clean fraction {rj['chance_clean_fraction']:.2f})")
-    for m, st in rj["summary"].items():
-        print(f"    {m:12s} recall {st['rejection_recall']:.2f} precision {st['rejection_precision']:.2f} "
-              f"selected clean {st['selected_clean_fraction']:.2f} mean selected {st['mean_selected']:.1f}")
+    print("(c) rejection of corrupted views (recall: corrupted left out / corrupted; precision: corrupted / "
+          "left out; clean: clean / selected)")
+    for rj in res["rejection"]:
+        print(f"    {rj['seeds']} seeds, n = {rj['n_views']}, {rj['n_corrupted']} corrupted, cap {rj['cap_deg']:.0f} deg "
+              f"(chance clean fraction {rj['chance_clean_fraction']:.2f})")
+        for m, st in rj["summary"].items():
+            print(f"      {m:12s} recall {st['rejection_recall']:.2f} precision {st['rejection_precision']:.2f} "
+                  f"clean {st['selected_clean_fraction']:.2f} mean selected {st['mean_selected']:.1f}")
     print(f"wrote {args.out}")
     return 0
 
