@@ -149,6 +149,7 @@ def bake_texture(
     color_fn: ColorFn | None = None,
     warp_fn: WarpFn | None = None,
     depth_tol: float = DEPTH_TOLERANCE,
+    corner_offsets: np.ndarray | None = None,
 ) -> BakeResult:
     """Bake one view per face into the atlas texture.
 
@@ -179,6 +180,10 @@ def bake_texture(
         default. The occlusion test uses the unwarped projection.
     depth_tol
         Depth-test tolerance in unit-frame units.
+    corner_offsets : (F, 3, 3) float32, optional
+        Additive colour per face corner (sRGB in [0, 1] units, e.g. seam leveling's
+        ``LevelingResult.corner_offsets``), interpolated with barycentrics over each face and
+        added to the texels sampled from the face's own labelled view.
 
     Returns
     -------
@@ -230,6 +235,12 @@ def bake_texture(
             done[sel] = True
             source[sel] = v
         n_fallback = int((best_view >= 0).sum())
+    if corner_offsets is not None:
+        off = np.asarray(corner_offsets, dtype=np.float32)
+        if off.shape != (atlas.n_faces, 3, 3):
+            raise InputError(f"corner_offsets must have shape ({atlas.n_faces}, 3, 3), got {off.shape}")
+        own = np.flatnonzero(source == lab)
+        colors[own] = np.clip(colors[own] + np.einsum("nk,nkc->nc", tp.bary[own], off[tp.face[own]]), 0.0, 1.0)
     counts = np.bincount(source[source >= 0], minlength=k).astype(np.int64)
     texture, n_unseen = _finish(tp, colors, done, normals, gutter)
     return BakeResult(texture, tp.mask(), n_unseen, N, counts, n_fallback, time.perf_counter() - t0)

@@ -1,0 +1,123 @@
+"""The ``consistentex`` command line: ``texture`` and ``demo``.
+
+Bad input is reported as one line on stderr with exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .errors import ConsistentexError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Consistent textures for 3D meshes from inconsistent views.")
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"consistentex: error: {msg}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _quiet_prefect() -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(v, "1")
+
+
+def run_texture(mesh: str, out: str, views: str | None, texture: str | None, config, progress: bool = True) -> dict:
+    _quiet_prefect()
+    from consistentex.flows.texture import texture_mesh
+
+    return texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"), progress=progress)
+
+
+def _summary(metrics: dict, out: str) -> None:
+    parts = [f"method={metrics.get('method')}"]
+    if "psnr" in metrics:
+        parts.append(f"PSNR={metrics['psnr']:.2f} dB SSIM={metrics['ssim']:.3f}")
+    if "seam_error" in metrics:
+        parts.append(f"seam={metrics['seam_error']['seam']:.1f}")
+    parts.append(f"coverage={metrics.get('coverage', 0):.3f}")
+    typer.echo("  ".join(parts))
+    typer.echo(f"wrote {Path(out) / 'textured.glb'}, {Path(out) / 'report.html'}")
+
+
+@app.command()
+def texture(
+    mesh: str = typer.Argument(..., help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF."),
+    out: str = typer.Option(..., "--out", help="Output folder."),
+    views: Optional[str] = typer.Option(None, "--views", help="nerfstudio transforms.json of views made elsewhere."),
+    synthetic: bool = typer.Option(False, "--synthetic", help="Use the embedded synthetic generator (views with ground truth)."),
+    texture_image: Optional[str] = typer.Option(None, "--texture", help="With --synthetic: ground-truth image applied through the mesh's UVs."),
+    prompt: Optional[str] = typer.Option(None, "--prompt", help="Text prompt for a diffusion generator (not available yet)."),
+    method: Optional[str] = typer.Option(None, "--method", help="average | best-view | mvs (default mvs)."),
+    select: Optional[bool] = typer.Option(None, "--select/--no-select", help="Run Stage II view selection first."),
+    config: Optional[str] = typer.Option(None, "--config", help="YAML file of RunConfig fields."),
+    overrides: List[str] = typer.Option([], "--set", help="Override a config field, e.g. --set rig.width=256 (repeatable)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of everything random."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Texture MESH from views (imported or synthetic) into --out."""
+    from .config import load_config
+
+    try:
+        if prompt is not None:
+            _fail("--prompt needs a diffusion generator, which is not part of this build yet; use --views or --synthetic")
+        if views is None and not synthetic:
+            _fail("give --views transforms.json (views made elsewhere) or --synthetic (embedded generator)")
+        if views is not None and synthetic:
+            _fail("--views and --synthetic exclude each other")
+        if texture_image is not None and not synthetic:
+            _fail("--texture goes with --synthetic")
+        if views is not None and not Path(views).is_file():
+            _fail(f"views file not found: {views}")
+        cfg = load_config(config, overrides, method=method, select=select, seed=seed)
+        metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    _summary(metrics, out)
+
+
+@app.command()
+def demo(
+    out: str = typer.Option("consistentex-demo", "--out", help="Output folder."),
+    method: str = typer.Option("mvs", "--method", help="average | best-view | mvs."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """The main job on the embedded default: a procedural mesh with a procedural texture,
+    synthetic inconsistent views, texturing, metrics and report; no data or weights needed."""
+    import trimesh
+
+    from .config import load_config
+    from .procedural import procedural_mesh
+
+    try:
+        out_dir = Path(out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        V, F = procedural_mesh("blob", subdivisions=4, seed=0)
+        mesh_path = out_dir / "demo_mesh.obj"
+        tmp = out_dir / "demo_mesh.tmp.obj"
+        trimesh.Trimesh(V, F, process=False).export(tmp)
+        os.replace(tmp, mesh_path)
+        cfg = load_config(None, [], method=method)
+        metrics = run_texture(str(mesh_path), out, None, None, cfg, progress=not quiet)
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    _summary(metrics, out)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("consistentex: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

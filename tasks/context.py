@@ -1,0 +1,80 @@
+"""What every task needs to find its run: the store, the resolved config and the mesh.
+
+Tasks receive only the store path (a short string Prefect can hash and Dask can pickle); the
+config and the mesh's location live in the store's root attributes. Meshes are loaded once per
+process and reused by later tasks in the same worker.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from consistentex.cameras import Camera, stack_cameras, unstack_cameras
+from consistentex.config import RunConfig
+from consistentex.mesh import Mesh, load_mesh
+
+from .store import RunStore, config_hash
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_mesh(path: str, mtime: float, max_faces: int) -> Mesh:
+    return load_mesh(path, max_faces=max_faces)
+
+
+@dataclass
+class RunContext:
+    store: RunStore
+    config: RunConfig
+    mesh_path: str
+    out_dir: Path
+    texture: str | None
+    views_path: str | None
+
+    @classmethod
+    def create(cls, store_path: str | Path, mesh: Mesh, mesh_path: str, config: RunConfig, out_dir: str | Path,
+               texture: str | None = None, views_path: str | None = None) -> "RunContext":
+        run = {"mesh_path": str(mesh_path), "texture": texture, "views_path": views_path, "out_dir": str(out_dir)}
+        store = RunStore.open(store_path, mesh.fingerprint(), config_hash({"config": config.model_dump(mode="json"), **run}))
+        store.root.attrs.update({"config": config.model_dump(mode="json"), "run": run})
+        return cls(store, config, str(mesh_path), Path(out_dir), texture, views_path)
+
+    @classmethod
+    def load(cls, store_path: str | Path) -> "RunContext":
+        store = RunStore.open_existing(store_path)
+        attrs = dict(store.root.attrs)
+        run = attrs["run"]
+        return cls(store, RunConfig.model_validate(attrs["config"]), run["mesh_path"], Path(run["out_dir"]),
+                   run.get("texture"), run.get("views_path"))
+
+    @property
+    def mesh(self) -> Mesh:
+        p = self.mesh_path
+        return _cached_mesh(p, os.path.getmtime(p), self.config.max_faces)
+
+    # cameras are stored as small arrays under cameras/
+    def write_cameras(self, cams: list[Camera], stage_hash: str, inputs: str = "", attrs: dict | None = None) -> None:
+        self.store.write_stage("cameras", stack_cameras(cams), stage_hash, inputs, attrs)
+
+    def cameras(self, group: str = "cameras") -> list[Camera]:
+        return unstack_cameras({k: self.store.read(group, k) for k in ("K", "R", "t", "size")})
+
+
+def thread_limits() -> None:
+    """One BLAS/torch/numba thread per worker process: two workers must not fight over two cores."""
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(v, "1")
+    try:
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    except Exception:  # torch is optional for the tasks that do not use it
+        pass
+
+
+def as_index(a) -> np.ndarray:
+    return np.asarray(a, dtype=np.int64).reshape(-1)

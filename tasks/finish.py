@@ -1,0 +1,164 @@
+"""Prefect tasks after labeling: bake and export, evaluate against ground truth, report."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from prefect import task
+
+from consistentex.mesh import validate_mesh
+
+from .context import RunContext, as_index, thread_limits
+from .stages import TASK_OPTS, _timed, load_gbuffers
+
+OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
+
+
+def _result_mesh(ctx: RunContext):
+    s = ctx.store
+    V, F, uv, tex = (s.read("bake", k) for k in ("vertices", "faces", "uv", "texture"))
+    return validate_mesh(V, F, uv=uv, textures=(tex,), face_material=np.zeros(len(F), np.int32), source="result")
+
+
+@task(name="bake-export", **TASK_OPTS)
+def bake_task(store_path: str, upstream: str) -> str:
+    """Bake the labelled views into a UV atlas, export GLB and OBJ -> ``bake/`` + files."""
+    from consistentex.bake.atlas import uv_atlas
+    from consistentex.bake.bake import average_texture, bake_texture
+    from consistentex.export import export_glb, export_obj
+
+    ctx = RunContext.load(store_path)
+    cfg = ctx.config
+    h = cfg.stage_hash("bake", "method")
+    if ctx.store.is_complete("bake", h, upstream) and all((ctx.out_dir / f).exists() for f in OUTPUT_FILES):
+        return ctx.store.fingerprint("bake")
+    t0 = time.perf_counter()
+    thread_limits()
+    mesh = ctx.mesh.without_texture()
+    cams = ctx.cameras()
+    gb = load_gbuffers(ctx)
+    images = ctx.store.read("views", "images")
+    labels = as_index(ctx.store.read("labels", "labels"))
+    atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
+    attrs: dict = {"atlas": atlas.source}
+    if cfg.method == "average":
+        sel = as_index(ctx.store.read("select", "indices"))
+        res = average_texture(mesh, atlas, [cams[i] for i in sel], images[sel], load_gbuffers(ctx, sel),
+                              size=cfg.bake.size, gutter=cfg.bake.gutter)
+    else:
+        offsets = None
+        if cfg.method == "mvs" and cfg.bake.seam_leveling:
+            from consistentex.stitch.leveling import seam_leveling
+
+            lev = seam_leveling(mesh, labels, cams, images, gb)
+            offsets = lev.corner_offsets
+            attrs.update(seam_jump_before=float(lev.seam_jump_before), seam_jump_after=float(lev.seam_jump_after))
+        res = bake_texture(mesh, atlas, cams, images, gb, labels, size=cfg.bake.size, gutter=cfg.bake.gutter,
+                           corner_offsets=offsets)
+    attrs.update(n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
+                 n_fallback_texels=int(res.n_fallback_texels))
+    ctx.store.write_stage("bake", {"texture": res.texture, "vertices": atlas.vertices, "faces": atlas.faces,
+                                   "uv": atlas.uv}, h, upstream, attrs)
+    ctx.out_dir.mkdir(parents=True, exist_ok=True)
+    export_glb(ctx.out_dir / "textured.glb", atlas.vertices, atlas.faces, atlas.uv, res.texture)
+    export_obj(ctx.out_dir / "textured.obj", atlas.vertices, atlas.faces, atlas.uv, res.texture,
+               texture_name="textured.png")
+    _timed(ctx, "bake", time.perf_counter() - t0)
+    return ctx.store.fingerprint("bake")
+
+
+@task(name="evaluate", **TASK_OPTS)
+def evaluate_task(store_path: str, upstream: str) -> str:
+    """Metrics -> ``metrics/`` and ``metrics.json``: held-out PSNR/SSIM (when ground truth
+    exists), seam error, coverage, stage times."""
+    from consistentex.metrics import coverage, evaluate_texture, held_out_cameras, seam_error
+    from consistentex.synthetic import ground_truth
+
+    ctx = RunContext.load(store_path)
+    cfg = ctx.config
+    h = cfg.stage_hash("eval", "rig", "seed")
+    if ctx.store.is_complete("metrics", h, upstream) and (ctx.out_dir / "metrics.json").exists():
+        return ctx.store.fingerprint("metrics")
+    t0 = time.perf_counter()
+    result = _result_mesh(ctx)
+    mesh = ctx.mesh
+    # The result lives in input coordinates with the input's own unit transform.
+    result = type(result)(result.vertices, result.faces, result.uv, result.textures, result.face_material,
+                          mesh.to_unit, "result")
+    labels = as_index(ctx.store.read("labels", "labels"))
+    cams = ctx.cameras()
+    n_eval = cfg.eval.held_out_views
+    metrics: dict = {"method": cfg.method, "select": cfg.select,
+                     "selected_views": as_index(ctx.store.read("select", "indices")).tolist(),
+                     "coverage": float(coverage(mesh, labels=labels)), **ctx.store.attrs("bake")}
+    metrics.pop("marker", None)
+    arrays = {}
+    synthetic = ctx.store.attrs("views").get("source") == "synthetic"
+    if n_eval > 0:
+        w, hgt = cams[0].width, cams[0].height
+        eval_cams = held_out_cameras(n_eval, w, hgt, seed=cfg.seed, fov_deg=cfg.rig.fov_deg, margin=cfg.rig.margin,
+                                     up=cfg.rig.up)
+        if synthetic:
+            gt = ground_truth(mesh, ctx.texture, seed=cfg.seed)
+            ev = evaluate_texture(result, gt.mesh if gt.albedo == "texture" else gt.albedo, eval_cams)
+            metrics.update(psnr=float(ev["psnr"]), ssim=float(ev["ssim"]),
+                           psnr_per_view=[float(x) for x in ev["psnr_per_view"]])
+            arrays.update(result=ev["result"], truth=ev["truth"], mask=ev["mask"], face_id=ev["face_id"])
+            seam = seam_error(ev["face_id"], labels, ev["result"])
+        else:
+            from consistentex.render import render_gbuffers
+
+            gbr = render_gbuffers(result, eval_cams)
+            arrays.update(result=gbr.albedo, mask=gbr.mask, face_id=gbr.face_id)
+            seam = seam_error(gbr.face_id, labels, gbr.albedo)
+        metrics["seam_error"] = seam.as_dict()
+    timings = dict(ctx.store.attrs("timings"))
+    timings["evaluate"] = round(time.perf_counter() - t0, 4)
+    metrics["timings_s"] = timings
+    ctx.store.write_stage("metrics", arrays, h, upstream, {"metrics": json.loads(json.dumps(metrics, default=float))})
+    _write_json(ctx.out_dir / "metrics.json", metrics)
+    _timed(ctx, "evaluate", time.perf_counter() - t0)
+    return ctx.store.fingerprint("metrics")
+
+
+@task(name="report", **TASK_OPTS)
+def report_task(store_path: str, upstream: str, extra_timings: dict | None = None) -> str:
+    """``report.html``: candidates, labels on renders, result vs ground truth, metrics, timings."""
+    from consistentex.report import write_report
+
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    metrics = dict(s.attrs("metrics").get("metrics", {}))
+    timings = {k: {"seconds": v} for k, v in metrics.get("timings_s", {}).items()}
+    for k, v in (extra_timings or {}).items():
+        timings[k] = {"seconds": v}
+    views_attrs = s.attrs("views")
+    corrupted = views_attrs.get("perturbation", {}).get("content_views")
+    evaluation = None
+    if s.has("metrics", "truth"):
+        evaluation = {k: s.read("metrics", k) for k in ("result", "truth", "mask")}
+        evaluation.update(psnr=metrics.get("psnr"), ssim=metrics.get("ssim"))
+    label_views = None
+    if s.has("metrics", "face_id"):
+        label_views = (s.read("metrics", "face_id")[:4], as_index(s.read("labels", "labels")))
+    table = {k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}
+    if "seam_error" in metrics:
+        table.update({f"seam_{k}": v for k, v in metrics["seam_error"].items()})
+    summary = {"mesh": ctx.mesh_path, "faces": ctx.mesh.n_faces, "views": ctx.views_path or "synthetic",
+               "method": ctx.config.method, "view selection": ctx.config.select, "seed": ctx.config.seed,
+               "config hash": ctx.config.hash()}
+    write_report(ctx.out_dir / "report.html", f"consistentex: {Path(ctx.mesh_path).name}", summary=summary,
+                 candidates=s.read("views", "images"), corrupted=corrupted,
+                 selected=as_index(s.read("select", "indices")).tolist() if ctx.config.select else None,
+                 label_views=label_views, evaluation=evaluation, metrics=table, timings=timings)
+    return str(ctx.out_dir / "report.html")
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)
