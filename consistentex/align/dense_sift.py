@@ -86,7 +86,7 @@ def orientation_bands(image: np.ndarray, presmooth_sigma: float = 1.0) -> np.nda
 
 
 @njit(parallel=True, cache=True)
-def _assemble(cells, cell_size, truncation):
+def _assemble(cells, cell_size, truncation, norm_eps):
     H, W, B = cells.shape
     out = np.empty((H, W, 16 * B), dtype=np.uint8)
     for y in prange(H):
@@ -103,7 +103,7 @@ def _assemble(cells, cell_size, truncation):
             ss = 0.0
             for k in range(n):
                 ss += v[k] * v[k]
-            scale = 1.0 / (np.sqrt(ss) + _NORM_EPS)
+            scale = 1.0 / (np.sqrt(ss) + norm_eps)
             ss1 = 0.0
             ss2 = 0.0
             for k in range(n):
@@ -126,6 +126,7 @@ def dense_sift(
     cell_size: int = 3,
     presmooth_sigma: float = 1.0,
     truncation: float = 0.2,
+    norm_eps: float = _NORM_EPS,
 ) -> np.ndarray:
     """Dense SIFT: one descriptor per pixel.
 
@@ -135,6 +136,7 @@ def dense_sift(
     cell_size : side of one of the 4x4 spatial cells, pixels (original: 3).
     presmooth_sigma : sigma of the 7x7 Gaussian smoothing applied first (original: 1).
     truncation : clamp of the normalized descriptor entries (Lowe's 0.2).
+    norm_eps : regularizer of the normalization ``v / (|v| + norm_eps)`` (original: 0.01).
 
     Returns
     -------
@@ -151,4 +153,4 @@ def dense_sift(
     bands = orientation_bands(image, presmooth_sigma)
     f = _cell_filter(int(cell_size))
     cells = cv2.sepFilter2D(bands, cv2.CV_32F, f, f, borderType=cv2.BORDER_REPLICATE)
-    return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation))
+    return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation), np.float32(norm_eps))

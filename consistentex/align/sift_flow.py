@@ -43,6 +43,12 @@ What differs (documented shortcuts):
 
 Convention: ``flow[y, x] = (dx, dy)``: source pixel ``(x, y)`` matches target pixel
 ``(x + dx, y + dy)``.
+
+Known limitations (measured in ``benchmarks/bench_sift_flow.py``): in large flat regions (a sky)
+the data term carries no information; truncated-L1 smoothness plus the ``eta`` pull towards 0
+then gives piecewise-constant flow there, not the smooth interpolation of variational methods
+(DeepFlow, DIS), and a smooth gain field on a flat region becomes static "texture" once the
+descriptors are normalized. Speed: about 1.4 s for 512x512 on 2 shared cores, not 1 s.
 """
 
 from __future__ import annotations

@@ -1,0 +1,208 @@
+"""Benchmark: SIFT Flow vs OpenCV DIS, Farneback and DeepFlow on known smooth warps.
+
+Usage: ``python benchmarks/bench_sift_flow.py [--quick]``
+
+Accuracy: real photographs (skimage.data, one with a large sky) and the mug texture are warped by
+random low-frequency displacement fields of up to ``AMP`` px with the exact construction
+``source(x) = target(x + f(x))`` (``cv2.remap``), so ``f`` is the ground-truth flow in the
+source->target convention ``flow[y, x] = (dx, dy)``. The target then gets an appearance change
+(none; smooth gain field + tone curve; blur + noise; permuted colour channels; all of them).
+Mean endpoint error (EPE) over pixels whose match lies inside the image; the JSON also holds
+the EPE restricted to "informative" pixels (near image structure). The OpenCV methods run on
+grayscale ``(source, target)`` and return flow in the same convention.
+
+Speed: one 512x512 pair, median of a few runs, after a warm-up (numba compilation excluded).
+Writes ``benchmarks/results/sift_flow.json`` (temporary name, then rename).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import skimage.data
+
+from consistentex.align.sift_flow import SiftFlowConfig, sift_flow
+
+RESULTS = Path(__file__).resolve().parent / "results" / "sift_flow.json"
+MUG = Path("/work/shared/data/meshes/mug/mug.png")
+AMP = 15.0
+
+
+def load_photo(name: str, size: int) -> np.ndarray:
+    if name == "mug":
+        img = cv2.cvtColor(cv2.imread(str(MUG), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    else:
+        img = getattr(skimage.data, name)()
+    if img.ndim == 2:
+        img = np.stack([img] * 3, axis=-1)
+    img = img[:, :, :3]
+    h, w = img.shape[:2]
+    s = min(h, w)
+    img = img[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s]
+    return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_AREA)
+
+
+def smooth_field(h: int, w: int, amp: float, seed: int, cells: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    g = rng.standard_normal((cells, cells, 2)).astype(np.float32)
+    f = cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+    return f * np.float32(amp / max(float(np.abs(f).max()), 1e-6))
+
+
+def warp_pair(target: np.ndarray, flow: np.ndarray):
+    h, w = target.shape[:2]
+    xx, yy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx, my = xx + flow[..., 0], yy + flow[..., 1]
+    source = cv2.remap(target, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    return source, valid
+
+
+def informative(img: np.ndarray) -> np.ndarray:
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    m = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)) > 20
+    return cv2.dilate(m.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+
+
+def appearance(img: np.ndarray, kind: str, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(1000 + seed)
+    h, w = img.shape[:2]
+    f = img.astype(np.float32) / 255.0
+    if kind in ("gain_tone", "all"):
+        gain = cv2.resize(rng.uniform(0.5, 1.5, (3, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+        f = np.clip(f * gain[..., None], 0, 1) ** 0.55
+    if kind in ("blur_noise", "all"):
+        f = cv2.GaussianBlur(f, (0, 0), 1.2) + rng.normal(0, 0.03, f.shape).astype(np.float32)
+    if kind in ("permute", "all"):
+        f = f[:, :, [2, 0, 1]]
+    return np.clip(f * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _gray(img):
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def flow_dis(s, t):
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    return dis.calc(_gray(s), _gray(t), None)
+
+
+def flow_farneback(s, t):
+    return cv2.calcOpticalFlowFarneback(_gray(s), _gray(t), None, 0.5, 5, 15, 3, 5, 1.2, 0)
+
+
+def flow_deepflow(s, t):
+    return cv2.optflow.createOptFlow_DeepFlow().calc(_gray(s), _gray(t), None)
+
+
+def flow_siftflow(s, t):
+    return sift_flow(s, t)
+
+
+METHODS = {"sift_flow": flow_siftflow, "dis": flow_dis, "farneback": flow_farneback, "deepflow": flow_deepflow}
+CONDITIONS = ["clean", "gain_tone", "blur_noise", "permute", "all"]
+
+
+def run_accuracy(images, size, seeds):
+    rows = []
+    for name in images:
+        target0 = load_photo(name, size)
+        for seed in seeds:
+            gt = smooth_field(size, size, AMP, seed + 17 * len(name))
+            source, valid = warp_pair(target0, gt)
+            inf = valid & informative(source)
+            for cond in CONDITIONS:
+                target = target0 if cond == "clean" else appearance(target0, cond, seed)
+                for meth, fn in METHODS.items():
+                    t0 = time.perf_counter()
+                    fl = fn(source, target).astype(np.float32)
+                    dt = time.perf_counter() - t0
+                    err = np.linalg.norm(fl - gt, axis=-1)
+                    rows.append(
+                        dict(image=name, seed=seed, condition=cond, method=meth,
+                             epe=float(err[valid].mean()), epe_informative=float(err[inf].mean()),
+                             time_s=dt, finite=bool(np.isfinite(fl).all()))
+                    )
+                print(f"  {name:10s} seed {seed} {cond:10s} " + "  ".join(
+                    f"{r['method']}={r['epe']:.2f}" for r in rows[-len(METHODS):]), flush=True)
+    return rows
+
+
+def summarize(rows):
+    table = {}
+    for cond in CONDITIONS + ["appearance_change"]:
+        table[cond] = {}
+        for meth in METHODS:
+            sel = [r for r in rows if r["method"] == meth and
+                   (r["condition"] == cond or (cond == "appearance_change" and r["condition"] != "clean"))]
+            table[cond][meth] = dict(
+                epe=float(np.mean([r["epe"] for r in sel])),
+                epe_informative=float(np.mean([r["epe_informative"] for r in sel])),
+                n=len(sel))
+    per_image = {}
+    for r in rows:
+        per_image.setdefault(r["image"], {}).setdefault(r["condition"], {}).setdefault(r["method"], []).append(r["epe"])
+    per_image = {i: {c: {m: float(np.mean(v)) for m, v in d2.items()} for c, d2 in d.items()} for i, d in per_image.items()}
+    return table, per_image
+
+
+def run_speed(n_runs):
+    img = load_photo("astronaut", 512)
+    gt = smooth_field(512, 512, AMP, 3)
+    source, _ = warp_pair(img, gt)
+    out = {}
+    for meth, fn in METHODS.items():
+        fn(source, img)  # warm-up (numba compile / caches)
+        ts = []
+        for _ in range(n_runs):
+            t0 = time.perf_counter()
+            fn(source, img)
+            ts.append(time.perf_counter() - t0)
+        out[meth] = dict(median_s=float(np.median(ts)), runs_s=ts)
+        print(f"  512x512 {meth:10s} median {np.median(ts):.3f} s  runs {[round(t, 3) for t in ts]}", flush=True)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer images and seeds, smaller images")
+    args = ap.parse_args()
+    if args.quick:
+        images, size, seeds, n_runs = ["astronaut", "rocket"], 192, [0], 2
+    else:
+        images, size, seeds, n_runs = ["astronaut", "coffee", "chelsea", "rocket", "mug"], 256, [0, 1], 5
+    print(f"accuracy: {len(images)} images x {len(seeds)} fields (<= {AMP} px) x {len(CONDITIONS)} conditions, {size}x{size}")
+    rows = run_accuracy(images, size, seeds)
+    table, per_image = summarize(rows)
+    print("\nmean EPE (px) over valid pixels [informative pixels]")
+    print(f"{'condition':18s}" + "".join(f"{m:>20s}" for m in METHODS))
+    for cond, d in table.items():
+        best = min(d, key=lambda m: d[m]["epe"])
+        print(f"{cond:18s}" + "".join(
+            f"{d[m]['epe']:>11.3f}{'*' if m == best else ' '}[{d[m]['epe_informative']:5.2f}]" for m in METHODS))
+    print("\nspeed: one 512x512 pair")
+    speed = run_speed(n_runs)
+    result = dict(
+        benchmark="sift_flow", quick=args.quick, size=size, max_displacement_px=AMP, images=images, seeds=seeds,
+        conditions=CONDITIONS, config=SiftFlowConfig().model_dump(), table=table, per_image=per_image, rows=rows,
+        speed_512=speed, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
+                                      numba_threads=os.environ.get("NUMBA_NUM_THREADS")),
+        sift_flow_most_accurate_under_appearance_change=bool(
+            min(table["appearance_change"], key=lambda m: table["appearance_change"][m]["epe"]) == "sift_flow"),
+    )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, RESULTS)
+    print(f"\nwrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
