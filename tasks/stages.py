@@ -108,6 +108,11 @@ def views_task(store_path: str, upstream: str) -> str:
         arrays = {"images": sv.images, "masks": sv.masks, "clean": sv.clean}
         attrs.update(source="synthetic", ground_truth=gt.kind, perturbation=json.loads(json.dumps(sv.record(), default=str)))
     ctx.store.write_stage("views", arrays, h, upstream, attrs)
+    # The candidates in nerfstudio's format, to edit in other tools and bring back with --views.
+    from consistentex.views_io import save_transforms
+
+    save_transforms(ctx.out_dir / "candidates" / "transforms.json", ctx.mesh, ctx.cameras(), arrays["images"],
+                    arrays["masks"])
     _timed(ctx, "views", time.perf_counter() - t0)
     return ctx.store.fingerprint("views")
 
