@@ -24,7 +24,8 @@ def _fail(msg: str) -> None:
 
 def _quiet_prefect() -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    # Errors reach the user as one line from the CLI; Prefect would also log their tracebacks.
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(v, "1")
 
@@ -45,6 +46,17 @@ def _summary(metrics: dict, out: str) -> None:
     parts.append(f"coverage={metrics.get('coverage', 0):.3f}")
     typer.echo("  ".join(parts))
     typer.echo(f"wrote {Path(out) / 'textured.glb'}, {Path(out) / 'report.html'}")
+
+
+def _check_mesh_path(mesh: str) -> None:
+    """Cheap checks before the flow (and Prefect's start-up) begins; the loader checks the rest."""
+    from .mesh import SUPPORTED_FORMATS
+
+    p = Path(mesh)
+    if not p.is_file():
+        _fail(f"mesh file not found: {mesh}")
+    if p.suffix.lower() not in SUPPORTED_FORMATS:
+        _fail(f"unsupported mesh format {p.suffix or '(none)'!r} for {mesh}; expected one of {', '.join(SUPPORTED_FORMATS)}")
 
 
 @app.command()
@@ -76,6 +88,7 @@ def texture(
             _fail("--texture goes with --synthetic")
         if views is not None and not Path(views).is_file():
             _fail(f"views file not found: {views}")
+        _check_mesh_path(mesh)
         cfg = load_config(config, overrides, method=method, select=select, seed=seed)
         metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
     except ConsistentexError as exc:

@@ -137,7 +137,7 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
     for k, v in (extra_timings or {}).items():
         timings[k] = {"seconds": v}
     views_attrs = s.attrs("views")
-    corrupted = views_attrs.get("perturbation", {}).get("content_views")
+    corrupted = views_attrs.get("perturbation", {}).get("content", {}).get("views")
     evaluation = None
     if s.has("metrics", "truth"):
         evaluation = {k: s.read("metrics", k) for k in ("result", "truth", "mask")}

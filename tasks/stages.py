@@ -20,7 +20,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from consistentex.correspond import face_visibility, vertex_observations
+from consistentex.correspond import face_visibility
 from consistentex.errors import InputError
 from consistentex.render import GBuffers, render_gbuffers
 from consistentex.rig import default_rig
@@ -120,8 +120,7 @@ def views_task(store_path: str, upstream: str) -> str:
 @task(name="select-views", **TASK_OPTS)
 def select_task(store_path: str, upstream: str) -> str:
     """Stage II: sequential-SDP view selection -> ``select/`` (all views when selection is off)."""
-    from consistentex.select.scores import selection_inputs
-    from consistentex.select.sdp import select_views
+    from consistentex.select.stage import select_candidates
 
     ctx = RunContext.load(store_path)
     cfg = ctx.config
@@ -133,16 +132,12 @@ def select_task(store_path: str, upstream: str) -> str:
     if not cfg.select:
         ctx.store.write_stage("select", {"indices": np.arange(n)}, h, upstream, {"enabled": False})
         return ctx.store.fingerprint("select")
-    mesh, cams = ctx.mesh, ctx.cameras()
-    gb = load_gbuffers(ctx)
     images = ctx.store.read("views", "images")
-    colors, visible = vertex_observations(mesh, gb, cams, images)
-    fv = face_visibility(mesh, gb, cams)
-    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg.selection)
-    res = select_views(s, S, C, **cfg.selection.sdp_kwargs())
-    ctx.store.write_stage("select", {"indices": np.asarray(res.indices, dtype=np.int64), "scores": s, "consistency": S,
-                                     "z_rounds": np.asarray(res.z_rounds, dtype=np.float64)}, h, upstream,
-                          {"enabled": True, "objective": float(res.objective), "seconds": float(time.perf_counter() - t0)})
+    st = select_candidates(ctx.mesh, load_gbuffers(ctx), ctx.cameras(), images, cfg.selection)
+    res = st.selection
+    ctx.store.write_stage("select", {"indices": np.asarray(res.indices, dtype=np.int64), "scores": st.scores,
+                                     "consistency": st.consistency, "z_rounds": np.asarray(res.z_rounds, dtype=np.float64)},
+                          h, upstream, {"enabled": True, "objective": float(res.objective), "seconds": st.seconds})
     _timed(ctx, "select", time.perf_counter() - t0)
     return ctx.store.fingerprint("select")
 
