@@ -116,9 +116,11 @@ def evaluate_task(store_path: str, upstream: str) -> str:
             arrays.update(result=gbr.albedo, mask=gbr.mask, face_id=gbr.face_id)
             seam = seam_error(gbr.face_id, labels, gbr.albedo)
         metrics["seam_error"] = seam.as_dict()
-    timings = dict(ctx.store.attrs("timings"))
+    recorded = dict(ctx.store.attrs("timings"))
+    timings = {k: v for k, v in recorded.items() if not k.endswith("_peak_rss_mb")}
     timings["evaluate"] = round(time.perf_counter() - t0, 4)
     metrics["timings_s"] = timings
+    metrics["peak_rss_mb"] = {k[: -len("_peak_rss_mb")]: v for k, v in recorded.items() if k.endswith("_peak_rss_mb")}
     ctx.store.write_stage("metrics", arrays, h, upstream, {"metrics": json.loads(json.dumps(metrics, default=float))})
     _write_json(ctx.out_dir / "metrics.json", metrics)
     _timed(ctx, "evaluate", time.perf_counter() - t0)

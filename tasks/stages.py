@@ -34,7 +34,12 @@ TASK_OPTS = dict(cache_policy=NO_CACHE, retries=1, retry_delay_seconds=2)
 
 
 def _timed(ctx: RunContext, stage: str, seconds: float) -> None:
-    ctx.store.root.require_group("timings").attrs[stage] = round(seconds, 4)
+    """Record a stage's wall time, and the process's peak RSS so far, in the store."""
+    import resource
+
+    g = ctx.store.root.require_group("timings")
+    g.attrs[stage] = round(seconds, 4)
+    g.attrs[f"{stage}_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:

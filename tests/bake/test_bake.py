@@ -179,6 +179,23 @@ def test_hooks_are_applied(spot_setup):
     assert np.abs(res.texture.astype(int) - 64).max() <= 1  # every texel, padding included
 
 
+def test_corner_offsets_are_interpolated_and_added(spot_setup):
+    mesh, cams, gb, labels, atlas = spot_setup
+    grey = lambda v, xy, rgb: np.zeros_like(rgb) + np.float32(0.25)  # noqa: E731
+    off = np.zeros((mesh.n_faces, 3, 3), np.float32)
+    off[:, 0, 0] = 0.3  # red +0.3 at every face's first corner, 0 at the others
+    base = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=128, color_fn=grey)
+    res = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=128, color_fn=grey, corner_offsets=off)
+    m = res.coverage_mask
+    d = (res.texture.astype(float) - base.texture)[m] / 255.0
+    assert np.abs(d[:, 1:]).max() <= 1 / 255 + 1e-9  # green and blue untouched
+    # the red increase is 0.3 times the first barycentric: between 0 and 0.3, 0.1 on average
+    assert d[:, 0].min() >= -1 / 255 and d[:, 0].max() <= 0.3 + 1 / 255
+    assert abs(d[:, 0].mean() - 0.1) < 0.02
+    with pytest.raises(InputError, match="corner_offsets must have shape"):
+        bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=64, corner_offsets=off[:5])
+
+
 def test_gutter_pads_islands(spot_setup):
     mesh, cams, gb, labels, atlas = spot_setup
     T, g = 256, 4

@@ -1,0 +1,73 @@
+"""End-to-end benchmark: the demo, and `texture --method mvs` on the mug and spot at 24 views
+512x512, through the texture_mesh flow (what the CLI runs). Stage times and peak memory.
+
+    python benchmarks/bench_end_to_end.py [--quick]
+
+Each case runs in its own process (`consistentex texture ...`), so peak RSS is per run; the
+spot case is the setting of MVS-Texturing's `texrecon` figures (24 perturbed 512x512 views:
+a quarter with changed content, smooth gain fields, drift of a few pixels; texrecon reached
+19.5 dB / 0.85 SSIM on held-out views there, and 30.7 dB from clean views).
+Writes benchmarks/results/end_to_end.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_results  # noqa: E402
+
+MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
+RIG24 = ["--set", "rig.top=false", "--set", "rig.bottom=false"]
+CLEAN = ["--set", "perturb.content_severity=0", "--set", "perturb.illumination_severity=0", "--set", "perturb.drift_px=0"]
+
+
+def run(args: list[str], out: Path) -> dict:
+    env = dict(os.environ, PREFECT_SERVER_ANALYTICS_ENABLED="false", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    cmd = ["/usr/bin/time", "-f", "%M", "consistentex", *args, "--out", str(out), "--quiet"]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
+    peak_kb = int(r.stderr.strip().splitlines()[-1])
+    m = json.loads((out / "metrics.json").read_text())
+    row = {"wall_seconds": round(wall, 2), "peak_rss_mb": round(peak_kb / 1024, 1), "stage_seconds": m["timings_s"],
+           "prefect_and_startup_seconds": round(wall - sum(m["timings_s"].values()), 2),
+           "psnr": m.get("psnr"), "ssim": m.get("ssim"), "seam_error": m.get("seam_error", {}).get("seam"),
+           "coverage": m["coverage"]}
+    print(f"  {out.name:<14s} wall {wall:6.1f} s  peak {row['peak_rss_mb']:7.0f} MB  "
+          f"PSNR {row['psnr'] or float('nan'):6.2f}  SSIM {row['ssim'] or float('nan'):.3f}")
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="256 px views instead of 512")
+    args = ap.parse_args()
+    size = ["--set", "rig.width=256", "--set", "rig.height=256"] if args.quick else []
+    spot = [str(MESHES / "spot" / "spot_triangulated.obj"), "--synthetic", "--texture", str(MESHES / "spot" / "spot_texture.png")]
+    cases = {
+        "demo": ["demo"],
+        "mug_mvs": ["texture", str(MESHES / "mug" / "mug.obj"), "--synthetic", "--method", "mvs", *RIG24, *size],
+        "spot_mvs": ["texture", *spot, "--method", "mvs", *RIG24, *size],
+        "spot_mvs_clean": ["texture", *spot, "--method", "mvs", *RIG24, *CLEAN, *size],
+    }
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, a in cases.items():
+            a = a if name != "demo" else ["demo"]
+            results[name] = run(a, Path(tmp) / name)
+    write_results("end_to_end", {"quick": args.quick, "cases": results,
+                                 "reference_texrecon_spot": {"perturbed_psnr": 19.5, "perturbed_ssim": 0.85, "clean_psnr": 30.7}})
+
+
+if __name__ == "__main__":
+    main()
