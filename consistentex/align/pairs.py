@@ -1,0 +1,231 @@
+"""Stage III b: pairwise dense alignment f_ij / f_ji of overlapping selected views.
+
+The paper (Sec. 3.3, "Image warping") computes, for every pair of selected views that overlap,
+dense alignments between the focused overlap regions O_ij (in view i) and O_ji (in view j),
+after the ground-truth map g_ij has brought view j into view i's frame; initially O_ij = I_ij,
+the whole overlap, later the dilated regions along the cuts of Stage IV. What SIFT Flow then
+finds is only the residual local drift of details (a few to a few tens of pixels) between two
+images of the same surface under different illumination.
+
+Conventions (the one of :func:`consistentex.correspond.correspondence` and of
+:func:`consistentex.align.sift_flow.sift_flow`):
+
+* ``g = correspondence(mesh, gb, cams, i, j)[0]`` gives, for every pixel ``p`` of view ``i``,
+  the sub-pixel position ``g(p)`` in view ``j`` that sees the same surface point;
+* ``warped_j(p) = images[j](g(p))`` (bilinear) is view ``j`` brought into view ``i``'s frame;
+* ``f_ij = sift_flow(images[i], warped_j, mask=mask_i)``, so **view i's pixel p matches
+  warped_j at p + f_ij(p)**, that is view ``j``'s pixel ``g(p + f_ij(p))``. ``f_ij(p) = 0``
+  means the geometry alone aligns the pair at ``p``;
+* symmetrically ``f_ji`` lives in view ``j``'s frame: view j's pixel q matches ``warped_i`` (view
+  ``i`` resampled through ``correspondence(..., j, i)``) at ``q + f_ji(q)``.
+
+Both flows are ``(H, W, 2) float32`` ``(dx, dy)`` in pixels and exactly 0 outside their masks.
+The masks are the overlap, intersected with an optional focus mask, minus a band of
+``erode_px`` pixels along either view's silhouette: there the bilinear warp mixes in background
+colour and the descriptors see the background edge, so the flow would be unreliable.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from consistentex.align.sift_flow import SiftFlowConfig, sift_flow
+from consistentex.cameras import Camera
+from consistentex.correspond import correspondence, overlap_fractions
+from consistentex.errors import InputError
+from consistentex.mesh import Mesh
+from consistentex.render import GBuffers
+
+__all__ = ["PairFlow", "overlapping_pairs", "pair_flow", "pair_mask", "warp_to_view", "subset_gbuffers"]
+
+#: Default width, pixels, of the band along each silhouette left out of the masks.
+ERODE_PX = 2
+
+
+@dataclass(frozen=True, eq=False)
+class PairFlow:
+    """Dense residual alignment of one pair of views (i, j).
+
+    Attributes
+    ----------
+    f_ij : (H, W, 2) float32
+        In view i's frame: view i's pixel ``p`` matches ``warped_j`` (view j resampled into view
+        i through the ground-truth correspondence) at ``p + f_ij(p)``; 0 outside ``mask_i``.
+    f_ji : (H, W, 2) float32
+        The same in view j's frame; 0 outside ``mask_j``.
+    mask_i : (H, W) bool
+        O_ij in view i: overlap with j, times the focus mask, minus the silhouette bands.
+    mask_j : (H, W) bool
+        O_ji in view j.
+    seconds : float
+        Wall time of the whole pair (both warps and both SIFT Flows).
+    """
+
+    f_ij: np.ndarray
+    f_ji: np.ndarray
+    mask_i: np.ndarray
+    mask_j: np.ndarray
+    seconds: float
+
+
+def subset_gbuffers(gb: GBuffers, views) -> GBuffers:
+    """The G-buffers of ``views`` only (indices into ``gb``), albedo dropped."""
+    idx = np.asarray(views, dtype=np.int64).reshape(-1)
+    return GBuffers(gb.face_id[idx], gb.bary[idx], gb.depth[idx], gb.normal[idx], gb.mask[idx], albedo=None)
+
+
+def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None,
+                      min_fraction: float = 0.05) -> list[tuple[int, int]]:
+    """The pairs of ``views_idx`` that overlap enough to be aligned.
+
+    Parameters
+    ----------
+    gb, cams : G-buffers and cameras of all candidate views (indexed like ``views_idx``).
+    views_idx : sequence of int or None
+        Selected views (indices into ``gb`` / ``cams``); None: all views.
+    min_fraction : float
+        A pair is kept when, in at least one of its two views, at least this fraction of the
+        foreground is seen by the other view (the larger of the two ``overlap_fractions``).
+
+    Returns
+    -------
+    list of (i, j) with ``i < j``, indices into ``gb`` / ``cams``, sorted.
+    """
+    if not 0.0 <= min_fraction <= 1.0:
+        raise InputError(f"min_fraction must be in [0, 1], got {min_fraction}")
+    idx = np.arange(gb.n_views) if views_idx is None else np.unique(np.asarray(views_idx, dtype=np.int64).reshape(-1))
+    if idx.size and (idx.min() < 0 or idx.max() >= gb.n_views or gb.n_views != len(cams)):
+        raise InputError(f"views_idx must index the {gb.n_views} views (and {len(cams)} cameras), got {idx.tolist()}")
+    frac = overlap_fractions(mesh, subset_gbuffers(gb, idx), [cams[k] for k in idx])
+    out = []
+    for a in range(len(idx)):
+        for b in range(a + 1, len(idx)):
+            if max(frac[a, b], frac[b, a]) >= min_fraction and (frac[a, b] > 0 or frac[b, a] > 0):
+                out.append((int(idx[a]), int(idx[b])))
+    return out
+
+
+def _erode(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return mask
+    return ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), iterations=px, border_value=0)
+
+
+def _sample_mask(mask: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """``mask`` at the nearest pixel of every ``coords (H, W, 2)`` position (False outside)."""
+    H, W = mask.shape
+    x = np.rint(coords[..., 0]).astype(np.int64)
+    y = np.rint(coords[..., 1]).astype(np.int64)
+    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    out = np.zeros(coords.shape[:2], dtype=bool)
+    out[inside] = mask[y[inside], x[inside]]
+    return out
+
+
+def pair_mask(overlap: np.ndarray, coords: np.ndarray, mask_i: np.ndarray, mask_j: np.ndarray,
+              focus: np.ndarray | None = None, erode_px: int = ERODE_PX) -> np.ndarray:
+    """O_ij in view i: ``overlap`` & ``focus``, away from both silhouettes.
+
+    A pixel stays when it is at least ``erode_px`` pixels inside view i's foreground and its
+    correspondence ``coords`` lands at least ``erode_px`` pixels inside view j's foreground
+    (so the bilinear warp never reads view j's background there).
+
+    Parameters
+    ----------
+    overlap : (H, W) bool, I_ij in view i; coords : (H, W, 2) float32 positions in view j;
+    mask_i, mask_j : (H, W) bool foregrounds; focus : (H, W) bool or None.
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    m = overlap & _erode(mask_i, erode_px) & _sample_mask(_erode(mask_j, erode_px), coords)
+    if focus is not None:
+        m &= focus
+    return m
+
+
+def warp_to_view(image_j: np.ndarray, coords: np.ndarray, valid: np.ndarray, fill: np.ndarray) -> np.ndarray:
+    """View j resampled into view i's frame: ``out(p) = image_j(coords(p))`` where ``valid``.
+
+    Parameters
+    ----------
+    image_j : (H', W', 3) uint8 sRGB; coords : (H, W, 2) float32 (x, y) in view j;
+    valid : (H, W) bool, where the warp is used; fill : (H, W, 3) uint8, the rest (view i's own
+        pixels, so that descriptors straddling the mask border see the same context in both).
+
+    Returns
+    -------
+    (H, W, 3) uint8 sRGB
+    """
+    mx = np.ascontiguousarray(coords[..., 0], dtype=np.float32)
+    my = np.ascontiguousarray(coords[..., 1], dtype=np.float32)
+    w = cv2.remap(np.ascontiguousarray(image_j), mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(valid[..., None], w.reshape(fill.shape), fill)
+
+
+def _check(gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int, focus_i, focus_j) -> np.ndarray:
+    images = np.asarray(images)
+    n = gb.n_views
+    H, W = gb.mask.shape[1:]
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[1:] != (H, W, 3) or len(images) != n:
+        raise InputError(f"images must be ({n}, {H}, {W}, 3) uint8 sRGB (one per G-buffer view), got {images.shape} {images.dtype}")
+    if len(cams) != n:
+        raise InputError(f"need one camera per view: {n} G-buffer views, {len(cams)} cameras")
+    for name, v in (("i", i), ("j", j)):
+        if not (0 <= int(v) < n):
+            raise InputError(f"view {name}={v} is out of range for {n} views")
+    if int(i) == int(j):
+        raise InputError(f"a pair needs two different views, got i = j = {i}")
+    for name, f in (("focus_i", focus_i), ("focus_j", focus_j)):
+        if f is not None and (not isinstance(f, np.ndarray) or f.dtype != np.bool_ or f.shape != (H, W)):
+            raise InputError(f"{name} must be a ({H}, {W}) bool array or None, got {getattr(f, 'shape', type(f))} {getattr(f, 'dtype', '')}")
+    return images
+
+
+def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px) -> tuple[np.ndarray, np.ndarray]:
+    coords, overlap = correspondence(mesh, gb, cams, a, b)
+    m = pair_mask(overlap, coords, gb.mask[a], gb.mask[b], focus, erode_px)
+    H, W = m.shape
+    if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
+        return np.zeros((H, W, 2), np.float32), m
+    use = overlap & _sample_mask(_erode(gb.mask[b], 1), coords)
+    warped = warp_to_view(images[b], coords, use, images[a])
+    return sift_flow(images[a], warped, mask=m, config=config), m
+
+
+def pair_flow(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int,
+              focus_i: np.ndarray | None = None, focus_j: np.ndarray | None = None,
+              config: SiftFlowConfig | None = None, erode_px: int = ERODE_PX) -> PairFlow:
+    """Residual dense alignments f_ij and f_ji of views ``i`` and ``j`` (see the module doc).
+
+    Parameters
+    ----------
+    mesh : the mesh the G-buffers were rendered from.
+    gb : G-buffers of the views (``n`` views); cams : their ``n`` cameras.
+    images : (n, H, W, 3) uint8 sRGB, the views' colours (indexed like ``gb``).
+    i, j : the two views (indices into ``gb`` / ``cams`` / ``images``), different.
+    focus_i, focus_j : (H, W) bool or None
+        Focus masks in view i / view j (later alternations: the dilated cut regions); None is
+        the whole overlap (the first alternation, O_ij = I_ij).
+    config : SiftFlowConfig or None (the released code's defaults).
+    erode_px : band, pixels, along both silhouettes left out of the masks.
+
+    Returns
+    -------
+    PairFlow
+        ``f_ij`` in view i's frame (view i's pixel ``p`` matches the warped view j at
+        ``p + f_ij(p)``), ``f_ji`` in view j's frame, their masks and the wall time.
+    """
+    images = _check(gb, cams, images, i, j, focus_i, focus_j)
+    if erode_px < 0:
+        raise InputError(f"erode_px must be >= 0, got {erode_px}")
+    t0 = time.perf_counter()
+    f_ij, m_i = _one_way(mesh, gb, cams, images, int(i), int(j), focus_i, config, erode_px)
+    f_ji, m_j = _one_way(mesh, gb, cams, images, int(j), int(i), focus_j, config, erode_px)
+    return PairFlow(f_ij, f_ji, m_i, m_j, time.perf_counter() - t0)

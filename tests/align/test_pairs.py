@@ -1,0 +1,210 @@
+"""Pairwise residual flows f_ij / f_ji against ground truth: a known drift of one view."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from consistentex.align.pairs import ERODE_PX, overlapping_pairs, pair_flow, pair_mask
+from consistentex.correspond import correspondence, overlap_fractions
+from consistentex.errors import InputError
+from consistentex.perturb import apply_drift, smooth_random_field
+
+from ..conftest import mesh_path
+
+pytestmark = pytest.mark.gl
+
+S = 128
+I, J = 0, 1  # neighbouring azimuths of the default rig's first ring (~35-60 % overlap)
+DRIFT_PX = 5.0
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """spot's geometry at 128x128, coloured by the 3D procedural solid texture.
+
+    spot's own texture is mostly flat white: there SIFT Flow has no data term and its small-
+    displacement term keeps the flow near 0 whatever the drift (a limitation of SIFT Flow, not of
+    the pair machinery; see test_spot_texture_pair_no_worse_than_direct_sift_flow). The solid
+    texture has detail everywhere and is view-consistent (a function of the 3D point).
+    """
+    from consistentex.mesh import load_mesh
+    from consistentex.procedural import solid_texture
+    from consistentex.render import render_gbuffers
+    from consistentex.rig import RigConfig, default_rig
+
+    mesh = load_mesh(mesh_path("spot", "spot_triangulated.obj"), texture=mesh_path("spot", "spot_texture.png"))
+    cams = default_rig(RigConfig(width=S, height=S))
+    gb = render_gbuffers(mesh, cams, albedo=lambda p: solid_texture(p, seed=0))
+    tex = render_gbuffers(mesh, cams).albedo  # spot's own texture
+    return mesh, cams, gb, tex
+
+
+def _drift(mask: np.ndarray, amp: float, seed: int = 1) -> np.ndarray:
+    d = smooth_random_field(S, S, 3, 2, np.random.default_rng(seed)).astype(np.float32)
+    return (d / np.abs(d).max() * amp * mask[..., None]).astype(np.float32)
+
+
+def _expected_f_ij(mesh, gb, cams, i, j, d):
+    """f_ij in view i's frame when view j was drifted by ``d`` (output(x) = input(x + d(x))).
+
+    View i's pixel p shows the point seen at g(p) in view j's clean image. In the drifted image
+    that content sits at s with s + d(s) = g(p) (fixed point), and view j's pixel s is
+    warped_j's pixel g_ji(s); so f_ij(p) = g_ji(s) - p. Returns the flow and where it is defined
+    (s lands well inside the j->i overlap).
+    """
+    g, _ = correspondence(mesh, gb, cams, i, j)
+    g_ji, ov_ji = correspondence(mesh, gb, cams, j, i)
+    s = g.copy()
+    for _ in range(8):
+        s = g - cv2.remap(d, s[..., 0], s[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    back = cv2.remap(g_ji, s[..., 0], s[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    yy, xx = np.mgrid[0:S, 0:S].astype(np.float32)
+    inner = ndimage.binary_erosion(ov_ji, np.ones((3, 3), bool), iterations=2)
+    xi = np.clip(np.rint(s[..., 0]).astype(int), 0, S - 1)
+    yi = np.clip(np.rint(s[..., 1]).astype(int), 0, S - 1)
+    return back - np.stack([xx, yy], -1), inner[yi, xi]
+
+
+def _epe(f, g, sel):
+    return float(np.hypot(*(f - g)[sel].T).mean())
+
+
+@pytest.fixture(scope="module")
+def drifted(scene):
+    mesh, cams, gb, _ = scene
+    d = _drift(gb.mask[J], DRIFT_PX)
+    images = gb.albedo.copy()
+    images[J] = apply_drift(gb.albedo[J], d, gb.mask[J])
+    return d, images, pair_flow(mesh, gb, cams, images, I, J)
+
+
+def test_drift_recovered_in_both_frames(scene, drifted):
+    mesh, cams, gb, _ = scene
+    d, _, pf = drifted
+    assert pf.f_ij.shape == pf.f_ji.shape == (S, S, 2) and pf.f_ij.dtype == pf.f_ji.dtype == np.float32
+    assert pf.mask_i.sum() > 300 and pf.mask_j.sum() > 300
+    # f_ji lives in the drifted view's own frame: there it is the drift itself.
+    zero_ji = _epe(np.zeros_like(d), d, pf.mask_j)
+    epe_ji = _epe(pf.f_ji, d, pf.mask_j)
+    assert zero_ji > 1.5
+    assert epe_ji < 0.9 and epe_ji < 0.4 * zero_ji, (epe_ji, zero_ji)
+    # f_ij: the drift carried into view i's frame through the correspondence.
+    want, ok = _expected_f_ij(mesh, gb, cams, I, J, d)
+    sel = pf.mask_i & ok
+    assert sel.sum() > 0.6 * pf.mask_i.sum()
+    zero_ij = _epe(np.zeros_like(want), want, sel)
+    epe_ij = _epe(pf.f_ij, want, sel)
+    assert epe_ij < 1.2 and epe_ij < 0.5 * zero_ij, (epe_ij, zero_ij)
+    print(f"EPE f_ji {epe_ji:.3f} (zero flow {zero_ji:.3f}), f_ij {epe_ij:.3f} (zero flow {zero_ij:.3f}), px {pf.mask_j.sum()} {sel.sum()}")
+
+
+def test_flow_is_zero_outside_masks(drifted):
+    _, _, pf = drifted
+    assert not pf.f_ij[~pf.mask_i].any()
+    assert not pf.f_ji[~pf.mask_j].any()
+    assert pf.seconds > 0
+
+
+def test_no_drift_gives_near_zero_flow(scene):
+    mesh, cams, gb, _ = scene
+    pf = pair_flow(mesh, gb, cams, gb.albedo, I, J)
+    assert np.hypot(*pf.f_ij[pf.mask_i].T).mean() < 0.35
+    assert np.hypot(*pf.f_ji[pf.mask_j].T).mean() < 0.35
+
+
+def test_spot_texture_pair_no_worse_than_direct_sift_flow(scene):
+    """On spot's flat texture SIFT Flow itself recovers only part of a drift; the warp through
+    the correspondence must not add to that error (compare with SIFT Flow run directly between
+    the drifted view and its clean self, no warp involved)."""
+    from consistentex.align.sift_flow import sift_flow
+
+    mesh, cams, gb, tex = scene
+    d = _drift(gb.mask[J], DRIFT_PX)
+    images = tex.copy()
+    images[J] = apply_drift(tex[J], d, gb.mask[J])
+    pf = pair_flow(mesh, gb, cams, images, I, J)
+    direct = sift_flow(images[J], tex[J], mask=pf.mask_j)
+    assert _epe(pf.f_ji, d, pf.mask_j) < _epe(direct, d, pf.mask_j) + 0.3
+
+
+def test_overlapping_pairs_match_overlap_fractions(scene):
+    mesh, cams, gb, _ = scene
+    views = [0, 1, 2, 4, 8, 9]
+    frac = overlap_fractions(mesh, gb, cams)
+    want = [(a, b) for k, a in enumerate(views) for b in views[k + 1:] if max(frac[a, b], frac[b, a]) >= 0.05]
+    got = overlapping_pairs(mesh, gb, cams, views, min_fraction=0.05)
+    assert got == want
+    assert all(a < b for a, b in got) and (0, 4) not in got  # opposite azimuths: no overlap
+    assert overlapping_pairs(mesh, gb, cams, views, min_fraction=1.0) == []
+    assert len(overlapping_pairs(mesh, gb, cams, views, min_fraction=0.0)) >= len(got)
+    assert overlapping_pairs(mesh, gb, cams, [9, 1, 0, 1], min_fraction=0.05) == overlapping_pairs(mesh, gb, cams, [0, 1, 9])
+    with pytest.raises(InputError):
+        overlapping_pairs(mesh, gb, cams, [0, 99])
+    with pytest.raises(InputError):
+        overlapping_pairs(mesh, gb, cams, [0, 1], min_fraction=1.5)
+
+
+def test_mask_is_overlap_minus_silhouette_bands(scene):
+    mesh, cams, gb, _ = scene
+    coords, overlap = correspondence(mesh, gb, cams, I, J)
+    assert pair_mask(overlap, coords, gb.mask[I], gb.mask[J], erode_px=0).sum() == overlap.sum()
+    m = pair_mask(overlap, coords, gb.mask[I], gb.mask[J])
+    assert m.sum() < overlap.sum() and not (m & ~overlap).any()
+    # at least ERODE_PX pixels (chessboard distance) from view i's background ...
+    dist_i = ndimage.distance_transform_cdt(gb.mask[I], metric="chessboard")
+    assert dist_i[m].min() > ERODE_PX
+    # ... and the warp never reads view j's background: all four bilinear taps are foreground.
+    x, y = coords[m, 0], coords[m, 1]
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            assert gb.mask[J][y0 + dy, x0 + dx].all()
+    # a wider band removes more; a focus mask is intersected.
+    assert pair_mask(overlap, coords, gb.mask[I], gb.mask[J], erode_px=4).sum() < m.sum()
+    focus = np.zeros((S, S), bool)
+    focus[:, : S // 2] = True
+    mf = pair_mask(overlap, coords, gb.mask[I], gb.mask[J], focus=focus)
+    assert np.array_equal(mf, m & focus)
+
+
+def test_focus_masks_restrict_the_flows(scene, drifted):
+    from consistentex.align.sift_flow import SiftFlowConfig
+
+    mesh, cams, gb, _ = scene
+    _, images, _ = drifted
+    fi = np.zeros((S, S), bool)
+    fi[S // 2:] = True
+    fj = np.zeros((S, S), bool)
+    fj[:, S // 2:] = True
+    quick = SiftFlowConfig(n_levels=2, n_top_iterations=10, n_iterations=8)
+    pf = pair_flow(mesh, gb, cams, images, I, J, focus_i=fi, focus_j=fj, config=quick)
+    assert pf.mask_i.any() and not (pf.mask_i & ~fi).any()
+    assert pf.mask_j.any() and not (pf.mask_j & ~fj).any()
+    assert not pf.f_ij[~pf.mask_i].any() and not pf.f_ji[~pf.mask_j].any()
+
+
+def test_pair_with_nothing_to_align_is_empty(scene):
+    """An empty O_ij (no overlap left after focus and erosion) gives empty masks and zero flows,
+    not the InputError sift_flow raises on an all-False mask."""
+    mesh, cams, gb, _ = scene
+    none = np.zeros((S, S), bool)
+    pf = pair_flow(mesh, gb, cams, gb.albedo, I, J, focus_i=none, focus_j=none)
+    assert not pf.mask_i.any() and not pf.mask_j.any()
+    assert not pf.f_ij.any() and not pf.f_ji.any()
+
+
+def test_bad_inputs(scene):
+    mesh, cams, gb, _ = scene
+    with pytest.raises(InputError, match="different"):
+        pair_flow(mesh, gb, cams, gb.albedo, 1, 1)
+    with pytest.raises(InputError, match="uint8"):
+        pair_flow(mesh, gb, cams, gb.albedo.astype(np.float32), 0, 1)
+    with pytest.raises(InputError, match="out of range"):
+        pair_flow(mesh, gb, cams, gb.albedo, 0, 99)
+    with pytest.raises(InputError, match="focus_i"):
+        pair_flow(mesh, gb, cams, gb.albedo, 0, 1, focus_i=np.ones((4, 4), bool))
+    with pytest.raises(InputError, match="camera"):
+        pair_flow(mesh, gb, cams[:3], gb.albedo, 0, 1)
