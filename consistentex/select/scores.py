@@ -30,13 +30,18 @@ __all__ = [
     "ColorModes",
     "CoverageRows",
     "vertex_color_modes",
+    "log_vertex_likelihoods",
     "image_scores",
     "pair_color_differences",
     "consistency_matrix",
     "coverage_matrix",
     "compress_coverage",
+    "relax_coverage",
     "selection_inputs",
 ]
+
+
+LAM_DEFAULT = 0.25
 
 
 class SelectConfig(BaseModel):
@@ -46,19 +51,51 @@ class SelectConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     lam: float = Field(
-        1.0,
+        LAM_DEFAULT,
         ge=0.0,
         description="lambda of Eq. (View:Select:Form): weight of the consistency term "
-        "z^T S z against the image scores s^T z. Scores are in [0, 1] and S holds mean RGB "
-        "distances (about 0.02-0.3), so lam = 1 weighs one badly inconsistent pair like a "
-        "fraction of one bad image score.",
+        "z^T S z against the image scores s^T z. With consistency_normalize='minmax' both s and "
+        "the overlapping entries of S lie in [0, 1]; a selected view then pays s_i plus "
+        "2 lam sum_j S_ij over the selected views it overlaps (typically 3-8 of them), so "
+        "lam = 0.25 gives the two terms about equal weight (measured in "
+        "benchmarks/bench_select.py, section 'real').",
     )
     percentile: float = Field(
-        20.0,
+        10.0,
         gt=0.0,
         lt=100.0,
         description="t of the image score: s'(I) is the t-th percentile of p(v, c(v, I)) over "
-        "the vertices visible in I (paper: t = 20).",
+        "the reliably seen vertices of I. The paper uses t = 20; a region of changed content "
+        "that covers fewer than t % of a view's vertices does not move the t-th percentile, and "
+        "on rendered candidates with 15 % of the object changed the region holds 3-27 % of the "
+        "vertices, so the default is t = 10 (measured: ROC AUC of corrupted vs clean views "
+        "0.84 at t = 10, 0.76 at t = 20; benchmarks/bench_select.py).",
+    )
+    score_domain: Literal["log", "density"] = Field(
+        "log",
+        description="Which values of p enter the min-max normalization of s(I). 'density' is "
+        "the paper verbatim: s'(I) is the percentile of p itself. p is a Gaussian density whose "
+        "exponent spans tens of units across views, so one view's s' dominates s_max and every "
+        "other view scores ~1 (measured on spot: 20 of 26 views at s = 1.00). 'log' takes the "
+        "same percentile of log p (the percentile commutes with the monotone log, so every "
+        "view's ranking of its vertices is unchanged) and normalizes that.",
+    )
+    score_min_cos: float = Field(
+        0.5,
+        ge=-1.0,
+        le=1.0,
+        description="Reliable samples: a vertex's color in view I enters mean shift, s(I) and "
+        "S only when the cosine between its normal and the ray to the camera is at least this. "
+        "Grazing vertices sample the silhouette, where colors mix with the background or the "
+        "neighbouring surface (measured on clean renders of spot: median error 0.12 at "
+        "cos < 0.2, 0.00 at cos >= 0.4).",
+    )
+    silhouette_margin_px: int = Field(
+        1,
+        ge=0,
+        le=8,
+        description="Reliable samples: also drop vertices that project within this many pixels "
+        "of a depth discontinuity or of the background (bilinear samples there mix surfaces).",
     )
     bandwidth: float = Field(
         0.1,
@@ -86,23 +123,54 @@ class SelectConfig(BaseModel):
         description="Minimum number of vertices visible in both views i and j for the pair to "
         "count as overlapping; below it S_ij = 0 (the paper's 'do not overlap').",
     )
+    consistency_normalize: Literal["minmax", "none"] = Field(
+        "minmax",
+        description="'minmax': S_ij of overlapping pairs mapped to [0, 1] by the smallest and "
+        "largest mean color difference over overlapping pairs (the same normalization the "
+        "paper gives s(I)), non-overlapping pairs stay 0; 'none': raw mean RGB distances. Raw "
+        "values on renders are 0.05-0.3 with a floor set by illumination differences that "
+        "every pair has, so their scale depends on the data, not on consistency.",
+    )
     consistency_metric: Literal["l2", "l1"] = Field(
         "l2",
         description="Per-vertex color difference averaged into S_ij: Euclidean RGB distance "
         "('l2', in [0, sqrt(3)]) or mean absolute channel difference ('l1', in [0, 1]).",
     )
     min_area_px: float = Field(
-        4.0,
+        1.0,
         ge=0.0,
-        description="Coverage: a face counts as seen by a view when its projected area is at "
-        "least this many pixels ...",
+        description="Coverage: a face counts as seen by a view when its visible projected area "
+        "is at least this many pixels ...",
+    )
+    coverage_rel_area: float = Field(
+        0.25,
+        ge=0.0,
+        le=1.0,
+        description="... and at least this fraction of its largest area over the views that see "
+        "it at cos >= min_cos (resolution-relative: 0.25 = at least half the best view's "
+        "linear resolution) ...",
+    )
+    coverage_slack: float = Field(
+        0.01,
+        ge=0.0,
+        lt=1.0,
+        description="Fraction of the visible surface (faces weighted by their best view's "
+        "pixel area) that the coverage constraint may leave out: faces with the fewest covering "
+        "views go first (groups of faces with the same covering views together, smaller "
+        "groups first). Without it a sliver of a few faces that only one candidate sees well "
+        "forces that candidate in, whatever its scores (measured: 10 of spot's 26 views were "
+        "forced this way, most by fewer than 1 % of the surface). Left-out faces are still "
+        "textured from any selected view that sees them; they are reported as uncovered.",
     )
     min_cos: float = Field(
         0.3,
         ge=-1.0,
         le=1.0,
         description="... and the cosine between its normal and the ray to the camera is at "
-        "least this (0.3 is about 73 degrees from head-on).",
+        "least this (0.3 is about 73 degrees from head-on). An absolute area threshold "
+        "alone does not scale with the image size: at 256 px, 4 px left 12 % of spot's faces "
+        "uncovered and let 337 faces force single views in; relative to the best view, 16 and "
+        "62.",
     )
     solver: Literal["SCS", "CLARABEL"] = Field(
         "SCS",
@@ -137,6 +205,19 @@ class SelectConfig(BaseModel):
     integral_tol: float = Field(
         1e-3, gt=0.0, lt=0.5, description="Tolerance of batch_integral."
     )
+    tie_tol: float = Field(
+        0.05,
+        ge=0.0,
+        lt=1.0,
+        description="Round's argmax z: views within this of the largest z are tied and the "
+        "one adding least to the objective is fixed (the relaxation is often half-integral, "
+        "z = 0.5 on many views; see select_views).",
+    )
+    prune: bool = Field(
+        True,
+        description="After coverage, drop selected views that have become redundant (their "
+        "removal keeps coverage and, with s, S >= 0, never raises the objective).",
+    )
 
     def sdp_kwargs(self) -> dict:
         """Keyword arguments of :func:`consistentex.select.sdp.select_views` from this config."""
@@ -148,6 +229,8 @@ class SelectConfig(BaseModel):
             max_rounds=self.max_rounds,
             batch_integral=self.batch_integral,
             integral_tol=self.integral_tol,
+            tie_tol=self.tie_tol,
+            prune=self.prune,
         )
 
 
@@ -499,11 +582,23 @@ def vertex_likelihoods(colors: np.ndarray, visible: np.ndarray, modes: ColorMode
     return np.where(visible, p, np.nan)
 
 
+def log_vertex_likelihoods(colors: np.ndarray, visible: np.ndarray, modes: ColorModes) -> np.ndarray:
+    """``log p(v, c(v, I))`` (computed directly, no underflow); NaN where not visible."""
+    colors, visible = _check_colors_visible(colors, visible, "log_vertex_likelihoods")
+    sig = modes.sigma[None, :]
+    d2 = ((colors - modes.centers[None, :, :]) ** 2).sum(axis=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lp = -1.5 * np.log(2.0 * np.pi) - 3.0 * np.log(sig) - d2 / (2.0 * sig**2)
+    return np.where(visible, lp, np.nan)
+
+
 def image_scores(
     colors: np.ndarray,
     visible: np.ndarray,
     modes: ColorModes,
     percentile: float = 20.0,
+    *,
+    domain: Literal["density", "log"] = "density",
 ) -> np.ndarray:
     """Image scores ``s(I)`` in [0, 1], small for good views.
 
@@ -522,11 +617,16 @@ def image_scores(
     modes : ColorModes
         From :func:`vertex_color_modes` on the same views.
     percentile : float in (0, 100)
+    domain : 'density' | 'log'
+        'density' (the paper): percentile of p; 'log': the same percentile of log p, which is
+        what gets normalized (see ``SelectConfig.score_domain``).
 
     Returns
     -------
     (n_views,) float64
     """
+    if domain not in ("density", "log"):
+        raise InputError(f"image_scores: domain must be 'density' or 'log', got {domain!r}")
     if not (0.0 < percentile < 100.0):
         raise InputError(f"image_scores: percentile must be in (0, 100), got {percentile}")
     p = vertex_likelihoods(colors, visible, modes)
@@ -536,6 +636,8 @@ def image_scores(
             f"image_scores: none of the {p.shape[0]} views sees any vertex; expected visible "
             "to have at least one True entry"
         )
+    if domain == "log":
+        p = log_vertex_likelihoods(colors, visible, modes)
     sp = np.full(p.shape[0], np.nan)
     for i in np.nonzero(seeing)[0]:
         sp[i] = np.percentile(p[i][visible[i]], percentile)
@@ -613,6 +715,7 @@ def consistency_matrix(
     *,
     min_overlap: int = 20,
     metric: Literal["l2", "l1"] = "l2",
+    normalize: Literal["none", "minmax"] = "none",
 ) -> np.ndarray:
     """Consistency scores ``S_ij = s(I_i, I_j)``: the mean color difference over the vertices
     visible in both views, 0 when fewer than ``min_overlap`` are (the views "do not overlap").
@@ -624,17 +727,26 @@ def consistency_matrix(
     min_overlap : int >= 1
     metric : 'l2' | 'l1'
         See :func:`pair_color_differences`.
+    normalize : 'none' | 'minmax'
+        'minmax': overlapping entries mapped to [0, 1] by their min and max (all 0 when they
+        are equal); non-overlapping pairs stay 0.
 
     Returns
     -------
     (n, n) float64, symmetric, non-negative, zero diagonal.
     """
+    if normalize not in ("none", "minmax"):
+        raise InputError(f"consistency_matrix: normalize must be 'none' or 'minmax', got {normalize!r}")
     if int(min_overlap) < 1:
         raise InputError(f"consistency_matrix: min_overlap must be >= 1, got {min_overlap}")
     sums, counts = pair_color_differences(colors, visible, metric=metric)
     S = np.zeros_like(sums)
     ok = counts >= int(min_overlap)
     S[ok] = sums[ok] / counts[ok]
+    off = ok & ~np.eye(S.shape[0], dtype=bool)
+    if normalize == "minmax" and off.any():
+        lo, hi = S[off].min(), S[off].max()
+        S[off] = (S[off] - lo) / (hi - lo) if hi > lo else 0.0
     return S
 
 
@@ -647,6 +759,7 @@ def coverage_matrix(
     face_cos: np.ndarray,
     min_area_px: float = 4.0,
     min_cos: float = 0.3,
+    rel_area: float = 0.0,
 ) -> np.ndarray:
     """``C_fi = 1`` when face ``f`` is seen well enough by view ``i``.
 
@@ -659,6 +772,9 @@ def coverage_matrix(
     min_area_px, min_cos : float
         Both must hold: ``area >= min_area_px`` and ``cos >= min_cos``; a hidden face (area 0
         or NaN) never counts, whatever the thresholds.
+    rel_area : float in [0, 1]
+        Also require ``area >= rel_area * max_j area_fj`` over the views j that see f at
+        ``cos >= min_cos`` (resolution-relative coverage; 0 = off).
 
     Returns
     -------
@@ -672,8 +788,62 @@ def coverage_matrix(
         raise InputError(
             f"coverage_matrix: face_cos must have the shape of face_area_px {a.shape}, got {c.shape}"
         )
+    if not (0.0 <= rel_area <= 1.0):
+        raise InputError(f"coverage_matrix: rel_area must be in [0, 1], got {rel_area}")
     with np.errstate(invalid="ignore"):
-        return (a > 0) & (a >= min_area_px) & (c >= min_cos) & np.isfinite(a) & np.isfinite(c)
+        ok = (a > 0) & (c >= min_cos) & np.isfinite(a) & np.isfinite(c)
+        cov = ok & (a >= min_area_px)
+        if rel_area > 0 and a.shape[1]:
+            best = np.where(ok, a, 0.0).max(axis=1, keepdims=True)
+            cov &= a >= rel_area * best
+    return cov
+
+
+def relax_coverage(coverage: np.ndarray, face_weight: np.ndarray, slack: float) -> np.ndarray:
+    """Drop up to ``slack`` of the total weight of faces from the coverage constraint.
+
+    Faces are grouped by their covering set (identical rows); groups are exempted (their rows
+    set to False) in order of fewest covering views, then smallest total weight, while the
+    exempted weight stays within ``slack * total`` of the covered faces' weight.
+
+    Parameters
+    ----------
+    coverage : (F, n) bool
+    face_weight : (F,) float >= 0, e.g. the face's largest projected area in pixels
+    slack : float in [0, 1)
+
+    Returns
+    -------
+    (F, n) bool, a copy with exempted rows all False.
+    """
+    C = np.array(coverage, dtype=bool, copy=True)
+    w = np.nan_to_num(np.asarray(face_weight, dtype=np.float64), nan=0.0)
+    if C.ndim != 2 or w.shape != (C.shape[0],):
+        raise InputError(
+            f"relax_coverage: face_weight must be (F,) = ({C.shape[0]},) for coverage {C.shape}, got {w.shape}"
+        )
+    if not (0.0 <= slack < 1.0):
+        raise InputError(f"relax_coverage: slack must be in [0, 1), got {slack}")
+    seen = C.any(axis=1)
+    if slack == 0 or not seen.any():
+        return C
+    idx = np.nonzero(seen)[0]
+    _, inv = np.unique(np.packbits(C[idx], axis=1), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    gw = np.bincount(inv, weights=np.maximum(w[idx], 0.0))
+    first = np.full(gw.shape[0], -1)
+    first[inv[::-1]] = idx[::-1]
+    pop = C[first].sum(axis=1)
+    budget = slack * gw.sum()
+    used = 0.0
+    drop = np.zeros(gw.shape[0], dtype=bool)
+    for g in np.lexsort((gw, pop)):
+        if used + gw[g] > budget:
+            break
+        used += gw[g]
+        drop[g] = True
+    C[idx[drop[inv]]] = False
+    return C
 
 
 def _minimal_rows(rows: np.ndarray, chunk: int = 2048) -> np.ndarray:
@@ -741,15 +911,32 @@ def selection_inputs(
     face_area_px: np.ndarray,
     face_cos: np.ndarray,
     config: SelectConfig | None = None,
+    reliable: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(s, S, C)`` for :func:`consistentex.select.sdp.select_views` from per-vertex colors and
-    per-face visibility, with ``config``'s thresholds (defaults: :class:`SelectConfig`)."""
+    per-face visibility, with ``config``'s thresholds (defaults: :class:`SelectConfig`).
+
+    ``reliable`` ``(n_views, V) bool`` (optional, e.g. from
+    :func:`consistentex.select.stage.reliable_samples`) restricts the color samples that enter
+    mean shift, s and S to ``visible & reliable``; coverage uses the face data only."""
     cfg = config or SelectConfig()
+    if reliable is not None:
+        reliable = np.asarray(reliable, dtype=bool)
+        if reliable.shape != np.shape(visible):
+            raise InputError(
+                f"selection_inputs: reliable must have the shape of visible {np.shape(visible)}, "
+                f"got {reliable.shape}"
+            )
+        visible = np.asarray(visible) & reliable
     modes = vertex_color_modes(
         colors, visible, cfg.bandwidth, kernel=cfg.kernel, sigma_min=cfg.sigma_min,
         max_iter=cfg.max_iter,
     )
-    s = image_scores(colors, visible, modes, cfg.percentile)
-    S = consistency_matrix(colors, visible, min_overlap=cfg.min_overlap, metric=cfg.consistency_metric)
-    C = coverage_matrix(face_area_px, face_cos, cfg.min_area_px, cfg.min_cos)
+    s = image_scores(colors, visible, modes, cfg.percentile, domain=cfg.score_domain)
+    S = consistency_matrix(colors, visible, min_overlap=cfg.min_overlap, metric=cfg.consistency_metric,
+                           normalize=cfg.consistency_normalize)
+    C = coverage_matrix(face_area_px, face_cos, cfg.min_area_px, cfg.min_cos, cfg.coverage_rel_area)
+    if cfg.coverage_slack > 0:
+        a = np.nan_to_num(np.asarray(face_area_px, dtype=np.float64), nan=0.0)
+        C = relax_coverage(C, a.max(axis=1) if a.shape[1] else np.zeros(a.shape[0]), cfg.coverage_slack)
     return s, S, C

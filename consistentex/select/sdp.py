@@ -245,6 +245,22 @@ def _reduced_round(s, S, lam, Crows, chosen):
     return U, lin, S[np.ix_(U, U)], rows, const
 
 
+def _pick(zv, free, s, S, lam, Crows, chosen, tie_tol):
+    """argmax_{i free} z_i; ties within ``tie_tol`` go to the smallest objective increase."""
+    uncovered = ~Crows[:, chosen].any(axis=1) if chosen else np.ones(Crows.shape[0], dtype=bool)
+    useful = free & Crows[uncovered].any(axis=0)
+    cand = useful if useful.any() else free
+    zc = np.where(cand, zv, -np.inf)
+    top = np.nonzero(cand & (zc >= zc.max() - tie_tol))[0]
+    if top.size == 1:
+        return int(top[0])
+    F_ = np.asarray(chosen, dtype=np.int64)
+    cost = s[top] + lam * np.diag(S)[top]
+    if F_.size:
+        cost = cost + lam * (S[np.ix_(F_, top)].sum(axis=0) + S[np.ix_(top, F_)].sum(axis=1))
+    return int(top[np.argmin(cost)])
+
+
 def select_views(
     scores: np.ndarray,
     consistency: np.ndarray,
@@ -259,6 +275,8 @@ def select_views(
     batch_integral: bool = True,
     integral_tol: float = 1e-3,
     accept_inaccurate: bool = True,
+    tie_tol: float = 0.05,
+    prune: bool = True,
 ) -> SelectionResult:
     """Select views by the paper's sequential SDP (Eq. SDP:Cons).
 
@@ -292,6 +310,17 @@ def select_views(
         fix all of them at once (the sequential procedure would reach the same set, up to ties).
     accept_inaccurate : bool
         Accept cvxpy's 'optimal_inaccurate' (only argmax z is used); otherwise it raises.
+    tie_tol : float >= 0
+        Views whose relaxed z is within ``tie_tol`` of the round's largest free z count as tied
+        for the argmax; among them the round fixes the one whose addition raises the integer
+        objective least (``s_i + lam sum_{j in I_f} (S_ij + S_ji)``), lowest index on equal
+        cost. Set-cover relaxations are typically half-integral (many z_i = 0.5 exactly, e.g.
+        two views sharing a face), where a plain argmax picks by index. Only views that cover
+        a not yet covered face are candidates.
+    prune : bool
+        After coverage is reached, drop fixed views (not in ``fixed``) whose removal keeps
+        every face covered, costliest first (each removal lowers the objective since s, S >=
+        0): views fixed early can become redundant once later views cover their faces.
 
     Returns
     -------
@@ -372,7 +401,9 @@ def select_views(
                 if integral and _covers(Crows, chosen + cand):
                     chosen.extend(cand)
                     break
-            chosen.append(int(np.argmax(np.where(free, zv, -np.inf))))
+            chosen.append(_pick(zv, free, s, S, lam, Crows, chosen, tie_tol))
+    if prune and len(chosen) > len(fx):
+        chosen = _reverse_delete(s, S, lam, Crows, chosen, set(fx), ties=True)
     total = time.perf_counter() - t0
     return SelectionResult(
         indices=tuple(chosen),
@@ -448,10 +479,12 @@ def greedy_select(
     )
 
 
-def _reverse_delete(s, S, lam, R, chosen, keep):
+def _reverse_delete(s, S, lam, R, chosen, keep, ties: bool = False):
+    """Drop views while coverage holds and the objective decreases (``ties``: or stays equal,
+    preferring fewer views), largest decrease first."""
     chosen = list(chosen)
     while True:
-        best_gain, best_i = 0.0, None
+        best_gain, best_i = (-1e-12 if ties else 0.0), None
         for i in chosen:
             if i in keep:
                 continue
@@ -459,7 +492,7 @@ def _reverse_delete(s, S, lam, R, chosen, keep):
             if not _covers(R, rest):
                 continue
             gain = selection_objective(s, S, lam, chosen) - selection_objective(s, S, lam, rest)
-            if gain > best_gain + 1e-15:
+            if gain > best_gain + (0.0 if ties and best_i is None else 1e-15):
                 best_gain, best_i = gain, i
         if best_i is None:
             return chosen

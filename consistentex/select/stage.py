@@ -9,33 +9,95 @@ import numpy as np
 
 from ..cameras import Camera
 from ..correspond import face_visibility, vertex_observations
+from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers
 from .scores import SelectConfig, selection_inputs
 from .sdp import SelectionResult, select_views
 
+# Depth jump (unit frame: bounding-sphere radius 1) between neighbouring pixels that counts as a
+# discontinuity. Neighbours on one smooth surface differ by about the pixel footprint times the
+# slope (< 0.02 at 256 px and 60 degrees); occlusion boundaries jump by far more.
+DEPTH_EDGE = 0.05
+
 
 @dataclass(frozen=True, eq=False)
 class StageIIResult:
-    """Selected views and what the selection saw: ``scores (n,)``, ``consistency (n, n)``."""
+    """Selected views and what the selection saw: ``scores (n,)``, ``consistency (n, n)``,
+    ``coverage (F, n) bool``, ``reliable (n, V) bool`` (the vertex samples that were scored)."""
 
     selection: SelectionResult
     scores: np.ndarray
     consistency: np.ndarray
     seconds: dict
+    coverage: np.ndarray | None = None
+    reliable: np.ndarray | None = None
+
+
+def vertex_normals(mesh: Mesh) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals in the unit frame."""
+    fn = mesh.face_normals() * mesh.face_areas()[:, None]
+    vn = np.zeros((len(mesh.vertices), 3))
+    for c in range(3):
+        np.add.at(vn, mesh.faces[:, c], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+
+
+def reliable_samples(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], min_cos: float = 0.5,
+                     margin_px: int = 1, depth_edge: float = DEPTH_EDGE) -> np.ndarray:
+    """(n, V) bool: the vertex color samples worth scoring.
+
+    A vertex's sample in view k is reliable when its normal faces camera k with cosine >=
+    ``min_cos`` and its pixel is at least ``margin_px`` pixels from the background and from any
+    depth discontinuity (neighbouring depths differing by more than ``depth_edge``): grazing
+    and boundary samples mix colors of different surfaces, which would read as inconsistency.
+    Combine with the visibility of :func:`consistentex.correspond.vertex_observations`.
+    """
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    n = len(cameras)
+    if gbuffers.n_views != n:
+        raise InputError(f"reliable_samples: {gbuffers.n_views} G-buffer views for {n} cameras")
+    V = mesh.unit_vertices
+    vn = vertex_normals(mesh)
+    H, W = gbuffers.mask.shape[1:]
+    out = np.zeros((n, len(V)), dtype=bool)
+    size = 2 * int(margin_px) + 1
+    for k, cam in enumerate(cameras):
+        uv, _ = cam.project(V)
+        ray = cam.center[None] - V
+        cos = np.einsum("ij,ij->i", vn, ray) / np.maximum(np.linalg.norm(ray, axis=1), 1e-30)
+        ok = cos >= min_cos
+        if margin_px > 0:
+            m = gbuffers.mask[k]
+            d = np.where(m, gbuffers.depth[k], np.nan).astype(np.float64)
+            hi = maximum_filter(np.where(m, d, np.inf), size=size, mode="nearest")
+            lo = minimum_filter(np.where(m, d, -np.inf), size=size, mode="nearest")
+            interior = np.isfinite(hi) & np.isfinite(lo) & ((hi - lo) <= depth_edge)
+            xi = np.clip(np.round(uv[:, 0]), 0, W - 1).astype(np.int64)
+            yi = np.clip(np.round(uv[:, 1]), 0, H - 1).astype(np.int64)
+            ok &= interior[yi, xi]
+        out[k] = ok
+    return out
 
 
 def select_candidates(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], images: np.ndarray,
                       config: SelectConfig | None = None) -> StageIIResult:
     """Image scores, consistency, coverage and the sequential SDP on candidate ``images``
-    ``(n, H, W, 3) uint8 sRGB`` seen through ``gbuffers`` of ``cameras``."""
+    ``(n, H, W, 3) uint8 sRGB`` seen through ``gbuffers`` of ``cameras``.
+
+    ``seconds``: ``observations`` (vertex colors, face visibility, reliable samples),
+    ``scores`` (mean shift, s, S, C), ``sdp`` (all rounds), ``total``.
+    """
     cfg = config or SelectConfig()
     t0 = time.perf_counter()
     colors, visible = vertex_observations(mesh, gbuffers, cameras, images)
     fv = face_visibility(mesh, gbuffers, cameras)
+    rel = reliable_samples(mesh, gbuffers, cameras, cfg.score_min_cos, cfg.silhouette_margin_px)
     t1 = time.perf_counter()
-    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg)
+    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
     t2 = time.perf_counter()
     res = select_views(s, S, C, **cfg.sdp_kwargs())
     t3 = time.perf_counter()
-    return StageIIResult(res, s, S, {"observations": t1 - t0, "scores": t2 - t1, "sdp": t3 - t2, "total": t3 - t0})
+    return StageIIResult(res, s, S, {"observations": t1 - t0, "scores": t2 - t1, "sdp": t3 - t2, "total": t3 - t0},
+                         coverage=C, reliable=visible & rel)

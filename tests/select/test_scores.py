@@ -223,7 +223,8 @@ def test_selection_inputs_shapes():
 
 def test_config_frozen_and_documented():
     cfg = SelectConfig()
-    assert cfg.percentile == 20 and cfg.solver == "SCS"
+    # t = 10, not the paper's 20: see SelectConfig.percentile (a 15 % region must move it)
+    assert cfg.percentile == 10 and cfg.solver == "SCS" and cfg.score_domain == "log"
     with pytest.raises(ValidationError):
         cfg.lam = 2.0
     with pytest.raises(ValidationError):
@@ -267,3 +268,58 @@ def test_bad_parameters():
     c2[0] = 0.5
     m = vertex_color_modes(c2, np.array([[True] * 3, [False] * 3]))
     assert np.isfinite(m.centers).all()
+
+
+def test_log_domain_scores_keep_ranking_and_spread():
+    """The percentile commutes with log, so the order of s' is the same; but in the density
+    domain one sharp view takes s_max and the rest crowd at 1, while log spreads them."""
+    rng = np.random.default_rng(3)
+    colors, vis = _mixture(rng, 8, 400, outlier_frac=0.0, noise=0.02)
+    colors[1] += 0.08 * rng.standard_normal(colors[1].shape)  # one noisier view
+    colors[2, :120] = rng.random((120, 3))  # one view with a changed region (30 %)
+    modes = vertex_color_modes(colors, vis, 0.1)
+    sd = image_scores(colors, vis, modes, 10, domain="density")
+    sl = image_scores(colors, vis, modes, 10, domain="log")
+    assert np.array_equal(np.argsort(sd, kind="stable")[-2:], np.argsort(sl, kind="stable")[-2:])
+    assert sl[2] == 1.0 and sl[1] > np.median(sl)
+    with pytest.raises(InputError, match="domain"):
+        image_scores(colors, vis, modes, 10, domain="exp")
+
+
+def test_consistency_minmax_normalization():
+    rng = np.random.default_rng(4)
+    colors, vis = _mixture(rng, 5, 200)
+    raw = consistency_matrix(colors, vis, min_overlap=5)
+    nrm = consistency_matrix(colors, vis, min_overlap=5, normalize="minmax")
+    off = ~np.eye(5, dtype=bool)
+    assert np.isclose(nrm[off].min(), 0) and np.isclose(nrm[off].max(), 1)
+    assert np.array_equal(np.argsort(raw[off]), np.argsort(nrm[off]))
+    assert np.allclose(nrm, nrm.T) and np.all(np.diag(nrm) == 0)
+
+
+def test_coverage_relative_area():
+    # face 0: best view 100 px; view 1 sees it at 20 px (< 25 %), view 2 at 30 px
+    # face 1: tiny everywhere (2, 1 px): any view seeing it counts relative to its best
+    area = np.array([[100.0, 20.0, 30.0], [2.0, 1.0, 0.0]])
+    cos = np.full((2, 3), 0.9)
+    C = coverage_matrix(area, cos, min_area_px=1.0, min_cos=0.3, rel_area=0.25)
+    assert C.tolist() == [[True, False, True], [True, True, False]]
+    assert coverage_matrix(area, cos, 4.0, 0.3).tolist() == [[True, True, True], [False, False, False]]
+    with pytest.raises(InputError, match="rel_area"):
+        coverage_matrix(area, cos, rel_area=1.5)
+
+
+def test_relax_coverage_drops_smallest_single_view_groups_first():
+    from consistentex.select.scores import relax_coverage
+
+    C = np.array([
+        [1, 1, 0], [1, 1, 0], [0, 1, 1],  # shared faces, weight 10 each
+        [0, 0, 1],  # a sliver only view 2 sees, weight 1
+        [1, 0, 0],  # a large area only view 0 sees, weight 50
+    ], dtype=bool)
+    w = np.array([10.0, 10.0, 10.0, 1.0, 50.0])
+    R = relax_coverage(C, w, 0.02)  # budget 1.62
+    assert not R[3].any() and (R[[0, 1, 2, 4]] == C[[0, 1, 2, 4]]).all()
+    assert (relax_coverage(C, w, 0.0) == C).all()
+    with pytest.raises(InputError, match="slack"):
+        relax_coverage(C, w, 1.0)
