@@ -299,6 +299,90 @@ def bench_rejection(seeds: range, n_views: int = 24, n_corrupted: int = 4, cap_d
 # --------------------------------------------------------------------------------------------
 
 
+REAL_MESHES = {
+    "spot": ("spot/spot_triangulated.obj", "spot/spot_texture.png"),
+    "duck": ("duck/Duck.glb", None),
+    "fuze": ("fuze/fuze.obj", None),
+    "mug": ("mug/mug.obj", None),
+}
+MESH_ROOT = Path("/work/shared/data/meshes")
+
+
+def _real_candidates(name: str, rig, seeds):
+    """Render ``name`` through ``rig`` once, then yield (seed, mesh, gb, cams, images, corrupted)."""
+    from consistentex.mesh import load_mesh
+    from consistentex.perturb import PerturbConfig
+    from consistentex.render import render_gbuffers
+    from consistentex.rig import default_rig
+    from consistentex.synthetic import ground_truth, synthesize_views
+
+    path, tex = REAL_MESHES[name]
+    mesh = load_mesh(str(MESH_ROOT / path))
+    cams = default_rig(rig)
+    gb = render_gbuffers(mesh, cams, albedo=None)
+    gt = ground_truth(mesh, str(MESH_ROOT / tex) if tex else None, seed=0)
+    for sd in seeds:
+        sv = synthesize_views(gt, cams, gb, PerturbConfig(seed=sd))
+        yield sd, mesh, gb, cams, sv.images, list(sv.perturbation.content_views)
+
+
+def bench_real_speed(n_azimuth: int, size: int = 512) -> dict:
+    """Stage II on rendered mug candidates: observations separately, then scores + consistency +
+    coverage + all SDP rounds (the budget: < 3 s on 2 cores)."""
+    from consistentex.correspond import face_visibility, vertex_observations
+    from consistentex.rig import RigConfig
+    from consistentex.select.scores import selection_inputs
+    from consistentex.select.stage import reliable_samples
+
+    rig = RigConfig(width=size, height=size, n_azimuth=n_azimuth, elevations_deg=(-25, 5, 35), top=False, bottom=False)
+    sd, mesh, gb, cams, images, bad = next(_real_candidates("mug", rig, [0]))
+    cfg = SelectConfig()
+    t0 = time.perf_counter()
+    colors, visible = vertex_observations(mesh, gb, cams, images)
+    t1 = time.perf_counter()
+    fv = face_visibility(mesh, gb, cams)
+    t2 = time.perf_counter()
+    rel = reliable_samples(mesh, gb, cams, cfg.score_min_cos, cfg.silhouette_margin_px)
+    t3 = time.perf_counter()
+    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
+    t4 = time.perf_counter()
+    r = select_views(s, S, C, **cfg.sdp_kwargs())
+    t5 = time.perf_counter()
+    out = dict(mesh="mug", n_faces=int(mesh.n_faces), n_vertices=int(len(mesh.vertices)), n_views=len(cams),
+               size=size, vertex_observations_s=t1 - t0, face_visibility_s=t2 - t1, reliable_samples_s=t3 - t2,
+               scores_consistency_coverage_s=t4 - t3, sdp_s=t5 - t4, budget_total_s=t5 - t3,
+               rounds=len(r.z_rounds), selected=len(r.indices), corrupted=bad,
+               corrupted_selected=sorted(set(r.indices) & set(bad)))
+    print(f"  mug n={len(cams)} {size}px: obs {t1 - t0:.2f}+{t2 - t1:.2f}+{t3 - t2:.2f} s; scores+S+C {t4 - t3:.2f} s, "
+          f"SDP {t5 - t4:.2f} s ({out['rounds']} rounds) -> {t5 - t3:.2f} s")
+    return out
+
+
+def bench_real_rejection(names, seeds, size: int = 256) -> dict:
+    """Corrupted-view rejection on rendered candidates (default 26-view rig, PerturbConfig(seed))."""
+    from consistentex.rig import RigConfig
+    from consistentex.select.stage import select_candidates
+
+    out = {}
+    for name in names:
+        rows = []
+        for sd, mesh, gb, cams, images, bad in _real_candidates(name, RigConfig(width=size, height=size), seeds):
+            st = select_candidates(mesh, gb, cams, images)
+            sel = set(st.selection.indices)
+            rej = set(range(len(cams))) - sel
+            rows.append(dict(seed=sd, corrupted=bad, selected=sorted(sel),
+                             recall=len(set(bad) - sel) / max(len(bad), 1),
+                             precision=len(rej & set(bad)) / max(len(rej), 1),
+                             clean_fraction=len(sel - set(bad)) / max(len(sel), 1), n_selected=len(sel),
+                             seconds=st.seconds))
+        out[name] = dict(per_seed=rows, **{k: float(np.mean([r[k] for r in rows]))
+                                           for k in ("recall", "precision", "clean_fraction", "n_selected")})
+        o = out[name]
+        print(f"  {name:5s} recall {o['recall']:.2f} precision {o['precision']:.2f} clean {o['clean_fraction']:.2f} "
+              f"selected {o['n_selected']:.1f} of 26")
+    return out
+
+
 def write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
@@ -311,7 +395,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer instances, no Clarabel at n=48")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "select.json")
+    ap.add_argument("--real-only", action="store_true", help="only the rendered-candidate sections, merged into --out")
     args = ap.parse_args(argv)
+    if args.real_only:
+        res = json.loads(args.out.read_text()) if args.out.exists() else {}
+        vertex_color_modes(np.zeros((2, 3, 3)), np.ones((2, 3), bool))  # numba warm-up
+        res["real_speed"] = [bench_real_speed(8), bench_real_speed(16)]
+        res["real_rejection"] = bench_real_rejection(list(REAL_MESHES), range(5))
+        write_json(args.out, res)
+        return 0
 
     # compile the numba kernels outside the timings
     t0 = time.perf_counter()
