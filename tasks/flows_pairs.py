@@ -1,0 +1,186 @@
+"""Prefect tasks of Stage III b: the pairwise flows f_ij / f_ji, one task per pair of views.
+
+Layout of ``iter/<t>/flow/`` (P pairs, views H x W; every array chunked one pair per chunk, so
+pair tasks in different processes write disjoint chunks)::
+
+    pairs   (P, 2) int64    (i, j), i < j, indices of the candidate views (render/, views/)
+    f_ij    (P, H, W, 2) float32   flow in view i's frame (see consistentex.align.pairs)
+    f_ji    (P, H, W, 2) float32   flow in view j's frame
+    mask_i  (P, H, W) bool         O_ij in view i
+    mask_j  (P, H, W) bool         O_ji in view j
+    seconds (P,) float64           wall time of each pair
+    done    (P,) bool              set by each pair task after its other arrays
+
+``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks fill one slot
+each, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
+killed half-way keeps its finished pairs: when the stage's ``pending`` attribute still matches
+the config and inputs, prepare keeps the arrays and only the pairs not yet done run again.
+
+Focus masks (later alternations, written by Stage IV of alternation t-1): when the store holds
+``iter/<t>/focus/`` with ``pairs (P', 2)``, ``focus_i (P', H, W) bool`` and ``focus_j``, the
+flows of a pair listed there are restricted to those masks; other pairs use the whole overlap.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from prefect import task
+
+from consistentex.align.pairs import ERODE_PX, overlapping_pairs, pair_flow
+from consistentex.align.sift_flow import SiftFlowConfig
+from consistentex.errors import StoreError
+from consistentex.render import GBuffers
+
+from .context import RunContext, as_index, thread_limits
+from .stages import RENDER_KEYS, TASK_OPTS, load_gbuffers
+from .store import config_hash
+
+#: A pair is aligned when one view sees at least this fraction of the other's foreground.
+MIN_FRACTION = 0.05
+FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "done")
+
+
+def flow_stage(t: int) -> str:
+    return f"iter/{int(t)}/flow"
+
+
+def focus_stage(t: int) -> str:
+    return f"iter/{int(t)}/focus"
+
+
+def _stage_hash() -> str:
+    # RunConfig has no alignment section yet: the defaults used here are the stage's config.
+    return config_hash({"sift_flow": SiftFlowConfig().model_dump(mode="json"), "erode_px": ERODE_PX,
+                        "min_fraction": MIN_FRACTION})
+
+
+def _inputs(ctx: RunContext, t: int) -> str:
+    s = ctx.store
+    parts = [s.fingerprint(k) for k in ("render", "views", "select")]
+    if s.has(focus_stage(t)):
+        parts.append(s.fingerprint(focus_stage(t)))
+    return config_hash(parts)  # short: the fingerprint travels as the flow's return value
+
+
+def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
+    return as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2).tolist()
+
+
+def _slot(pairs: np.ndarray, i: int, j: int, where: str) -> int:
+    hit = np.flatnonzero((pairs[:, 0] == i) & (pairs[:, 1] == j))
+    if not hit.size:
+        raise StoreError(f"pair ({i}, {j}) is not among the {len(pairs)} pairs of {where}; expected one of {pairs.tolist()}")
+    return int(hit[0])
+
+
+@task(name="prepare-pairs", **TASK_OPTS)
+def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
+    """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``.
+
+    Returns a small dict: ``{"stage", "complete", "pairs": [[i, j], ...], "todo": [[i, j], ...]}``
+    (``todo``: the pairs not yet computed; empty when the stage is complete).
+    """
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    stage = flow_stage(t)
+    h, inputs = _stage_hash(), _inputs(ctx, t)
+    if s.is_complete(stage, h, inputs):
+        return {"stage": stage, "complete": True, "pairs": _pairs(ctx, t), "todo": []}
+    pending = s.attrs(stage).get("pending") or {}
+    if pending == {"config_hash": h, "inputs": inputs} and all(s.has(stage, k) for k in ("pairs",) + FLOW_ARRAYS):
+        pairs = _pairs(ctx, t)
+        done = np.asarray(s.read(stage, "done"), dtype=bool)
+        return {"stage": stage, "complete": False, "pairs": pairs,
+                "todo": [p for p, d in zip(pairs, done) if not d]}
+    t0 = time.perf_counter()
+    thread_limits()
+    sel = as_index(s.read("select", "indices"))
+    gb = load_gbuffers(ctx)
+    pairs = overlapping_pairs(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=MIN_FRACTION)
+    s.begin_stage(stage)
+    n, H, W = gb.mask.shape
+    P = len(pairs)
+    s.write_array(stage, "pairs", np.asarray(pairs, dtype=np.int64).reshape(P, 2), chunk_first=max(P, 1))
+    for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
+                               ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
+                               ("seconds", (P,), np.float64), ("done", (P,), bool)):
+        s.create_array(stage, name, shape, dtype, chunk_first=1)
+    s.root[stage].attrs.update({"pending": {"config_hash": h, "inputs": inputs}, "n_pairs": P,
+                                "selected": sel.tolist(), "min_fraction": MIN_FRACTION, "erode_px": ERODE_PX,
+                                "prepare_seconds": round(time.perf_counter() - t0, 4)})
+    return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs], "todo": [list(p) for p in pairs]}
+
+
+def _read_pair_inputs(ctx: RunContext, i: int, j: int):
+    """G-buffers, cameras and images of views i and j only (two chunks of each array)."""
+    s = ctx.store
+    gb = GBuffers(*(np.stack([s.read("render", k, i), s.read("render", k, j)]) for k in RENDER_KEYS), albedo=None)
+    cams = ctx.cameras()
+    images = np.stack([s.read("views", "images", i), s.read("views", "images", j)])
+    return gb, [cams[i], cams[j]], images
+
+
+def _focus(ctx: RunContext, t: int, i: int, j: int):
+    s = ctx.store
+    g = focus_stage(t)
+    if not s.has(g, "pairs"):
+        return None, None
+    fp = as_index(s.read(g, "pairs")).reshape(-1, 2)
+    hit = np.flatnonzero((fp[:, 0] == i) & (fp[:, 1] == j))
+    if not hit.size:
+        return None, None
+    k = int(hit[0])
+    return np.asarray(s.read(g, "focus_i", k), dtype=bool), np.asarray(s.read(g, "focus_j", k), dtype=bool)
+
+
+@task(name="pair-flow", **TASK_OPTS)
+def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
+    """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    stage = flow_stage(t)
+    if not s.has(stage, "pairs"):
+        raise StoreError(f"run store {s.path} has no {stage}/pairs: run prepare_pairs_task(store, {t}) first")
+    i, j = int(i), int(j)
+    p = _slot(as_index(s.read(stage, "pairs")).reshape(-1, 2), i, j, f"{s.path}/{stage}")
+    if bool(s.read(stage, "done", p)):
+        return f"{stage}[{p}] ({i},{j}) already done"
+    thread_limits()
+    gb, cams, images = _read_pair_inputs(ctx, i, j)
+    focus_i, focus_j = _focus(ctx, t, i, j)
+    pf = pair_flow(ctx.mesh, gb, cams, images, 0, 1, focus_i=focus_i, focus_j=focus_j)
+    g = s.root[stage]
+    # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
+    g["f_ij"][p] = pf.f_ij
+    g["f_ji"][p] = pf.f_ji
+    g["mask_i"][p] = pf.mask_i
+    g["mask_j"][p] = pf.mask_j
+    g["seconds"][p] = pf.seconds
+    g["done"][p] = True  # last: a pair killed before this line is recomputed
+    return f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
+
+
+@task(name="finish-pairs", **TASK_OPTS)
+def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = None) -> str:
+    """Check every pair of ``iter/<t>/flow/`` is done, then write the completion marker."""
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    stage = flow_stage(t)
+    h, inputs = _stage_hash(), _inputs(ctx, t)
+    if s.is_complete(stage, h, inputs):
+        return s.fingerprint(stage)
+    pending = s.attrs(stage).get("pending") or {}
+    if pending != {"config_hash": h, "inputs": inputs}:
+        raise StoreError(f"{s.path}/{stage} was prepared for other inputs or config; run prepare_pairs_task again")
+    done = np.asarray(s.read(stage, "done"), dtype=bool)
+    if not done.all():
+        missing = np.asarray(s.read(stage, "pairs")).reshape(-1, 2)[~done].tolist()
+        raise StoreError(f"{s.path}/{stage}: {len(missing)} of {len(done)} pairs have no flow yet: {missing}")
+    secs = np.asarray(s.read(stage, "seconds"), dtype=np.float64)
+    s.root[stage].attrs.update({"pair_seconds_sum": round(float(secs.sum()), 4),
+                                "pair_seconds_max": round(float(secs.max()) if secs.size else 0.0, 4)})
+    s.mark_complete(stage, h, inputs)
+    s.root.require_group("timings").attrs[stage] = round(float(secs.sum()), 4)
+    return s.fingerprint(stage)

@@ -1,0 +1,285 @@
+"""Where tasks run: a Dask task runner with one BLAS/torch/numba thread per worker, and a Prefect
+API server on loopback that the parent and every Dask worker share.
+
+Why (measured, see DESIGN.md): two workers with two threads each on two cores slowed a small torch
+pipeline 60x; and Prefect's ephemeral mode starts an API server (9-18 s, sqlite) inside every
+process that has no ``PREFECT_API_URL``, Dask workers included ("database is locked" errors).
+
+Usage::
+
+    with ensure_prefect_server():          # reuses PREFECT_API_URL when set
+        pairwise_flows(store, address=None, n_workers=2)
+
+or give a flow ``task_runner=dask_task_runner(...)`` (``.with_options``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from distributed.diagnostics.plugin import WorkerPlugin
+from prefect_dask import DaskTaskRunner
+
+log = logging.getLogger("consistentex")
+
+#: One thread per worker process for every threaded library the tasks use.
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+def current_api_url() -> str | None:
+    """The Prefect API this process talks to (``PREFECT_API_URL`` or a temporary setting such as
+    the one ``prefect_test_harness`` makes); None in ephemeral mode."""
+    from prefect.settings import get_current_settings
+
+    url = get_current_settings().api.url
+    return str(url) if url else (os.environ.get("PREFECT_API_URL") or None)
+
+
+def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for Dask worker processes: one thread per library, this process's Prefect API
+    (so that workers never start an ephemeral server), analytics off."""
+    env = dict(THREAD_ENV)
+    env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    url = current_api_url()
+    if url:
+        env["PREFECT_API_URL"] = url
+    for k in ("PYOPENGL_PLATFORM", "PREFECT_HOME", "CONSISTENTEX_MESHES"):
+        if os.environ.get(k):
+            env[k] = os.environ[k]
+    env.update(extra or {})
+    return env
+
+
+def limit_threads(n: int = 1) -> dict:
+    """Cap the already-imported thread pools of this process at ``n`` (torch, numba, BLAS).
+
+    Environment variables only act on libraries not yet loaded; this also covers workers of an
+    existing cluster that imported them before. Returns what it set.
+    """
+    done = {}
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
+        done["torch"] = n
+    if "numba" in sys.modules:
+        import numba
+
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+        done["numba"] = numba.get_num_threads()
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(n)
+        done["blas"] = n
+    except ImportError:
+        pass
+    return done
+
+
+def worker_report() -> dict:
+    """What this process runs with: pid, thread env vars, numba/torch threads, Prefect API URL.
+    (Run it in a worker, e.g. ``client.run(worker_report)``, to check a cluster's setup.)"""
+    rep = {"pid": os.getpid(), "env": {k: os.environ.get(k) for k in (*THREAD_ENV, "PREFECT_API_URL")},
+           "api_url": current_api_url()}
+    try:
+        import numba
+
+        rep["numba_threads"] = numba.get_num_threads()
+    except ImportError:
+        pass
+    if "torch" in sys.modules:
+        rep["torch_threads"] = sys.modules["torch"].get_num_threads()
+    return rep
+
+
+class WorkerSetup(WorkerPlugin):
+    """Sets the worker's environment (one thread per library, the Prefect API URL) and caps the
+    thread pools already loaded; registered on every worker the runner's client reaches."""
+
+    name = "consistentex-worker-setup"
+
+    def __init__(self, env: dict[str, str]):
+        self.env = dict(env)
+
+    def setup(self, worker) -> None:  # noqa: D401 - distributed's hook
+        os.environ.update(self.env)
+        limit_threads(int(self.env.get("OMP_NUM_THREADS", "1")))
+
+    def teardown(self, worker) -> None:
+        # Flush queued Prefect logs/events while the API still answers. drain_all returns a
+        # coroutine inside an event loop (teardown runs in the worker's loop), so drain from a
+        # plain thread.
+        import threading
+
+        th = threading.Thread(target=drain_prefect_services, kwargs={"timeout": 3.0}, daemon=True)
+        th.start()
+        th.join(3.5)
+
+
+class ConsistentexDaskTaskRunner(DaskTaskRunner):
+    """``DaskTaskRunner`` that registers :class:`WorkerSetup` on its cluster's workers."""
+
+    def __init__(self, *args, worker_env: dict[str, str] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.worker_env = dict(worker_env or {})
+        self._setup_done = False
+
+    def duplicate(self):
+        dup = super().duplicate()
+        dup.worker_env = dict(self.worker_env)
+        return dup
+
+    @property
+    def client(self):
+        client = super().client
+        if not self._setup_done:
+            client.register_plugin(WorkerSetup(self.worker_env))
+            self._setup_done = True
+        return client
+
+
+def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTaskRunner:
+    """A Dask task runner for coarse, CPU-bound tasks.
+
+    Parameters
+    ----------
+    address : scheduler address of an existing Dask cluster (``tcp://host:8786``); None starts a
+        ``distributed.LocalCluster`` of ``n_workers`` processes with one thread each.
+    n_workers : workers of the local cluster (ignored with ``address``).
+
+    Every worker gets :func:`worker_env` (one BLAS/torch/numba thread, this process's Prefect API
+    URL): a local cluster through its nannies' ``env`` (set before the worker process starts), an
+    existing cluster through the :class:`WorkerSetup` plugin (which also caps thread pools the
+    workers loaded before).
+    """
+    env = worker_env()
+    if address:
+        return ConsistentexDaskTaskRunner(address=address, worker_env=env)
+    return ConsistentexDaskTaskRunner(
+        cluster_class="distributed.LocalCluster",
+        cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
+                        "dashboard_address": None},
+        worker_env=env,
+    )
+
+
+def drain_prefect_services(timeout: float = 10.0) -> None:
+    """Send this process's queued Prefect logs and events now (before its API server stops)."""
+    try:
+        from prefect.events.worker import EventsWorker
+        from prefect.logging.handlers import APILogWorker
+    except ImportError:  # pragma: no cover - prefect internals moved
+        return
+    for service in (APILogWorker, EventsWorker):
+        try:
+            service.drain_all(timeout=timeout, at_exit=False)
+        except Exception as exc:  # never fail a run while flushing telemetry
+            log.debug("draining %s failed: %s", service.__name__, exc)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _healthy(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+            return r.status == 200
+    except (urllib.error.URLError, OSError, ValueError):
+        return False
+
+
+@contextmanager
+def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | None = None,
+                          timeout: float = 120.0) -> Iterator[str]:
+    """A Prefect API for this process and its Dask workers; yields its URL.
+
+    When ``PREFECT_API_URL`` is set (environment or temporary setting), that server is used and
+    nothing is started. Otherwise ``prefect server start --host 127.0.0.1 --port <port>`` runs as
+    a subprocess with ``PREFECT_HOME`` = ``home`` (a temporary folder by default, removed at
+    exit), analytics off; once ``/api/health`` answers, ``PREFECT_API_URL`` is set for this
+    process (environment, inherited by workers started later, and Prefect's settings) until
+    the block exits, when the server is stopped.
+
+    Raises ``RuntimeError`` when the server exits or does not answer within ``timeout`` s (its log
+    tail is in the message).
+    """
+    url = current_api_url()
+    if url:
+        yield url
+        return
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    port = port or _free_port()
+    own_home = home is None
+    home_dir = Path(home) if home else Path(tempfile.mkdtemp(prefix="consistentex-prefect-"))
+    home_dir.mkdir(parents=True, exist_ok=True)
+    url = f"http://127.0.0.1:{port}/api"
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(home_dir), PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_UI_ENABLED="false")
+    log_path = home_dir / "server.log"
+    t0 = time.perf_counter()
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
+                                 "--port", str(port), "--no-ui", "--analytics-off"],
+                                env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+    old_env = os.environ.get("PREFECT_API_URL")
+    try:
+        while not _healthy(url):
+            if proc.poll() is not None or time.perf_counter() - t0 > timeout:
+                tail = log_path.read_text(errors="replace")[-2000:]
+                why = f"exited with {proc.returncode}" if proc.poll() is not None else f"did not answer in {timeout:.0f} s"
+                raise RuntimeError(f"Prefect server on {url} {why}; log {log_path}:\n{tail}")
+            time.sleep(0.25)
+        ensure_prefect_server.last_start_seconds = time.perf_counter() - t0
+        log.info("Prefect server at %s up in %.1f s", url, ensure_prefect_server.last_start_seconds)
+        os.environ["PREFECT_API_URL"] = url
+        with temporary_settings(updates={PREFECT_API_URL: url}):
+            yield url
+    finally:
+        drain_prefect_services()
+        if old_env is None:
+            os.environ.pop("PREFECT_API_URL", None)
+        else:
+            os.environ["PREFECT_API_URL"] = old_env
+        _stop(proc)
+        if own_home:
+            shutil.rmtree(home_dir, ignore_errors=True)
+
+
+ensure_prefect_server.last_start_seconds = None
+
+
+def _stop(proc: subprocess.Popen, grace: float = 15.0) -> None:
+    """Stop the server we started: SIGTERM to its own process group, SIGKILL after ``grace`` s."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)  # the group is the server's own (start_new_session)
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(5)
+    except ProcessLookupError:
+        pass
