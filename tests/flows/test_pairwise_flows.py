@@ -1,0 +1,149 @@
+"""Stage III b on Dask: pairwise_flows on a tiny run store equals the serial pair_flow loop."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from ..conftest import mesh_path
+
+pytestmark = [pytest.mark.slow, pytest.mark.gl]
+
+RIG = {"width": 96, "height": 96, "n_azimuth": 4, "elevations_deg": [10.0], "top": False, "bottom": False}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A run store through Stage II (cameras, render, synthetic perturbed views, all 4 views
+    selected), built with the stage tasks' functions directly (no flow needed)."""
+    from consistentex.config import RunConfig
+    from consistentex.mesh import load_mesh
+    from consistentex.tasks.context import RunContext
+    from consistentex.tasks.stages import cameras_task, render_task, select_task, views_task
+
+    out = tmp_path_factory.mktemp("pairs")
+    mesh = mesh_path("spot", "spot_triangulated.obj")
+    tex = mesh_path("spot", "spot_texture.png")
+    cfg = RunConfig.model_validate({"rig": RIG})
+    ctx = RunContext.create(out / "run.zarr", load_mesh(mesh), str(mesh), cfg, out, texture=str(tex))
+    sp = str(ctx.store.path)
+    fp = cameras_task.fn(sp)
+    for stage in (render_task, views_task, select_task):
+        fp = stage.fn(sp, fp)
+    return sp
+
+
+@pytest.fixture(scope="module")
+def serial(store):
+    """The reference: pair_flow on every overlapping pair, one process, from the same store."""
+    from consistentex.align.pairs import overlapping_pairs, pair_flow
+    from consistentex.tasks.context import RunContext
+    from consistentex.tasks.flows_pairs import MIN_FRACTION
+    from consistentex.tasks.stages import load_gbuffers
+
+    ctx = RunContext.load(store)
+    gb, cams = load_gbuffers(ctx), ctx.cameras()
+    images = ctx.store.read("views", "images")
+    sel = ctx.store.read("select", "indices")
+    pairs = overlapping_pairs(ctx.mesh, gb, cams, sel, min_fraction=MIN_FRACTION)
+    return pairs, [pair_flow(ctx.mesh, gb, cams, images, i, j) for i, j in pairs]
+
+
+@pytest.fixture(scope="module")
+def dask_run(store):
+    from consistentex.flows.align import pairwise_flows
+
+    return pairwise_flows(store, 0, n_workers=2)
+
+
+def test_fan_out_stores_every_pair_equal_to_serial(store, serial, dask_run):
+    from consistentex.tasks.store import RunStore
+
+    pairs, ref = serial
+    s = RunStore.open_existing(store)
+    st = "iter/0/flow"
+    assert dask_run == s.fingerprint(st)
+    assert s.attrs(st)["marker"]["complete"] is True
+    assert [tuple(p) for p in s.read(st, "pairs").tolist()] == pairs
+    assert len(pairs) == 4  # a ring of 4: neighbours overlap, opposite views do not
+    assert s.read(st, "done").all()
+    for k, pf in enumerate(ref):
+        np.testing.assert_array_equal(s.read(st, "mask_i", k), pf.mask_i)
+        np.testing.assert_array_equal(s.read(st, "mask_j", k), pf.mask_j)
+        np.testing.assert_allclose(s.read(st, "f_ij", k), pf.f_ij, atol=1e-5)
+        np.testing.assert_allclose(s.read(st, "f_ji", k), pf.f_ji, atol=1e-5)
+        assert pf.mask_i.any() and s.read(st, "seconds", k) > 0
+    # One chunk per pair along the first axis.
+    assert s.root[f"{st}/f_ij"].chunks == (1, 96, 96, 2)
+
+
+def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
+    from consistentex.errors import StoreError
+    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
+    from consistentex.tasks.store import RunStore
+
+    assert prepare_pairs_task.fn(store, 0)["complete"] is True
+    s = RunStore.open_existing(store)
+    st = "iter/0/flow"
+    g = s.root[st]
+    before = np.asarray(g["f_ij"][2])
+    # Simulate a run killed after 3 of 4 pairs: marker gone, one done flag cleared.
+    marker = dict(g.attrs)["marker"]
+    del g.attrs["marker"]
+    g["done"][2] = False
+    g["f_ij"][2] = np.zeros_like(before)
+    prep = prepare_pairs_task.fn(store, 0)
+    assert prep["complete"] is False and prep["todo"] == [prep["pairs"][2]]
+    with pytest.raises(StoreError, match="1 of 4 pairs"):
+        finish_pairs_task.fn(store, 0)
+    i, j = prep["todo"][0]
+    assert "already done" in pair_flow_task.fn(store, 0, *prep["pairs"][0])
+    pair_flow_task.fn(store, 0, i, j)
+    np.testing.assert_allclose(np.asarray(g["f_ij"][2]), before, atol=1e-5)
+    finish_pairs_task.fn(store, 0)
+    assert dict(RunStore.open_existing(store).root[st].attrs)["marker"] == marker
+    with pytest.raises(StoreError, match="not among"):
+        pair_flow_task.fn(store, 0, 0, 2)
+
+
+@task(cache_policy=NO_CACHE)
+def _probe(k: int) -> dict:
+    from consistentex.tasks.runtime import worker_report
+
+    return worker_report()
+
+
+@flow(validate_parameters=False)
+def _probe_flow(n: int) -> list[dict]:
+    return [f.result() for f in _probe.map(list(range(n)))]
+
+
+def test_workers_get_one_thread_and_the_harness_api():
+    """On an existing cluster started without any env, the runner's worker plugin sets one
+    thread per library and the harness's API URL, and caps numba's pool; a local cluster gets
+    the same env through its nannies."""
+    from distributed import LocalCluster
+
+    from consistentex.tasks.runtime import current_api_url, dask_task_runner
+
+    url = current_api_url()
+    assert url and url.startswith("http://")  # the harness's server
+    local = dask_task_runner(n_workers=2)
+    ck = local.cluster_kwargs
+    assert ck["n_workers"] == 2 and ck["threads_per_worker"] == 1 and ck["processes"] is True
+    assert ck["env"]["OMP_NUM_THREADS"] == "1" and ck["env"]["NUMBA_NUM_THREADS"] == "1"
+    assert ck["env"]["PREFECT_API_URL"] == url
+    # This process has one-thread env vars (tests/conftest.py) that workers would inherit: give
+    # the cluster two threads, so that only the runner's plugin can bring them back to one.
+    two = {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2", "NUMBA_NUM_THREADS": "2"}
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None, env=two) as cluster:
+        reports = _probe_flow.with_options(task_runner=dask_task_runner(address=cluster.scheduler_address))(2)
+    for rep in reports:
+        assert rep["pid"] != os.getpid()
+        assert rep["env"]["OMP_NUM_THREADS"] == "1" and rep["env"]["MKL_NUM_THREADS"] == "1"
+        assert rep["env"]["PREFECT_API_URL"] == url and rep["api_url"] == url
+        assert rep.get("numba_threads", 1) == 1
