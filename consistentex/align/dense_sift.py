@@ -21,6 +21,8 @@ The flow code treats descriptors in units of ``uint8 / 255`` (see ``sift_flow``)
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 from numba import njit, prange
@@ -32,6 +34,8 @@ N_CELLS = 4
 SIFT_DIM = N_BINS * N_CELLS * N_CELLS
 _ORIENTATION_POWER = 9  # the original's "alpha": decay of a gradient's energy away from a bin
 _NORM_EPS = 0.01  # the original's regularizer in v / (|v| + 0.01)
+_LOG_OFFSET = 0.02  # illumination_normalize: log(I + 0.02), noise gain in the dark <= 50
+_QUANT_SIGMA = 1.0 / (255.0 * np.sqrt(12.0))  # std of uint8 rounding: the least noise an 8-bit image has
 
 _SOBEL_X = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], dtype=np.float32)
 _SOBEL_Y = _SOBEL_X.T.copy()
@@ -57,9 +61,17 @@ def orientation_bands(image: np.ndarray, presmooth_sigma: float = 1.0) -> np.nda
     -------
     (H, W, 8) float32 band energies ``max(cos(theta - theta_k), 0) ** 9 * |grad|``.
     """
+    return _bands_from_float(_to_float(image), presmooth_sigma)
+
+
+def _to_float(image: np.ndarray) -> np.ndarray:
     img = image.astype(np.float32)
     if image.dtype == np.uint8:
-        img *= 1.0 / 255.0
+        img *= np.float32(1.0 / 255.0)
+    return img if img.ndim == 3 else img[:, :, None]
+
+
+def _bands_from_float(img: np.ndarray, presmooth_sigma: float) -> np.ndarray:
     if img.ndim == 2:
         img = img[:, :, None]
     if presmooth_sigma > 0:
@@ -103,7 +115,7 @@ def _assemble(cells, cell_size, truncation, norm_eps):
             ss = 0.0
             for k in range(n):
                 ss += v[k] * v[k]
-            scale = 1.0 / (np.sqrt(ss) + norm_eps)
+            scale = 1.0 / (np.sqrt(ss) + norm_eps[y, x])
             ss1 = 0.0
             ss2 = 0.0
             for k in range(n):
@@ -121,12 +133,136 @@ def _assemble(cells, cell_size, truncation, norm_eps):
     return out
 
 
+_LAPLACE_MAD = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
+
+
+def estimate_noise_sigma(image: np.ndarray) -> float:
+    """Robust std of additive white noise: median absolute response of Immerkaer's Laplacian
+    difference kernel (zero on any locally linear image), scaled to Gaussian units.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) float32 (any intensity units).
+
+    Returns
+    -------
+    float, sigma in the units of ``image`` (the mean over channels); 0 for images under 3x3.
+    """
+    img = image.astype(np.float32)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.shape[0] < 3 or img.shape[1] < 3:
+        return 0.0
+    sig = []
+    for c in range(img.shape[2]):
+        r = cv2.filter2D(img[:, :, c], cv2.CV_32F, _LAPLACE_MAD, borderType=cv2.BORDER_REPLICATE)[1:-1, 1:-1]
+        # |N * n| of white noise n ~ N(0, s^2) is half-normal with scale 6 s (|N|_2 = 6)
+        sig.append(float(np.median(np.abs(r))) / (0.6745 * 6.0))
+    return float(np.mean(sig))
+
+
+def illumination_normalize(image: np.ndarray, sigma: float, offset: float = _LOG_OFFSET) -> np.ndarray:
+    """Remove smooth multiplicative illumination: ``log(I + offset) - G_sigma * log(I + offset)``.
+
+    A smooth gain field ``g`` multiplies the image; in the log domain it is additive and, being
+    of low frequency, is removed by the high-pass (up to its curvature over ``sigma``). A tone
+    curve ``I ** gamma`` becomes the scale ``gamma`` in the log domain, which the descriptor
+    normalization absorbs. ``offset`` keeps the log finite and bounds the amplification of
+    noise in dark pixels to ``1 / offset``.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) float32 in [0, 1].
+    sigma : std of the Gaussian low-pass, pixels (> 0).
+
+    Returns
+    -------
+    (H, W[, C]) float32 log-contrast image (zero-mean locally; a constant image gives zeros).
+    """
+    lg = np.log(image.astype(np.float32) + np.float32(offset))
+    low = cv2.GaussianBlur(lg, (0, 0), float(sigma), borderType=cv2.BORDER_REFLECT).reshape(lg.shape)
+    out = lg - low
+    return out.reshape(image.shape).astype(np.float32)
+
+
+@lru_cache(maxsize=16)
+def _unit_noise_norm(cell_size: int, presmooth_sigma: float, n_channels: int) -> float:
+    """Median raw (pre-normalization) descriptor norm of white noise of unit std (calibrated
+    once by simulation, fixed seed), so that a noise floor can be set in noise units."""
+    rng = np.random.default_rng(12345)
+    noise = rng.standard_normal((96, 96, n_channels)).astype(np.float32)
+    bands = _bands_from_float(noise, presmooth_sigma)
+    f = _cell_filter(int(cell_size))
+    cells = cv2.sepFilter2D(bands, cv2.CV_32F, f, f, borderType=cv2.BORDER_REPLICATE)
+    n = _raw_norms(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size))
+    return float(np.median(n[16:-16, 16:-16]))
+
+
+@njit(parallel=True, cache=True)
+def _raw_norms(cells, cell_size):
+    H, W, B = cells.shape
+    out = np.empty((H, W), dtype=np.float32)
+    for y in prange(H):
+        for x in range(W):
+            ss = 0.0
+            for ii in range(-1, 3):
+                yy = min(max(y + ii * cell_size, 0), H - 1)
+                for jj in range(-1, 3):
+                    xx = min(max(x + jj * cell_size, 0), W - 1)
+                    for b in range(B):
+                        ss += cells[yy, xx, b] * cells[yy, xx, b]
+            out[y, x] = np.sqrt(ss)
+    return out
+
+
+def contrast_floor(
+    image: np.ndarray,
+    cell_size: int,
+    presmooth_sigma: float,
+    noise_floor: float,
+    illumination_sigma: float = 0.0,
+    norm_eps: float = _NORM_EPS,
+) -> np.ndarray:
+    """Per-pixel regularizer ``eps`` of the descriptor normalization ``v / (|v| + eps)``.
+
+    ``eps = max(norm_eps, noise_floor * sigma_n(p) * k)``: ``k`` is the median raw descriptor
+    norm of unit white noise (``_unit_noise_norm``) and ``sigma_n(p)`` the noise std in the
+    domain the gradients are taken in. The noise is estimated once in the linear image
+    (``estimate_noise_sigma``, at least the uint8 quantization noise ``1 / (255 sqrt 12)``);
+    after ``illumination_normalize`` it is scaled by the log's derivative ``1 / (I(p) + offset)``
+    at the local mean intensity, because the log amplifies noise in dark regions. A descriptor
+    made of noise alone then has norm about ``1 / (1 + noise_floor)`` instead of 1.
+
+    Parameters
+    ----------
+    image : (H, W, C) float32 in [0, 1], linear (before illumination normalization).
+
+    Returns
+    -------
+    (H, W) float32.
+    """
+    img = image if image.ndim == 3 else image[:, :, None]
+    H, W = img.shape[:2]
+    if noise_floor <= 0:
+        return np.full((H, W), norm_eps, dtype=np.float32)
+    sig = max(estimate_noise_sigma(img), _QUANT_SIGMA)
+    k = noise_floor * _unit_noise_norm(int(cell_size), float(presmooth_sigma), img.shape[2])
+    if illumination_sigma > 0:
+        local = cv2.GaussianBlur(img.mean(axis=2), (0, 0), 2.0 * cell_size, borderType=cv2.BORDER_REFLECT)
+        eps = (k * sig) / (local + np.float32(_LOG_OFFSET))
+    else:
+        eps = np.full((H, W), k * sig, dtype=np.float32)
+    return np.maximum(eps, np.float32(norm_eps)).astype(np.float32)
+
+
 def dense_sift(
     image: np.ndarray,
     cell_size: int = 3,
     presmooth_sigma: float = 1.0,
     truncation: float = 0.2,
     norm_eps: float = _NORM_EPS,
+    noise_floor: float = 0.0,
+    illumination_sigma: float = 0.0,
 ) -> np.ndarray:
     """Dense SIFT: one descriptor per pixel.
 
@@ -136,7 +272,14 @@ def dense_sift(
     cell_size : side of one of the 4x4 spatial cells, pixels (original: 3).
     presmooth_sigma : sigma of the 7x7 Gaussian smoothing applied first (original: 1).
     truncation : clamp of the normalized descriptor entries (Lowe's 0.2).
-    norm_eps : regularizer of the normalization ``v / (|v| + norm_eps)`` (original: 0.01).
+    norm_eps : regularizer of the normalization ``v / (|v| + norm_eps)`` (original: 0.01); the
+        smallest value the contrast floor takes.
+    noise_floor : if > 0, the regularizer becomes ``max(norm_eps, noise_floor * sigma_n * k)``
+        (``contrast_floor``): descriptors of regions whose contrast is at the image's noise
+        level get small, not full-strength random, vectors. 0: the original's fixed 0.01.
+    illumination_sigma : if > 0, descriptors are computed on ``illumination_normalize(image,
+        illumination_sigma)`` (log-domain high-pass), invariant to smooth gain fields and tone
+        curves. 0: on the image itself (original).
 
     Returns
     -------
@@ -150,7 +293,11 @@ def dense_sift(
         )
     if cell_size < 1:
         raise InputError(f"dense_sift: received cell_size={cell_size}; expected an integer >= 1")
-    bands = orientation_bands(image, presmooth_sigma)
+    img = _to_float(image)
+    eps = contrast_floor(img, cell_size, presmooth_sigma, noise_floor, illumination_sigma, norm_eps)
+    if illumination_sigma > 0:
+        img = illumination_normalize(img, illumination_sigma)
+    bands = _bands_from_float(img, presmooth_sigma)
     f = _cell_filter(int(cell_size))
     cells = cv2.sepFilter2D(bands, cv2.CV_32F, f, f, borderType=cv2.BORDER_REPLICATE)
-    return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation), np.float32(norm_eps))
+    return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation), eps)

@@ -53,6 +53,8 @@ descriptors are normalized. Speed: about 1.4 s for 512x512 on 2 shared cores, no
 
 from __future__ import annotations
 
+from typing import Literal
+
 import cv2
 import numpy as np
 from numba import get_num_threads, njit, prange
@@ -77,6 +79,14 @@ class SiftFlowConfig(BaseModel):
     sift_truncation: float = Field(
         0.2, gt=0.0, le=1.0, description="Clamp of normalized descriptor entries before renormalization (Lowe: 0.2)."
     )
+    noise_floor: float = Field(
+        1.0, ge=0.0,
+        description="Contrast floor of the descriptor normalization in units of the image's estimated noise (dense_sift.contrast_floor); 0: the original's fixed 0.01.",
+    )
+    illumination_sigma: float = Field(
+        8.0, ge=0.0,
+        description="Sigma, pixels, of the log-domain high-pass that removes smooth gain fields before SIFT (dense_sift.illumination_normalize); 0: off (original).",
+    )
     n_levels: int = Field(
         4, ge=1, le=8, description="Pyramid levels (original: 4); fewer are used when the top would be too small."
     )
@@ -99,11 +109,24 @@ class SiftFlowConfig(BaseModel):
     top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
     n_top_iterations: int = Field(60, ge=1, description="BP iterations at the top level (original: 60).")
     n_iterations: int = Field(
-        30, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
+        10, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
+    )
+    iteration_schedule: Literal["coarse_heavy", "original"] = Field(
+        "coarse_heavy",
+        description="BP iterations of the non-top levels: 'coarse_heavy' = min(n_top_iterations, n_iterations * 2**level) (cheap coarse levels converge, the warm-started finest level only polishes); 'original' = linspace(n_iterations, 0.6 n_iterations).",
     )
     subpixel: bool = Field(True, description="Refine the integer flow to sub-pixel precision (not in the original).")
-    subpixel_iterations: int = Field(3, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
+    subpixel_iterations: int = Field(2, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
     subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
+    fill_smoothness: float = Field(
+        0.3, ge=0.0,
+        description="Weight lam of the quadratic smoothness of the final refinement (_smooth_fill): flat regions get the membrane interpolation of reliable flow; 0: off.",
+    )
+    fill_residual_scale: float = Field(
+        0.15, ge=0.0,
+        description="Scale rho0 of the Cauchy weight 1/(1+(rho/rho0)^2) of the refinement's data model, rho the normalized descriptor residual of the match; 0: unweighted.",
+    )
+    fill_iterations: int = Field(10, ge=0, description="Red-black Gauss-Seidel sweeps per level of the refinement's multigrid below the coarsest.")
     subpixel_max_shift: float = Field(
         1.0, gt=0.0, description="Largest change, pixels per component, the refinement may make to the integer flow."
     )
@@ -339,14 +362,15 @@ def _energy(D, Ru, Rv, cu, cv, lab_u, lab_v, active, s, d):
 
 @njit(parallel=True, cache=True, fastmath=True)
 def _gauss_newton_terms(s1, s2, fu, fv, active):
-    """Per-pixel normal-equation terms (H, W, 5) = (gx gx, gx gy, gy gy, gx r, gy r).
+    """Per-pixel normal-equation terms (H, W, 7) = (gx gx, gx gy, gy gy, gx r, gy r, r r, e)
+    with ``e = |s2(p + f)|^2 + |s1(p)|^2`` (for the normalized residual of ``_smooth_fill``).
 
     ``r = s2(p + f) - s1(p)`` with ``s2`` bilinearly interpolated (clamped at the border) and
     ``g`` the exact gradient of that interpolant, summed over the 128 channels (uint8/255 units).
     """
     H, W, C = s1.shape
     H2, W2 = s2.shape[0], s2.shape[1]
-    out = np.zeros((H, W, 5), dtype=np.float32)
+    out = np.zeros((H, W, 7), dtype=np.float32)
     for y in prange(H):
         for x in range(W):
             if not active[y, x]:
@@ -361,6 +385,7 @@ def _gauss_newton_terms(s1, s2, fu, fv, active):
             ay = py - y0
             a00, a01, a10, a11 = 0.0, 0.0, 0.0, 0.0
             b0, b1 = 0.0, 0.0
+            rr, ee = 0.0, 0.0
             for c in range(C):
                 c00 = np.float32(s2[y0, x0, c])
                 c10 = np.float32(s2[y0, x1, c])
@@ -377,13 +402,57 @@ def _gauss_newton_terms(s1, s2, fu, fv, active):
                 a11 += gy * gy
                 b0 += gx * r
                 b1 += gy * r
+                rr += r * r
+                ee += val * val + np.float32(s1[y, x, c]) * np.float32(s1[y, x, c])
             k = np.float32(1.0 / (255.0 * 255.0))
+            out[y, x, 5] = rr * k
+            out[y, x, 6] = ee * k
             out[y, x, 0] = a00 * k
             out[y, x, 1] = a01 * k
             out[y, x, 2] = a11 * k
             out[y, x, 3] = b0 * k
             out[y, x, 4] = b1 * k
     return out
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _smooth_sweep(fu, fv, a, b, c, gu, gv, active, lam, color):
+    """One red-black Gauss-Seidel half-sweep of the quadratic refinement (see ``_smooth_fill``):
+    per pixel, the 2x2 system ``(A_p + lam n_p I) f_p = A_p f0_p + lam sum_q f_q``."""
+    H, W = fu.shape
+    for y in prange(H):
+        for x in range((y + color) % 2, W, 2):
+            if not active[y, x]:
+                continue
+            n = 0
+            su = np.float32(0.0)
+            sv = np.float32(0.0)
+            if x > 0 and active[y, x - 1]:
+                n += 1
+                su += fu[y, x - 1]
+                sv += fv[y, x - 1]
+            if x + 1 < W and active[y, x + 1]:
+                n += 1
+                su += fu[y, x + 1]
+                sv += fv[y, x + 1]
+            if y > 0 and active[y - 1, x]:
+                n += 1
+                su += fu[y - 1, x]
+                sv += fv[y - 1, x]
+            if y + 1 < H and active[y + 1, x]:
+                n += 1
+                su += fu[y + 1, x]
+                sv += fv[y + 1, x]
+            m00 = a[y, x] + lam * n
+            m11 = c[y, x] + lam * n
+            m01 = b[y, x]
+            r0 = gu[y, x] + lam * su
+            r1 = gv[y, x] + lam * sv
+            det = m00 * m11 - m01 * m01
+            if det <= 1e-12:
+                continue
+            fu[y, x] = (m11 * r0 - m01 * r1) / det
+            fv[y, x] = (m00 * r1 - m01 * r0) / det
 
 
 # ---------------------------------------------------------------------------------------------
@@ -538,7 +607,9 @@ def _solve_level(s1, s2, active, cu, cv, r, eta, cfg: SiftFlowConfig, n_iter) ->
     if cfg.data_threshold is not None:
         t = np.float32(cfg.data_threshold)
     else:
-        vals = D[active].ravel()[::7]
+        # a strided sample of the window costs (no copy of D): the median is a robust statistic
+        idx = np.flatnonzero(active.ravel())
+        vals = D.reshape(-1, D.shape[2] * D.shape[3])[idx[:: max(1, idx.size // 20000)]].ravel()
         vals = vals[vals >= 0]
         t = np.float32(np.median(vals)) if vals.size else np.float32(1.0)
         t = max(t, np.float32(1e-3))
@@ -574,7 +645,75 @@ def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
         fv = np.clip(fv + dv, iv - lim, iv + lim)
     out = np.stack([fu, fv], axis=-1).astype(np.float32)
     out[~active] = 0.0
+    if cfg.fill_smoothness > 0:
+        terms = _gauss_newton_terms(s1, s2, fu, fv, active)
+        P = np.stack([cv2.boxFilter(terms[:, :, ch], -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+                      for ch in (0, 1, 2, 5, 6)], axis=-1)
+        A = P[:, :, :3]
+        if cfg.fill_residual_scale > 0:
+            # robust (Cauchy) weight of the quadratic data model from the normalized residual
+            # |s1 - s2(p+f)|^2 / (|s1|^2 + |s2|^2) pooled over the window: 0 for a perfect
+            # match, ~1 for unrelated descriptors (noise matched to noise)
+            rho = P[:, :, 3] / np.maximum(P[:, :, 4], np.float32(1e-6))
+            A = A * (1.0 / (1.0 + (rho / np.float32(cfg.fill_residual_scale)) ** 2))[:, :, None]
+        A = np.ascontiguousarray(A, dtype=np.float32)
+        A[~active] = 0.0
+        out = _smooth_fill(out, A, active, cfg.fill_smoothness, cfg.fill_iterations)
+        out[~active] = 0.0
     return out
+
+
+def _descriptors(image: np.ndarray, cfg: SiftFlowConfig) -> np.ndarray:
+    return dense_sift(image, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation,
+                      noise_floor=cfg.noise_floor, illumination_sigma=cfg.illumination_sigma)
+
+
+def _sum_pool(x: np.ndarray) -> np.ndarray:
+    H, W = x.shape[:2]
+    p = np.zeros((H + (H & 1), W + (W & 1)) + x.shape[2:], dtype=x.dtype)
+    p[:H, :W] = x
+    return p.reshape(p.shape[0] // 2, 2, p.shape[1] // 2, 2, *x.shape[2:]).sum(axis=(1, 3))
+
+
+def _smooth_fill(flow: np.ndarray, A: np.ndarray, active: np.ndarray, lam: float, n_iter: int) -> np.ndarray:
+    """Minimize ``sum_p (f_p - f0_p)^T A_p (f_p - f0_p) + lam sum_(p,q) |f_p - f_q|^2``.
+
+    ``f0`` (H, W, 2) is the refined SIFT Flow, ``A`` (H, W, 3) = (a, b, c) the pooled
+    Gauss-Newton Hessian of the descriptor data term at ``f0``: the local quadratic model of
+    how well the descriptors pin each flow component. Where descriptors carry structure
+    (``A`` large) the flow stays; along an edge only the normal component is pinned; in flat
+    regions (``A`` ~ 0, e.g. below the noise floor) the flow becomes the membrane
+    (harmonic) interpolation of the surrounding reliable flow instead of the piecewise-constant
+    fill of truncated L1 smoothness. Solved by cascadic multigrid: red-black Gauss-Seidel from
+    the coarsest sum-pooled problem (the Dirichlet energy is scale invariant in 2-D, so ``lam``
+    is the same at every level) down to full resolution.
+    """
+    levels = [(A.astype(np.float32), (A[..., 0] * flow[..., 0] + A[..., 1] * flow[..., 1]).astype(np.float32),
+               (A[..., 1] * flow[..., 0] + A[..., 2] * flow[..., 1]).astype(np.float32), active)]
+    while min(levels[-1][0].shape[:2]) > 16:
+        a, gu, gv, m = levels[-1]
+        levels.append((_sum_pool(a), _sum_pool(gu), _sum_pool(gv), _downsample_mask(m)))
+    f = None
+    lam = np.float32(lam)
+    for k in range(len(levels) - 1, -1, -1):
+        a, gu, gv, m = levels[k]
+        H, W = a.shape[:2]
+        if f is None:
+            f = np.zeros((H, W, 2), dtype=np.float32)
+            a0 = a[..., 0] + a[..., 2]
+            f[..., 0] = np.float32(gu.sum() / max(float(a0.sum()), 1e-6)) if a0.sum() > 0 else 0.0
+            iters = 4 * max(H, W)
+        else:
+            f = cv2.resize(f, (W, H), interpolation=cv2.INTER_LINEAR)
+            iters = n_iter
+        fu = np.ascontiguousarray(f[..., 0])
+        fv = np.ascontiguousarray(f[..., 1])
+        aa, bb, cc = (np.ascontiguousarray(a[..., i]) for i in range(3))
+        for _ in range(iters):
+            _smooth_sweep(fu, fv, aa, bb, cc, gu, gv, m, lam, 0)
+            _smooth_sweep(fu, fv, aa, bb, cc, gu, gv, m, lam, 1)
+        f = np.stack([fu, fv], axis=-1)
+    return f
 
 
 def _as_image(name: str, a) -> np.ndarray:
@@ -644,8 +783,8 @@ def sift_flow(
         an all-False mask, or a config that is not a ``SiftFlowConfig``.
     """
     source, target, mask, cfg = _validate(source, target, mask, config)
-    s1 = dense_sift(source, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation)
-    s2 = dense_sift(target, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation)
+    s1 = _descriptors(source, cfg)
+    s2 = _descriptors(target, cfg)
 
     pyr = [(s1, s2, mask)]
     while len(pyr) < cfg.n_levels:
@@ -654,7 +793,10 @@ def sift_flow(
             break
         pyr.append((_downsample_sift(a), _downsample_sift(b), _downsample_mask(m)))
     n = len(pyr)
-    iters = np.rint(np.linspace(cfg.n_iterations, cfg.n_iterations * 0.6, max(n, 1))).astype(int)
+    if cfg.iteration_schedule == "original":
+        iters = np.rint(np.linspace(cfg.n_iterations, cfg.n_iterations * 0.6, max(n, 1))).astype(int)
+    else:  # "coarse_heavy": a level costs 4x less than the one below it, so iterate more there
+        iters = [min(cfg.n_top_iterations, cfg.n_iterations * 2**lv) for lv in range(n)]
 
     flow = None
     for level in range(n - 1, -1, -1):

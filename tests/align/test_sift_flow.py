@@ -326,7 +326,8 @@ def test_bad_inputs_raise_input_error():
 def test_config_defaults_frozen_documented():
     cfg = SiftFlowConfig()
     assert (cfg.alpha, cfg.d, cfg.eta, cfg.n_levels, cfg.wsize, cfg.top_wsize) == (2.0, 40.0, 0.005, 4, 2, 10)
-    assert (cfg.n_top_iterations, cfg.n_iterations, cfg.cell_size) == (60, 30, 3)
+    assert (cfg.n_top_iterations, cfg.n_iterations, cfg.cell_size) == (60, 10, 3)
+    assert cfg.iteration_schedule == "coarse_heavy" and cfg.noise_floor > 0 and cfg.illumination_sigma > 0
     with pytest.raises(Exception):
         cfg.alpha = 3.0  # frozen
     for name, field in SiftFlowConfig.model_fields.items():
