@@ -61,15 +61,16 @@ class SelectConfig(BaseModel):
         "benchmarks/bench_select.py, section 'real').",
     )
     percentile: float = Field(
-        10.0,
+        20.0,
         gt=0.0,
         lt=100.0,
         description="t of the image score: s'(I) is the t-th percentile of p(v, c(v, I)) over "
-        "the reliably seen vertices of I. The paper uses t = 20; a region of changed content "
-        "that covers fewer than t % of a view's vertices does not move the t-th percentile, and "
-        "on rendered candidates with 15 % of the object changed the region holds 3-27 % of the "
-        "vertices, so the default is t = 10 (measured: ROC AUC of corrupted vs clean views "
-        "0.84 at t = 10, 0.76 at t = 20; benchmarks/bench_select.py).",
+        "the reliably seen vertices of I; the paper's t = 20. A region of changed content "
+        "that covers fewer than t % of a view's vertices barely moves the t-th percentile: on "
+        "the synthetic candidates (15 % of the object changed, 3-27 % of a view's vertices) "
+        "t = 10 separated corrupted from clean views better (ROC AUC 0.84 against 0.76 at "
+        "t = 20; benchmarks/bench_select.py). That is measured on our own perturbation, so the "
+        "default stays the paper's value.",
     )
     score_domain: Literal["log", "density"] = Field(
         "log",

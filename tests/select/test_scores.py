@@ -223,8 +223,8 @@ def test_selection_inputs_shapes():
 
 def test_config_frozen_and_documented():
     cfg = SelectConfig()
-    # t = 10, not the paper's 20: see SelectConfig.percentile (a 15 % region must move it)
-    assert cfg.percentile == 10 and cfg.solver == "SCS" and cfg.score_domain == "log"
+    # the paper's t = 20 (SelectConfig.percentile documents the t = 10 measurement)
+    assert cfg.percentile == 20 and cfg.solver == "SCS" and cfg.score_domain == "log"
     with pytest.raises(ValidationError):
         cfg.lam = 2.0
     with pytest.raises(ValidationError):
