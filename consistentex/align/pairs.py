@@ -12,7 +12,9 @@ Conventions (the one of :func:`consistentex.correspond.correspondence` and of
 
 * ``g = correspondence(mesh, gb, cams, i, j)[0]`` gives, for every pixel ``p`` of view ``i``,
   the sub-pixel position ``g(p)`` in view ``j`` that sees the same surface point;
-* ``warped_j(p) = images[j](g(p))`` (bilinear) is view ``j`` brought into view ``i``'s frame;
+* ``warped_j(p) = images[j](g(p))`` (bilinear) is view ``j`` brought into view ``i``'s frame
+  (where the overlap samples j's foreground; elsewhere on view i's object the nearest such
+  pixel, on view i's background view i's own pixels: see :func:`warp_to_view`);
 * ``f_ij = sift_flow(images[i], warped_j, mask=mask_i)``, so **view i's pixel p matches
   warped_j at p + f_ij(p)**, that is view ``j``'s pixel ``g(p + f_ij(p))``. ``f_ij(p) = 0``
   means the geometry alone aligns the pair at ``p``;
@@ -150,14 +152,20 @@ def pair_mask(overlap: np.ndarray, coords: np.ndarray, mask_i: np.ndarray, mask_
     return m
 
 
-def warp_to_view(image_j: np.ndarray, coords: np.ndarray, valid: np.ndarray, fill: np.ndarray) -> np.ndarray:
+def warp_to_view(image_j: np.ndarray, coords: np.ndarray, valid: np.ndarray, fill: np.ndarray,
+                 extend: np.ndarray | None = None) -> np.ndarray:
     """View j resampled into view i's frame: ``out(p) = image_j(coords(p))`` where ``valid``.
 
     Parameters
     ----------
     image_j : (H', W', 3) uint8 sRGB; coords : (H, W, 2) float32 (x, y) in view j;
-    valid : (H, W) bool, where the warp is used; fill : (H, W, 3) uint8, the rest (view i's own
-        pixels, so that descriptors straddling the mask border see the same context in both).
+    valid : (H, W) bool, where the warp is used;
+    fill : (H, W, 3) uint8 sRGB, the other pixels (view i's own: its background, so that both
+        images show the same silhouette edge to descriptors straddling it);
+    extend : (H, W) bool or None. Pixels outside ``valid`` (view i's object outside the
+        overlap) that take the nearest valid warped pixel instead of ``fill``: descriptors near
+        the overlap border then see warped-j-like context rather than view i's own content,
+        which would pull the flow there towards 0.
 
     Returns
     -------
@@ -166,7 +174,14 @@ def warp_to_view(image_j: np.ndarray, coords: np.ndarray, valid: np.ndarray, fil
     mx = np.ascontiguousarray(coords[..., 0], dtype=np.float32)
     my = np.ascontiguousarray(coords[..., 1], dtype=np.float32)
     w = cv2.remap(np.ascontiguousarray(image_j), mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.where(valid[..., None], w.reshape(fill.shape), fill)
+    w = w.reshape(fill.shape)
+    out = np.where(valid[..., None], w, fill)
+    if extend is not None and valid.any():
+        grow = extend & ~valid
+        if grow.any():
+            _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
+            out[grow] = w[iy[grow], ix[grow]]
+    return out
 
 
 def _check(gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int, focus_i, focus_j) -> np.ndarray:
@@ -195,7 +210,7 @@ def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px) -> tuple[np.
     if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
         return np.zeros((H, W, 2), np.float32), m
     use = overlap & _sample_mask(_erode(gb.mask[b], 1), coords)
-    warped = warp_to_view(images[b], coords, use, images[a])
+    warped = warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
     return sift_flow(images[a], warped, mask=m, config=config), m
 
 
