@@ -49,6 +49,10 @@ _EXPORTS = {
     "masked_psnr": "metrics",
     "masked_ssim": "metrics",
     "seam_error": "metrics",
+    "sift_flow": "align.sift_flow",
+    "SiftFlowConfig": "align.sift_flow",
+    "pair_flow": "align.pairs",
+    "overlapping_pairs": "align.pairs",
     "RunConfig": "config",
     "load_config": "config",
 }
