@@ -31,13 +31,34 @@ import skimage.data
 from consistentex.align.sift_flow import SiftFlowConfig, sift_flow
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sift_flow.json"
-MUG = Path("/work/shared/data/meshes/mug/mug.png")
+MESHES = Path("/work/shared/data/meshes")
+MUG = MESHES / "mug/mug.png"
 AMP = 15.0
+# images the method was developed on ("tuned") and images it never saw during development
+TUNED = ["astronaut", "coffee", "chelsea", "rocket", "mug"]
+HELD_OUT = ["camera", "immunohistochemistry", "hubble_deep_field", "retina", "coins",
+            "duck_texture", "fuze_uv", "bell_pepper"]
+HELD_OUT_SEEDS = [201, 202]  # fields and perturbation seeds never used during development
+_FILES = {"mug": MUG, "fuze_uv": MESHES / "fuze/fuze uv.jpg",
+          "bell_pepper": MESHES / "bell_pepper/bell_pepper_no_stem_color.png"}
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def load_photo(name: str, size: int) -> np.ndarray:
-    if name == "mug":
-        img = cv2.cvtColor(cv2.imread(str(MUG), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    if name in _FILES:
+        img = _read_rgb(_FILES[name])
+    elif name == "duck_texture":
+        import trimesh  # the duck's texture is embedded in the GLB
+
+        scene = trimesh.load(MESHES / "duck/Duck.glb")
+        geom = next(iter(scene.geometry.values()))
+        img = np.asarray(geom.visual.material.baseColorTexture.convert("RGB"))
     else:
         img = getattr(skimage.data, name)()
     if img.ndim == 2:
@@ -136,6 +157,8 @@ def run_accuracy(images, size, seeds):
 
 
 def summarize(rows):
+    """Per condition and method: mean EPE over all valid pixels (headline) and over textured
+    ("informative") pixels; 'appearance_change' pools the four non-clean conditions."""
     table = {}
     for cond in CONDITIONS + ["appearance_change"]:
         table[cond] = {}
@@ -170,32 +193,49 @@ def run_speed(n_runs):
     return out
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer images and seeds, smaller images")
-    args = ap.parse_args()
-    if args.quick:
-        images, size, seeds, n_runs = ["astronaut", "rocket"], 192, [0], 2
-    else:
-        images, size, seeds, n_runs = ["astronaut", "coffee", "chelsea", "rocket", "mug"], 256, [0, 1], 5
-    print(f"accuracy: {len(images)} images x {len(seeds)} fields (<= {AMP} px) x {len(CONDITIONS)} conditions, {size}x{size}")
-    rows = run_accuracy(images, size, seeds)
-    table, per_image = summarize(rows)
-    print("\nmean EPE (px) over valid pixels [informative pixels]")
+def print_table(title, table):
+    print(f"\n{title}: mean EPE (px) over valid pixels [textured pixels]; * = best")
     print(f"{'condition':18s}" + "".join(f"{m:>20s}" for m in METHODS))
     for cond, d in table.items():
         best = min(d, key=lambda m: d[m]["epe"])
         print(f"{cond:18s}" + "".join(
             f"{d[m]['epe']:>11.3f}{'*' if m == best else ' '}[{d[m]['epe_informative']:5.2f}]" for m in METHODS))
+
+
+def _most_accurate(table):
+    return bool(min(table["appearance_change"], key=lambda m: table["appearance_change"][m]["epe"]) == "sift_flow")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer images and seeds, smaller images")
+    args = ap.parse_args()
+    if args.quick:
+        images, held, size, seeds, held_seeds, n_runs = ["astronaut", "rocket"], ["camera", "fuze_uv"], 192, [0], [201], 2
+    else:
+        images, held, size, seeds, held_seeds, n_runs = TUNED, HELD_OUT, 256, [0, 1], HELD_OUT_SEEDS, 3
+    print(f"accuracy (tuned): {len(images)} images x {len(seeds)} fields (<= {AMP} px) x {len(CONDITIONS)} conditions, {size}x{size}")
+    rows = run_accuracy(images, size, seeds)
+    table, per_image = summarize(rows)
+    print(f"accuracy (held out): {len(held)} images x seeds {held_seeds}")
+    rows_h = run_accuracy(held, size, held_seeds)
+    table_h, per_image_h = summarize(rows_h)
+    print_table("tuned images", table)
+    print_table("held-out images", table_h)
     print("\nspeed: one 512x512 pair")
+    load_before = os.getloadavg()
     speed = run_speed(n_runs)
     result = dict(
         benchmark="sift_flow", quick=args.quick, size=size, max_displacement_px=AMP, images=images, seeds=seeds,
-        conditions=CONDITIONS, config=SiftFlowConfig().model_dump(), table=table, per_image=per_image, rows=rows,
+        conditions=CONDITIONS, config=SiftFlowConfig().model_dump(),
+        epe_note="epe: mean over all valid pixels (headline); epe_informative: pixels within 4 px of a Sobel edge > 20",
+        table=table, per_image=per_image, rows=rows,
+        held_out=dict(images=held, seeds=held_seeds, table=table_h, per_image=per_image_h, rows=rows_h,
+                      sift_flow_most_accurate_under_appearance_change=_most_accurate(table_h)),
         speed_512=speed, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
-                                      numba_threads=os.environ.get("NUMBA_NUM_THREADS")),
-        sift_flow_most_accurate_under_appearance_change=bool(
-            min(table["appearance_change"], key=lambda m: table["appearance_change"][m]["epe"]) == "sift_flow"),
+                                      numba_threads=os.environ.get("NUMBA_NUM_THREADS"),
+                                      loadavg_before_speed=load_before, loadavg_after_speed=os.getloadavg()),
+        sift_flow_most_accurate_under_appearance_change=_most_accurate(table),
     )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS.with_suffix(".json.tmp")

@@ -82,19 +82,43 @@ def _bands_from_float(img: np.ndarray, presmooth_sigma: float) -> np.ndarray:
     dy = cv2.filter2D(img, cv2.CV_32F, _SOBEL_Y, borderType=cv2.BORDER_REPLICATE)
     if dx.ndim == 2:
         dx, dy = dx[:, :, None], dy[:, :, None]
-    mag_c = np.sqrt(dx * dx + dy * dy)
-    best = np.argmax(mag_c, axis=2)[:, :, None]  # first channel wins ties, as in the original
-    gx = np.take_along_axis(dx, best, axis=2)[:, :, 0]
-    gy = np.take_along_axis(dy, best, axis=2)[:, :, 0]
-    mag = np.take_along_axis(mag_c, best, axis=2)[:, :, 0]
-    safe = np.where(mag > 0, mag, 1.0).astype(np.float32)
-    nx, ny = gx / safe, gy / safe
-    theta = 2.0 * np.pi / N_BINS
-    bands = np.empty(img.shape[:2] + (N_BINS,), dtype=np.float32)
-    for k in range(N_BINS):
-        r = np.maximum(nx * np.float32(np.cos(theta * k)) + ny * np.float32(np.sin(theta * k)), 0)
-        bands[:, :, k] = r**_ORIENTATION_POWER * mag
-    return bands
+    return _bands_kernel(np.ascontiguousarray(dx, dtype=np.float32), np.ascontiguousarray(dy, dtype=np.float32),
+                         _BAND_COS, _BAND_SIN)
+
+
+_BAND_COS = np.cos(2.0 * np.pi / N_BINS * np.arange(N_BINS)).astype(np.float32)
+_BAND_SIN = np.sin(2.0 * np.pi / N_BINS * np.arange(N_BINS)).astype(np.float32)
+
+
+@njit(parallel=True, cache=True)
+def _bands_kernel(dx, dy, bcos, bsin):
+    """Per pixel: the channel of largest gradient magnitude (first wins ties, as in the
+    original), then band k = max(cos(theta - theta_k), 0) ** 9 * |grad|."""
+    H, W, C = dx.shape
+    B = bcos.shape[0]
+    out = np.empty((H, W, B), dtype=np.float32)
+    for y in prange(H):
+        for x in range(W):
+            best = np.float32(-1.0)
+            gx = np.float32(0.0)
+            gy = np.float32(0.0)
+            for c in range(C):
+                m = np.sqrt(dx[y, x, c] * dx[y, x, c] + dy[y, x, c] * dy[y, x, c])
+                if m > best:
+                    best = m
+                    gx = dx[y, x, c]
+                    gy = dy[y, x, c]
+            safe = best if best > 0 else np.float32(1.0)
+            nx = gx / safe
+            ny = gy / safe
+            for k in range(B):
+                r = nx * bcos[k] + ny * bsin[k]
+                if r < 0:
+                    r = np.float32(0.0)
+                r2 = r * r
+                r4 = r2 * r2
+                out[y, x, k] = r4 * r4 * r * best
+    return out
 
 
 @njit(parallel=True, cache=True)
@@ -263,6 +287,7 @@ def dense_sift(
     norm_eps: float = _NORM_EPS,
     noise_floor: float = 0.0,
     illumination_sigma: float = 0.0,
+    relative_floor: float = 0.0,
 ) -> np.ndarray:
     """Dense SIFT: one descriptor per pixel.
 
@@ -280,6 +305,10 @@ def dense_sift(
     illumination_sigma : if > 0, descriptors are computed on ``illumination_normalize(image,
         illumination_sigma)`` (log-domain high-pass), invariant to smooth gain fields and tone
         curves. 0: on the image itself (original).
+    relative_floor : if > 0, the regularizer is at least ``relative_floor`` times the 90th
+        percentile of the image's raw descriptor norms (a contrast floor relative to the
+        image's own structure; invariant to global gain and, after ``illumination_normalize``,
+        to gamma). 0: off.
 
     Returns
     -------
@@ -300,4 +329,12 @@ def dense_sift(
     bands = _bands_from_float(img, presmooth_sigma)
     f = _cell_filter(int(cell_size))
     cells = cv2.sepFilter2D(bands, cv2.CV_32F, f, f, borderType=cv2.BORDER_REPLICATE)
+    cells = np.ascontiguousarray(cells, dtype=np.float32)
+    if relative_floor > 0:
+        # contrast relative to the image's own strong structure (its 90th-percentile descriptor
+        # norm): weak smooth structure, such as the halo the high-pass leaves in flat regions
+        # next to edges or a residual of the gain field, gives weak descriptors
+        norms = _raw_norms(cells, int(cell_size))
+        ref = float(np.percentile(norms[:: 3, :: 3], 90.0))
+        eps = np.maximum(eps, np.float32(relative_floor * ref))
     return _assemble(np.ascontiguousarray(cells, dtype=np.float32), int(cell_size), np.float32(truncation), eps)

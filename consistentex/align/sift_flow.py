@@ -83,6 +83,10 @@ class SiftFlowConfig(BaseModel):
         1.0, ge=0.0,
         description="Contrast floor of the descriptor normalization in units of the image's estimated noise (dense_sift.contrast_floor); 0: the original's fixed 0.01.",
     )
+    relative_floor: float = Field(
+        0.0, ge=0.0, lt=1.0,
+        description="Contrast floor of the descriptor normalization relative to the image's 90th-percentile descriptor norm (dense_sift); 0: off.",
+    )
     illumination_sigma: float = Field(
         8.0, ge=0.0,
         description="Sigma, pixels, of the log-domain high-pass that removes smooth gain fields before SIFT (dense_sift.illumination_normalize); 0: off (original).",
@@ -107,9 +111,9 @@ class SiftFlowConfig(BaseModel):
     )
     wsize: int = Field(2, ge=1, description="Search radius around the upsampled coarse flow at lower levels, pixels (original: 2).")
     top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
-    n_top_iterations: int = Field(60, ge=1, description="BP iterations at the top level (original: 60).")
+    n_top_iterations: int = Field(40, ge=1, description="BP iterations at the top level (original: 60; measured: no change in EPE from 40 to 60).")
     n_iterations: int = Field(
-        10, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
+        8, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
     )
     iteration_schedule: Literal["coarse_heavy", "original"] = Field(
         "coarse_heavy",
@@ -119,12 +123,16 @@ class SiftFlowConfig(BaseModel):
     subpixel_iterations: int = Field(2, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
     subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
     fill_smoothness: float = Field(
-        0.3, ge=0.0,
+        1.0, ge=0.0,
         description="Weight lam of the quadratic smoothness of the final refinement (_smooth_fill): flat regions get the membrane interpolation of reliable flow; 0: off.",
     )
     fill_residual_scale: float = Field(
         0.15, ge=0.0,
         description="Scale rho0 of the Cauchy weight 1/(1+(rho/rho0)^2) of the refinement's data model, rho the normalized descriptor residual of the match; 0: unweighted.",
+    )
+    fill_confidence_floor: float = Field(
+        1.0, ge=0.0,
+        description="Soft threshold of the trace of the refinement's data curvature (pooled descriptor-gradient energy, normalized-descriptor units): weaker curvature counts as no data; 0: off.",
     )
     fill_iterations: int = Field(10, ge=0, description="Red-black Gauss-Seidel sweeps per level of the refinement's multigrid below the coarsest.")
     subpixel_max_shift: float = Field(
@@ -628,10 +636,11 @@ def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
     iu, iv = fu.copy(), fv.copy()
     k = 2 * cfg.subpixel_radius + 1
     lim = np.float32(cfg.subpixel_max_shift)
+    terms = None
     for _ in range(cfg.subpixel_iterations):
         terms = _gauss_newton_terms(s1, s2, fu, fv, active)
         if k > 1:
-            for ch in range(5):
+            for ch in range(7):
                 terms[:, :, ch] = cv2.boxFilter(terms[:, :, ch], -1, (k, k), normalize=False,
                                                 borderType=cv2.BORDER_CONSTANT)
         a, b, c, e, f = (terms[:, :, i] for i in range(5))
@@ -646,9 +655,14 @@ def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
     out = np.stack([fu, fv], axis=-1).astype(np.float32)
     out[~active] = 0.0
     if cfg.fill_smoothness > 0:
-        terms = _gauss_newton_terms(s1, s2, fu, fv, active)
-        P = np.stack([cv2.boxFilter(terms[:, :, ch], -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-                      for ch in (0, 1, 2, 5, 6)], axis=-1)
+        if terms is None:  # no Gauss-Newton step ran: the model at the integer flow
+            terms = _gauss_newton_terms(s1, s2, fu, fv, active)
+            if k > 1:
+                for ch in range(7):
+                    terms[:, :, ch] = cv2.boxFilter(terms[:, :, ch], -1, (k, k), normalize=False,
+                                                    borderType=cv2.BORDER_CONSTANT)
+        # the pooled model of the last step (at the flow before its update, <= 1 px away)
+        P = terms[:, :, [0, 1, 2, 5, 6]]
         A = P[:, :, :3]
         if cfg.fill_residual_scale > 0:
             # robust (Cauchy) weight of the quadratic data model from the normalized residual
@@ -656,6 +670,13 @@ def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
             # match, ~1 for unrelated descriptors (noise matched to noise)
             rho = P[:, :, 3] / np.maximum(P[:, :, 4], np.float32(1e-6))
             A = A * (1.0 / (1.0 + (rho / np.float32(cfg.fill_residual_scale)) ** 2))[:, :, None]
+        if cfg.fill_confidence_floor > 0:
+            # soft-threshold the curvature: below the floor the data term is treated as absent.
+            # In 2-D the membrane's energy is scale invariant while a weak data term's anchoring
+            # grows with the area of a flat region, so weak curvature must be exactly 0 there.
+            tr = A[:, :, 0] + A[:, :, 2]
+            shrink = np.maximum(tr - np.float32(cfg.fill_confidence_floor), 0) / np.maximum(tr, np.float32(1e-12))
+            A = A * shrink[:, :, None]
         A = np.ascontiguousarray(A, dtype=np.float32)
         A[~active] = 0.0
         out = _smooth_fill(out, A, active, cfg.fill_smoothness, cfg.fill_iterations)
@@ -665,7 +686,8 @@ def _refine_subpixel(s1, s2, flow, active, cfg: SiftFlowConfig) -> np.ndarray:
 
 def _descriptors(image: np.ndarray, cfg: SiftFlowConfig) -> np.ndarray:
     return dense_sift(image, cfg.cell_size, cfg.presmooth_sigma, cfg.sift_truncation,
-                      noise_floor=cfg.noise_floor, illumination_sigma=cfg.illumination_sigma)
+                      noise_floor=cfg.noise_floor, illumination_sigma=cfg.illumination_sigma,
+                      relative_floor=cfg.relative_floor)
 
 
 def _sum_pool(x: np.ndarray) -> np.ndarray:

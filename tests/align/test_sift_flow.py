@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import skimage.data
 
-from consistentex.align.dense_sift import _cell_filter, dense_sift
+from consistentex.align.dense_sift import (
+    _cell_filter,
+    contrast_floor,
+    dense_sift,
+    estimate_noise_sigma,
+    illumination_normalize,
+)
 from consistentex.align.sift_flow import (
     SiftFlowConfig,
     _dual_layer_bp,
@@ -217,6 +223,90 @@ def test_dense_sift_gain_invariance_and_constant_image():
     assert not const.any()
 
 
+def test_noise_estimate_matches_known_sigma():
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(_photo("chelsea", 128).astype(np.float32) / 255.0, (0, 0), 2.0)
+    for sigma in (0.01, 0.03):
+        noisy = base + rng.normal(0, sigma, base.shape).astype(np.float32)
+        assert estimate_noise_sigma(noisy) == pytest.approx(sigma, rel=0.2)
+
+
+def test_noise_floor_makes_noise_descriptors_small():
+    """Low-amplitude noise on a flat image: with the original fixed regularizer (0.01) the
+    descriptors are full-strength random vectors (norm ~1); with the noise-relative floor they
+    shrink to about 1 / (1 + noise_floor), while a real edge keeps a full-strength descriptor."""
+    rng = np.random.default_rng(0)
+    img = np.full((64, 64, 3), 0.5, np.float32) + rng.normal(0, 0.01, (64, 64, 3)).astype(np.float32)
+    u8 = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
+    norm = lambda d: np.linalg.norm(d.astype(np.float32), axis=-1) / 255.0  # noqa: E731
+    plain = norm(dense_sift(u8))
+    floored = norm(dense_sift(u8, noise_floor=3.0))
+    assert np.median(plain) > 0.9
+    assert np.median(floored) < 0.4
+    edge = u8.copy()
+    edge[:, 32:] = np.clip(edge[:, 32:].astype(np.int32) + 80, 0, 255).astype(np.uint8)
+    assert norm(dense_sift(edge, noise_floor=3.0))[32, 30:34].min() > 0.8
+
+
+def test_contrast_floor_scales_with_noise_and_dark_regions():
+    rng = np.random.default_rng(1)
+    flat = np.full((48, 48, 3), 0.5, np.float32)
+    lo = contrast_floor(flat + rng.normal(0, 0.01, flat.shape).astype(np.float32), 3, 1.0, 1.0)
+    hi = contrast_floor(flat + rng.normal(0, 0.04, flat.shape).astype(np.float32), 3, 1.0, 1.0)
+    assert hi.mean() == pytest.approx(4 * lo.mean(), rel=0.25)
+    ramp = np.repeat(np.linspace(0.05, 0.95, 48, dtype=np.float32)[None, :, None], 48, 0).repeat(3, 2)
+    eps = contrast_floor(ramp, 3, 1.0, 1.0, illumination_sigma=8.0)
+    assert eps[:, 5].mean() > 3 * eps[:, 42].mean()  # the log amplifies noise in the dark
+    assert np.all(contrast_floor(flat, 3, 1.0, 0.0) == np.float32(0.01))  # off: the original
+
+
+def test_illumination_normalize_removes_smooth_gain_and_gamma():
+    img = _photo("coffee", 128).astype(np.float32) / 255.0
+    yy, xx = np.mgrid[:128, :128].astype(np.float32)
+    gain = (0.6 + 0.8 * (xx / 127.0)) * (1.1 - 0.3 * np.cos(yy / 40.0))  # smooth, 0.56..1.54
+    changed = np.clip(img * gain[..., None], 0, 1)
+    a, b = illumination_normalize(img, 8.0), illumination_normalize(changed, 8.0)
+    unsat = (changed < 0.98).all(axis=-1) & (img > 0.05).all(axis=-1)
+    inner = np.zeros_like(unsat)
+    inner[16:-16, 16:-16] = True
+    d_gain = np.abs(a - b)[unsat & inner].mean()
+    assert d_gain < 0.2 * np.abs(a)[unsat & inner].mean()
+    # descriptors on the normalized images agree where the raw images' descriptors do not
+    s0, s1 = (dense_sift((x * 255 + 0.5).astype(np.uint8), illumination_sigma=8.0).astype(np.float32)
+              for x in (img, changed))
+    r0, r1 = (dense_sift((x * 255 + 0.5).astype(np.uint8)).astype(np.float32) for x in (img, changed))
+    m = unsat & inner
+    assert np.abs(s0 - s1)[m].mean() < np.abs(r0 - r1)[m].mean()
+    assert not illumination_normalize(np.full((16, 16, 3), 0.4, np.float32), 8.0).any()
+
+
+def test_flat_region_filled_smoothly_under_noise_and_gain():
+    """The two failure modes of the original on flat regions: noise in the target and a smooth
+    gain field over a flat area. A textured frame around a flat centre; the flow in the centre
+    must be interpolated from the frame (the field is smooth), not drift."""
+    rng = np.random.default_rng(5)
+    tex = _photo("astronaut").astype(np.float32)
+    target = tex.copy()
+    target[32:96, 32:96] = target[32:96, 32:96].mean(axis=(0, 1))
+    target = cv2.GaussianBlur(target, (0, 0), 0.7).astype(np.uint8)
+    gt = _smooth_field(N, N, 6, 11)
+    source, valid = _warp_pair(target, gt)
+    yy, xx = np.mgrid[:N, :N].astype(np.float32)
+    gain = 0.75 + 0.5 * xx / (N - 1)
+    changed = np.clip(target.astype(np.float32) * gain[..., None] + rng.normal(0, 6, target.shape), 0, 255).astype(np.uint8)
+    flow = sift_flow(source, changed)
+    original = SiftFlowConfig(noise_floor=0, illumination_sigma=0, fill_smoothness=0)
+    flow0 = sift_flow(source, changed, config=original)
+    centre = np.zeros((N, N), bool)
+    centre[40:88, 40:88] = True
+    assert np.isfinite(flow).all()
+    # interpolating this field over the 48x48 hole has an inherent error of ~2.6 px (measured:
+    # DeepFlow 3.2, the membrane fill from the exact flow around the hole 2.6-3.8)
+    e, e0 = _epe(flow, gt, valid & centre), _epe(flow0, gt, valid & centre)
+    assert e < 3.2 and e < 0.8 * e0, (e, e0)
+    assert _epe(flow, gt, valid) < 0.9
+
+
 # ---------------------------------------------------------------------------------------------
 # dual-layer BP against brute-force enumeration
 # ---------------------------------------------------------------------------------------------
@@ -326,7 +416,7 @@ def test_bad_inputs_raise_input_error():
 def test_config_defaults_frozen_documented():
     cfg = SiftFlowConfig()
     assert (cfg.alpha, cfg.d, cfg.eta, cfg.n_levels, cfg.wsize, cfg.top_wsize) == (2.0, 40.0, 0.005, 4, 2, 10)
-    assert (cfg.n_top_iterations, cfg.n_iterations, cfg.cell_size) == (60, 10, 3)
+    assert (cfg.n_top_iterations, cfg.n_iterations, cfg.cell_size) == (40, 8, 3)
     assert cfg.iteration_schedule == "coarse_heavy" and cfg.noise_floor > 0 and cfg.illumination_sigma > 0
     with pytest.raises(Exception):
         cfg.alpha = 3.0  # frozen
