@@ -40,7 +40,7 @@ def run(args: list[str], out: Path) -> dict:
     peak_kb = int(r.stderr.strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
     row = {"wall_seconds": round(wall, 2), "peak_rss_mb": round(peak_kb / 1024, 1), "stage_seconds": m["timings_s"],
-           "prefect_and_startup_seconds": round(wall - sum(m["timings_s"].values()), 2),
+           "outside_stages_seconds": round(wall - sum(m["timings_s"].values()), 2),  # imports, Prefect server, mesh load, report
            "psnr": m.get("psnr"), "ssim": m.get("ssim"), "seam_error": m.get("seam_error", {}).get("seam"),
            "coverage": m["coverage"]}
     print(f"  {out.name:<14s} wall {wall:6.1f} s  peak {row['peak_rss_mb']:7.0f} MB  "

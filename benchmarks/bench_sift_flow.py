@@ -7,9 +7,16 @@ random low-frequency displacement fields of up to ``AMP`` px with the exact cons
 ``source(x) = target(x + f(x))`` (``cv2.remap``), so ``f`` is the ground-truth flow in the
 source->target convention ``flow[y, x] = (dx, dy)``. The target then gets an appearance change
 (none; smooth gain field + tone curve; blur + noise; permuted colour channels; all of them).
-Mean endpoint error (EPE) over pixels whose match lies inside the image; the JSON also holds
-the EPE restricted to "informative" pixels (near image structure). The OpenCV methods run on
-grayscale ``(source, target)`` and return flow in the same convention.
+Mean endpoint error (EPE) over all pixels whose match lies inside the image (the headline);
+the JSON also holds the EPE restricted to "informative" (textured) pixels, near image
+structure. The OpenCV methods (DIS medium preset, Farneback, DeepFlow with
+``cv2.optflow.createOptFlow_DeepFlow`` defaults) run on the grayscale ``(source, target)`` and
+return flow in the same convention; SIFT Flow gets the colour images.
+
+Two image sets: ``TUNED`` (the images the method was developed on, seeds 0 and 1) and
+``HELD_OUT`` (other skimage.data images and mesh textures, with field/perturbation seeds never
+used during development). ``sift_flow_most_accurate_under_appearance_change`` compares the mean
+EPE over the four non-clean conditions, per set.
 
 Speed: one 512x512 pair, median of a few runs, after a warm-up (numba compilation excluded).
 Writes ``benchmarks/results/sift_flow.json`` (temporary name, then rename).
