@@ -337,6 +337,10 @@ def bench_real_speed(n_azimuth: int, size: int = 512) -> dict:
     rig = RigConfig(width=size, height=size, n_azimuth=n_azimuth, elevations_deg=(-25, 5, 35), top=False, bottom=False)
     sd, mesh, gb, cams, images, bad = next(_real_candidates("mug", rig, [0]))
     cfg = SelectConfig()
+    # cvxpy/SCS load and set up their caches on the first solve of a process; that is a
+    # once-per-worker cost, not part of selecting views for a mesh.
+    warm = np.eye(3, dtype=bool)
+    select_views(np.zeros(3), np.zeros((3, 3)), warm, **cfg.sdp_kwargs())
     t0 = time.perf_counter()
     colors, visible = vertex_observations(mesh, gb, cams, images)
     t1 = time.perf_counter()
@@ -396,12 +400,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer instances, no Clarabel at n=48")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "select.json")
     ap.add_argument("--real-only", action="store_true", help="only the rendered-candidate sections, merged into --out")
+    ap.add_argument("--speed-only", action="store_true", help="only the rendered-candidate timing, merged into --out")
     args = ap.parse_args(argv)
-    if args.real_only:
+    if args.real_only or args.speed_only:
         res = json.loads(args.out.read_text()) if args.out.exists() else {}
         vertex_color_modes(np.zeros((2, 3, 3)), np.ones((2, 3), bool))  # numba warm-up
         res["real_speed"] = [bench_real_speed(8), bench_real_speed(16)]
-        res["real_rejection"] = bench_real_rejection(list(REAL_MESHES), range(5))
+        if args.real_only:
+            res["real_rejection"] = bench_real_rejection(list(REAL_MESHES), range(5))
         write_json(args.out, res)
         return 0
 
