@@ -1,6 +1,6 @@
 """Benchmark: SIFT Flow vs OpenCV DIS, Farneback and DeepFlow on known smooth warps.
 
-Usage: ``python benchmarks/bench_sift_flow.py [--quick]``
+Usage: ``python benchmarks/bench_sift_flow.py [--quick | --speed-only]``
 
 Accuracy: real photographs (skimage.data, one with a large sky) and the mug texture are warped by
 random low-frequency displacement fields of up to ``AMP`` px with the exact construction
@@ -216,7 +216,16 @@ def _most_accurate(table):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer images and seeds, smaller images")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="rerun only the 512x512 timing and update it in the existing JSON (accuracy kept)")
     args = ap.parse_args()
+    if args.speed_only:
+        result = json.loads(RESULTS.read_text())
+        load_before = os.getloadavg()
+        result["speed_512"] = run_speed(3 if not result.get("quick") else 2)
+        result["machine"].update(loadavg_before_speed=load_before, loadavg_after_speed=os.getloadavg())
+        _write(result)
+        return
     if args.quick:
         images, held, size, seeds, held_seeds, n_runs = ["astronaut", "rocket"], ["camera", "fuze_uv"], 192, [0], [201], 2
     else:
@@ -244,6 +253,10 @@ def main():
                                       loadavg_before_speed=load_before, loadavg_after_speed=os.getloadavg()),
         sift_flow_most_accurate_under_appearance_change=_most_accurate(table),
     )
+    _write(result)
+
+
+def _write(result):
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1))

@@ -16,6 +16,11 @@ One 128-D descriptor per pixel (grid spacing 1): 4x4 spatial cells of ``cell_siz
    exactly zero, never NaN), truncated at 0.2 (Lowe's rule; the released code skips this step)
    and rescaled to its pre-truncation norm, then stored as ``uint8`` ``min(255 * v, 255)``.
 
+Two optional steps, off by default here and on in ``SiftFlowConfig``: ``illumination_sigma``
+(descriptors of the log-domain high-pass ``illumination_normalize``: invariant to smooth gain
+fields and tone curves) and ``noise_floor`` (the regularizer of step 6 becomes a contrast floor
+relative to the image's estimated noise, ``contrast_floor``: noise gives weak descriptors).
+
 The flow code treats descriptors in units of ``uint8 / 255`` (see ``sift_flow``).
 """
 

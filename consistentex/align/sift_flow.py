@@ -19,9 +19,8 @@ constant factor, so the same minimizer.
 What follows the released code (``SIFTflowc2f.m``, ``BPFlow.cpp``):
 
 - pyramid of SIFT images (5x5 Gaussian of sigma 0.67, then half size), ``n_levels = 4``;
-- top level: search window ``+-top_wsize`` (10) around 0, ``n_top_iterations`` (60);
-  lower levels: ``+-wsize`` (2) around the bicubically upsampled, doubled, rounded coarser flow,
-  ``round(linspace(n_iterations, 0.6 n_iterations, n_levels))`` iterations (30, 26, 22, ...);
+- top level: search window ``+-top_wsize`` (10) around 0; lower levels: ``+-wsize`` (2) around
+  the bicubically upsampled, doubled, rounded coarser flow;
 - ``eta`` is multiplied by ``2**level`` (a coarse pixel spans ``2**level`` fine pixels);
 - data truncation ``t`` defaults to the median of all window costs of the level, the value the
   released code gives to matches that fall outside the target image;
@@ -29,8 +28,24 @@ What follows the released code (``SIFTflowc2f.m``, ``BPFlow.cpp``):
   the right and down) when ``c % 4 < 2`` else backward, and the plane's message to the other
   plane when ``c % 8 < 4``; messages are distance transforms of truncated L1 (O(window)).
 
-What differs (documented shortcuts):
+What differs (measured in ``benchmarks/bench_sift_flow.py``, see its JSON):
 
+- descriptors (``dense_sift``): computed on a log-domain high-pass of the image
+  (``illumination_sigma`` = 8 px), which removes smooth gain fields and turns tone curves into a
+  scale; and normalized by ``|v| + eps`` with ``eps`` a contrast floor at ``noise_floor`` times
+  the descriptor norm of the image's own estimated noise (robust MAD of a Laplacian, at least the
+  uint8 quantization noise, scaled by the log's derivative in dark regions) instead of the fixed
+  0.01, so noise and near-flat regions give weak descriptors instead of full-strength random ones;
+- BP iterations: ``n_top_iterations`` (40) at the top, then ``min(n_top_iterations,
+  n_iterations * 2**level)`` (8 at full resolution, 16, 32, ...: coarse levels are 4x cheaper
+  per level and converge; the warm-started finest level only polishes). ``iteration_schedule=
+  "original"`` gives the released ``linspace(n_iterations, 0.6 n_iterations)``;
+- the refinement ends with a quadratic (membrane) step, ``_smooth_fill``: the Gauss-Newton
+  model of the descriptor data term, soft-thresholded (``fill_confidence_floor``) and
+  down-weighted where the match residual is large (``fill_residual_scale``), plus
+  ``fill_smoothness * |grad f|^2``. Textured pixels keep their SIFT Flow match (along an edge
+  only the normal component), flat or unreliable regions get the smooth interpolation of the
+  reliable flow around them instead of truncated L1's piecewise-constant drift;
 - a forward sweep is done as a horizontal pass (rows in parallel) then a vertical pass (column
   strips in parallel) instead of one raster scan; same messages, slightly different order;
 - the released code's extra in-level "hierarchy" of BP (messages initialized on 2x2 blocks) is
@@ -44,11 +59,13 @@ What differs (documented shortcuts):
 Convention: ``flow[y, x] = (dx, dy)``: source pixel ``(x, y)`` matches target pixel
 ``(x + dx, y + dy)``.
 
-Known limitations (measured in ``benchmarks/bench_sift_flow.py``): in large flat regions (a sky)
-the data term carries no information; truncated-L1 smoothness plus the ``eta`` pull towards 0
-then gives piecewise-constant flow there, not the smooth interpolation of variational methods
-(DeepFlow, DIS), and a smooth gain field on a flat region becomes static "texture" once the
-descriptors are normalized. Speed: about 1.4 s for 512x512 on 2 shared cores, not 1 s.
+Known limitations (measured in ``benchmarks/bench_sift_flow.py``): flat regions carry no
+information, so their flow is an interpolation (exact only for flows that are harmonic there;
+extrapolation into flat corners is the largest remaining error); the quadratic smoothness of the
+final step assumes a smooth flow and blurs motion discontinuities inside flat regions; on clean
+pairs DeepFlow remains more accurate (integer BP plus a 1-px Gauss-Newton step on 3-px-cell
+descriptors is coarser than a variational method on intensities); heavy noise on dark regions
+(rocket's night sky) still gives wrong but confident matches there.
 """
 
 from __future__ import annotations
@@ -68,7 +85,11 @@ __all__ = ["SiftFlowConfig", "sift_flow", "sift_flow_energy"]
 
 
 class SiftFlowConfig(BaseModel):
-    """Parameters of SIFT Flow; the defaults are those of the released code (see module doc)."""
+    """Parameters of SIFT Flow. The energy's parameters (alpha, d, eta, windows, levels, cells)
+    are the released code's; the descriptor floors, illumination normalization, iteration
+    schedule and final refinement are this module's (see module doc). The released code's
+    behaviour: ``noise_floor=0, illumination_sigma=0, iteration_schedule="original",
+    n_iterations=30, n_top_iterations=60, fill_smoothness=0``."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -113,7 +134,7 @@ class SiftFlowConfig(BaseModel):
     top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
     n_top_iterations: int = Field(40, ge=1, description="BP iterations at the top level (original: 60; measured: no change in EPE from 40 to 60).")
     n_iterations: int = Field(
-        8, ge=1, description="BP iterations at the finest level; coarser levels use linspace down to 0.6x (original: 30)."
+        8, ge=1, description="BP iterations at the finest level; coarser levels per iteration_schedule (original: 30)."
     )
     iteration_schedule: Literal["coarse_heavy", "original"] = Field(
         "coarse_heavy",
@@ -224,27 +245,34 @@ def _send(h, r, c_src, c_dst, s, d, out):
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def _pass_h(M, U, c, active, r, s, d, forward):
-    """One horizontal sweep of one plane: rows in parallel, sequential along x.
+def _pass_h(M, U, c, active, r, s, d, forward, n_blocks):
+    """One horizontal sweep of one plane: blocks of rows in parallel, sequential along x.
 
     ``M`` (H, W, 4, L): incoming messages from the left, right, top, bottom neighbour;
     ``U`` (H, W, L): the plane's unary (small-displacement term + message from the dual node).
+    Within a block the rows advance together, one column at a time: each row is a serial
+    chain, so interleaving independent rows hides the chain's latency (same messages, same
+    order per row, as a row-by-row loop).
     """
     H, W, L = U.shape
     excl = 1 if forward else 0  # do not echo back the message that came from the receiver
     dst = 0 if forward else 1
-    for y in prange(H):
+    height = (H + n_blocks - 1) // n_blocks
+    for b in prange(n_blocks):
+        y0 = b * height
+        y1e = min(H, y0 + height)
         h = np.empty(L, dtype=np.float32)
         for t in range(W - 1):
             if forward:
                 x, x1 = t, t + 1
             else:
                 x, x1 = W - 1 - t, W - 2 - t
-            if not (active[y, x] and active[y, x1]):
-                continue
-            for l in range(L):
-                h[l] = U[y, x, l] + M[y, x, 0, l] + M[y, x, 1, l] + M[y, x, 2, l] + M[y, x, 3, l] - M[y, x, excl, l]
-            _send(h, r, c[y, x], c[y, x1], s, d, M[y, x1, dst])
+            for y in range(y0, y1e):
+                if not (active[y, x] and active[y, x1]):
+                    continue
+                for l in range(L):
+                    h[l] = U[y, x, l] + M[y, x, 0, l] + M[y, x, 1, l] + M[y, x, 2, l] + M[y, x, 3, l] - M[y, x, excl, l]
+                _send(h, r, c[y, x], c[y, x1], s, d, M[y, x1, dst])
 
 
 @njit(parallel=True, cache=True, fastmath=True)
@@ -505,17 +533,18 @@ def _dual_layer_bp(
     Uv = np.empty((H, W, Lv), dtype=np.float32)
     s, dd = np.float32(alpha), np.float32(d)
     strips = max(1, min(W, 4 * get_num_threads()))
+    blocks = max(1, min(H, 4 * get_num_threads()))
     _dual_update(D, Ru, Mu, Rv, Uv, active, True)
     _dual_update(D, Rv, Mv, Ru, Uu, active, False)
     for count in range(n_iterations):
         forward = count % 4 < 2
         if count % 2 == 0:
-            _pass_h(Mu, Uu, cu, active, ru, s, dd, forward)
+            _pass_h(Mu, Uu, cu, active, ru, s, dd, forward, blocks)
             _pass_v(Mu, Uu, cu, active, ru, s, dd, forward, strips)
             if count % 8 < 4:
                 _dual_update(D, Ru, Mu, Rv, Uv, active, True)
         else:
-            _pass_h(Mv, Uv, cv, active, rv, s, dd, forward)
+            _pass_h(Mv, Uv, cv, active, rv, s, dd, forward, blocks)
             _pass_v(Mv, Uv, cv, active, rv, s, dd, forward, strips)
             if count % 8 < 4:
                 _dual_update(D, Rv, Mv, Ru, Uu, active, False)
