@@ -276,5 +276,6 @@ def render_gbuffers(mesh: Mesh, cameras: list[Camera], albedo: str | AlbedoFn | 
         m = fid[k] >= 0
         normal[k][m] = fn[fid[k][m]]
         if shade:
-            alb[k] = albedo_of(mesh, fid[k], b, albedo)
+            # From the stored float32 barycentrics, so the albedo is reproducible from the buffers.
+            alb[k] = albedo_of(mesh, fid[k], bary[k], albedo)
     return GBuffers(fid, bary, depth, normal, fid >= 0, alb)

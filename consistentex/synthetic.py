@@ -16,7 +16,6 @@ from typing import Callable
 import numpy as np
 
 from .cameras import Camera
-from .errors import InputError
 from .mesh import Mesh, _as_rgb8, load_image_rgb
 from .perturb import PerturbConfig, PerturbResult, perturb_views
 from .procedural import solid_texture
@@ -40,10 +39,17 @@ class GroundTruth:
 def ground_truth(mesh: Mesh, texture: str | np.ndarray | None = None, seed: int = 0) -> GroundTruth:
     """Choose the true appearance of ``mesh`` (see module docstring)."""
     if texture is not None:
-        if mesh.uv is None:
-            raise InputError(f"--texture needs UV coordinates, and mesh {mesh.source!r} has none")
         img = load_image_rgb(texture) if not isinstance(texture, np.ndarray) else _as_rgb8(texture)
-        m = replace(mesh, textures=(img,), face_material=np.zeros(mesh.n_faces, np.int32))
+        fm = np.zeros(mesh.n_faces, np.int32)
+        if mesh.uv is not None:
+            return GroundTruth(replace(mesh, textures=(img,), face_material=fm), "texture", "image")
+        # No UVs: unwrap with xatlas. Faces keep their order (vertices are split along seams),
+        # so face ids and barycentrics of renders of the input mesh index this mesh too.
+        from .bake.atlas import uv_atlas
+
+        atlas = uv_atlas(mesh, use_existing_uv=False, size=max(img.shape[:2]))
+        m = Mesh(atlas.vertices, atlas.faces, uv=atlas.uv, textures=(img,), face_material=fm,
+                 to_unit=mesh.to_unit, source=mesh.source)
         return GroundTruth(m, "texture", "image")
     if mesh.has_texture:
         return GroundTruth(mesh, "texture", "own")
