@@ -121,7 +121,8 @@ def evaluate_task(store_path: str, upstream: str) -> str:
     timings["evaluate"] = round(time.perf_counter() - t0, 4)
     metrics["timings_s"] = timings
     metrics["peak_rss_mb"] = {k[: -len("_peak_rss_mb")]: v for k, v in recorded.items() if k.endswith("_peak_rss_mb")}
-    ctx.store.write_stage("metrics", arrays, h, upstream, {"metrics": json.loads(json.dumps(metrics, default=float))})
+    ctx.store.write_stage("metrics", arrays, h, upstream, {"metrics": json.loads(json.dumps(metrics, default=float))},
+                          per_view=True)
     _write_json(ctx.out_dir / "metrics.json", metrics)
     _timed(ctx, "evaluate", time.perf_counter() - t0)
     return ctx.store.fingerprint("metrics")

@@ -65,7 +65,8 @@ def cameras_task(store_path: str) -> str:
         imported = load_transforms(ctx.views_path, ctx.mesh)
         cams = imported.cameras
         ctx.store.write_stage("imported", {"images": imported.images,
-                                           **({"masks": imported.masks} if imported.masks is not None else {})}, h)
+                                           **({"masks": imported.masks} if imported.masks is not None else {})}, h,
+                              per_view=True)
     else:
         cams = default_rig(ctx.config.rig)
     ctx.write_cameras(cams, h)
@@ -83,7 +84,7 @@ def render_task(store_path: str, upstream: str) -> str:
     t0 = time.perf_counter()
     thread_limits()
     gb = render_gbuffers(ctx.mesh, ctx.cameras(), albedo=None)
-    ctx.store.write_stage("render", {k: getattr(gb, k) for k in RENDER_KEYS}, h, upstream)
+    ctx.store.write_stage("render", {k: getattr(gb, k) for k in RENDER_KEYS}, h, upstream, per_view=True)
     _timed(ctx, "render", time.perf_counter() - t0)
     return ctx.store.fingerprint("render")
 
@@ -112,7 +113,7 @@ def views_task(store_path: str, upstream: str) -> str:
         sv = synthesize_views(gt, ctx.cameras(), gb, perturb)
         arrays = {"images": sv.images, "masks": sv.masks, "clean": sv.clean}
         attrs.update(source="synthetic", ground_truth=gt.kind, perturbation=json.loads(json.dumps(sv.record(), default=str)))
-    ctx.store.write_stage("views", arrays, h, upstream, attrs)
+    ctx.store.write_stage("views", arrays, h, upstream, attrs, per_view=True)
     # The candidates in nerfstudio's format, to edit in other tools and bring back with --views.
     from consistentex.views_io import save_transforms
 

@@ -106,13 +106,18 @@ class RunStore:
                 shutil.rmtree(leftover)
         return self.root.require_group(stage)
 
-    def create_array(self, stage: str, name: str, shape: tuple, dtype, chunk_first: int = 1) -> zarr.Array:
-        """Create ``stage/name`` chunked ``chunk_first`` items along axis 0 (whole otherwise)."""
+    def create_array(self, stage: str, name: str, shape: tuple, dtype, chunk_first: int | None = 1) -> zarr.Array:
+        """Create ``stage/name`` chunked ``chunk_first`` items (views, pairs) along axis 0, or as
+        one chunk when ``chunk_first`` is None (per-face or per-vertex arrays, textures)."""
         g = self.root.require_group(stage)
-        chunks = (max(1, min(chunk_first, shape[0] or 1)),) + tuple(shape[1:]) if len(shape) else ()
-        return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks or None, overwrite=True)
+        if chunk_first is None or not len(shape):
+            chunks = tuple(max(1, d) for d in shape) or None
+        else:
+            chunks = (max(1, min(chunk_first, shape[0] or 1)),) + tuple(max(1, d) for d in shape[1:])
+        return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, overwrite=True)
 
-    def write_array(self, stage: str, name: str, value: np.ndarray, chunk_first: int = 1) -> None:
+    def write_array(self, stage: str, name: str, value: np.ndarray, chunk_first: int | None = None) -> None:
+        """Write ``value`` as ``stage/name``: one chunk, or ``chunk_first`` items per chunk."""
         a = np.asarray(value)
         if a.ndim == 0:
             a = a.reshape(1)
@@ -120,11 +125,15 @@ class RunStore:
         arr[...] = a
 
     def write_stage(self, stage: str, arrays: dict[str, np.ndarray], stage_hash: str, inputs: str = "",
-                    attrs: dict | None = None) -> None:
-        """Write a whole stage at once: clear, write every array, then the marker (last)."""
+                    attrs: dict | None = None, per_view: tuple[str, ...] | bool = ()) -> None:
+        """Write a whole stage at once: clear, write every array, then the marker (last).
+
+        ``per_view`` names the arrays stored one view per chunk (``True``: all of them); the
+        rest are stored as one chunk each.
+        """
         self.begin_stage(stage)
         for k, v in arrays.items():
-            self.write_array(stage, k, v)
+            self.write_array(stage, k, v, 1 if (per_view is True or k in per_view) else None)
         if attrs:
             self.root[stage].attrs.update(attrs)
         self.mark_complete(stage, stage_hash, inputs)

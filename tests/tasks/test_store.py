@@ -9,13 +9,14 @@ def test_stage_round_trip_and_marker(tmp_path):
     s = RunStore.open(tmp_path / "run.zarr", "meshA", "cfg1")
     a = np.arange(2 * 4 * 5 * 3, dtype=np.uint8).reshape(2, 4, 5, 3)
     assert not s.is_complete("views", "h1")
-    s.write_stage("views", {"images": a}, "h1", inputs="render:x")
+    s.write_stage("views", {"images": a, "labels": np.arange(7)}, "h1", inputs="render:x", per_view=("images",))
     assert s.is_complete("views", "h1", "render:x")
     assert not s.is_complete("views", "h2", "render:x")  # another stage config
     assert not s.is_complete("views", "h1", "render:y")  # other inputs
     np.testing.assert_array_equal(s.read("views", "images"), a)
     np.testing.assert_array_equal(s.read("views", "images", 1), a[1])
     assert s.root["views/images"].chunks == (1, 4, 5, 3)  # one chunk per view
+    assert s.root["views/labels"].chunks == (7,)  # per-face arrays: one chunk
 
 
 def test_reopen_checks_mesh_and_config(tmp_path):
