@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .fileio import atomic_write
 
 
 def export_glb(
@@ -132,7 +132,7 @@ def export_glb(
     gltf.set_binary_blob(bytes(blob))
     data = b"".join(gltf.save_to_bytes())
     out = Path(path)
-    _atomic_write(out, data)
+    atomic_write(out, data)
     return out
 
 
@@ -179,9 +179,9 @@ def export_obj(
     buf.write(f"usemtl {material_name}\n")
     f1 = F + 1
     np.savetxt(buf, np.repeat(f1, 3, axis=1), fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
-    _atomic_write(png, _png_bytes(tex))
-    _atomic_write(mtl, mtl_text.encode())
-    _atomic_write(obj, buf.getvalue().encode())
+    atomic_write(png, _png_bytes(tex))
+    atomic_write(mtl, mtl_text.encode())
+    atomic_write(obj, buf.getvalue().encode())
     return obj
 
 
@@ -241,24 +241,3 @@ def _png_bytes(img: np.ndarray) -> bytes:
     return bio.getvalue()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise InputError(f"output directory does not exist: {path.parent}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise

@@ -9,18 +9,17 @@ and writes the page atomically; :func:`write_report` assembles the standard pipe
 from __future__ import annotations
 
 import base64
-import contextlib
 import html
 import io
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from .errors import InputError
+from .fileio import atomic_write
 
 # Distinct, colour-blind-tolerant first colours (Tableau 10), then golden-ratio hues.
 _BASE_PALETTE = np.array(
@@ -378,18 +377,7 @@ class Report:
         """Write the page to ``path`` atomically (temporary file in the same folder, then rename)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        data = self.to_html().encode("utf-8")
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        atomic_write(path, self.to_html())
         return path
 
     # -- helpers --------------------------------------------------------------------------

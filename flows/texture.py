@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 from prefect import flow
 
 from consistentex.config import RunConfig
+from consistentex.fileio import atomic_write
 from consistentex.mesh import load_mesh
 from consistentex.tasks.context import RunContext
 from consistentex.tasks.finish import bake_task, evaluate_task, report_task
@@ -44,9 +44,7 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     ctx = RunContext.create(out_dir / "run.zarr", m, str(Path(mesh).resolve()), cfg, out_dir.resolve(),
                             texture=str(Path(texture).resolve()) if texture else None,
                             views_path=str(Path(views).resolve()) if views else None)
-    tmp = out_dir / "config.yaml.tmp"
-    tmp.write_text(cfg.to_yaml())
-    os.replace(tmp, out_dir / "config.yaml")
+    atomic_write(out_dir / "config.yaml", cfg.to_yaml())
     store = str(ctx.store.path)
     fp = ""
     bar = tqdm(STAGES, desc="texture", unit="stage", disable=not progress, leave=False)

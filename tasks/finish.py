@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 from prefect import task
 
+from consistentex.fileio import atomic_write
 from consistentex.mesh import validate_mesh
 
 from .context import RunContext, as_index, thread_limits
-from .stages import TASK_OPTS, _timed, load_gbuffers
+from .stages import TASK_OPTS, _timed, load_gbuffers, open_stage
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
 
@@ -31,10 +31,9 @@ def bake_task(store_path: str, upstream: str) -> str:
     from consistentex.bake.bake import average_texture, bake_texture
     from consistentex.export import export_glb, export_obj
 
-    ctx = RunContext.load(store_path)
+    ctx, h, done = open_stage(store_path, "bake", ("bake", "method"), upstream)
     cfg = ctx.config
-    h = cfg.stage_hash("bake", "method")
-    if ctx.store.is_complete("bake", h, upstream) and all((ctx.out_dir / f).exists() for f in OUTPUT_FILES):
+    if done and all((ctx.out_dir / f).exists() for f in OUTPUT_FILES):
         return ctx.store.fingerprint("bake")
     t0 = time.perf_counter()
     thread_limits()
@@ -78,10 +77,9 @@ def evaluate_task(store_path: str, upstream: str) -> str:
     from consistentex.metrics import coverage, evaluate_texture, held_out_cameras, seam_error
     from consistentex.synthetic import ground_truth
 
-    ctx = RunContext.load(store_path)
+    ctx, h, done = open_stage(store_path, "metrics", ("eval", "rig", "seed"), upstream)
     cfg = ctx.config
-    h = cfg.stage_hash("eval", "rig", "seed")
-    if ctx.store.is_complete("metrics", h, upstream) and (ctx.out_dir / "metrics.json").exists():
+    if done and (ctx.out_dir / "metrics.json").exists():
         return ctx.store.fingerprint("metrics")
     t0 = time.perf_counter()
     result = _result_mesh(ctx)
@@ -162,6 +160,4 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(obj, indent=2, default=float))

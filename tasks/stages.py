@@ -51,12 +51,20 @@ def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:
     return gb
 
 
+def open_stage(store_path: str, stage: str, parts: tuple[str, ...], upstream: str = "", sources: bool = False):
+    """The run context, this stage's hash (the named config sections, plus the run's texture and
+    views files when ``sources``) and whether the store already holds the stage complete for
+    this hash and ``upstream``."""
+    ctx = RunContext.load(store_path)
+    h = ctx.config.stage_hash(*parts) + (f"|{ctx.texture}|{ctx.views_path}" if sources else "")
+    return ctx, h, ctx.store.is_complete(stage, h, upstream)
+
+
 @task(name="cameras", **TASK_OPTS)
 def cameras_task(store_path: str) -> str:
     """Candidate cameras: the default rig (synthetic runs) or the imported views' cameras."""
-    ctx = RunContext.load(store_path)
-    h = ctx.config.stage_hash("rig") + (ctx.views_path or "")
-    if ctx.store.is_complete("cameras", h):
+    ctx, h, done = open_stage(store_path, "cameras", ("rig",), sources=True)
+    if done:
         return ctx.store.fingerprint("cameras")
     t0 = time.perf_counter()
     if ctx.views_path:
@@ -77,9 +85,8 @@ def cameras_task(store_path: str) -> str:
 @task(name="render", **TASK_OPTS)
 def render_task(store_path: str, upstream: str) -> str:
     """G-buffers of every candidate camera -> ``render/``."""
-    ctx = RunContext.load(store_path)
-    h = ctx.config.stage_hash("rig")
-    if ctx.store.is_complete("render", h, upstream):
+    ctx, h, done = open_stage(store_path, "render", ("rig",), upstream)
+    if done:
         return ctx.store.fingerprint("render")
     t0 = time.perf_counter()
     thread_limits()
@@ -92,10 +99,9 @@ def render_task(store_path: str, upstream: str) -> str:
 @task(name="generate-views", **TASK_OPTS)
 def views_task(store_path: str, upstream: str) -> str:
     """Stage I: the candidate RGB views -> ``views/`` (synthetic with ground truth, or imported)."""
-    ctx = RunContext.load(store_path)
+    ctx, h, done = open_stage(store_path, "views", ("perturb", "seed"), upstream, sources=True)
     cfg = ctx.config
-    h = cfg.stage_hash("perturb", "seed") + str(ctx.texture)
-    if ctx.store.is_complete("views", h, upstream):
+    if done:
         return ctx.store.fingerprint("views")
     t0 = time.perf_counter()
     gb = load_gbuffers(ctx)
@@ -128,10 +134,9 @@ def select_task(store_path: str, upstream: str) -> str:
     """Stage II: sequential-SDP view selection -> ``select/`` (all views when selection is off)."""
     from consistentex.select.stage import select_candidates
 
-    ctx = RunContext.load(store_path)
+    ctx, h, done = open_stage(store_path, "select", ("selection", "select"), upstream)
     cfg = ctx.config
-    h = cfg.stage_hash("selection", "select")
-    if ctx.store.is_complete("select", h, upstream):
+    if done:
         return ctx.store.fingerprint("select")
     t0 = time.perf_counter()
     n = len(ctx.cameras())
@@ -153,10 +158,9 @@ def label_task(store_path: str, upstream: str) -> str:
     """Per-face view labels of the chosen method -> ``labels/`` (labels index the candidates)."""
     from consistentex.stitch.mvs import best_view_labels, mvs_data_terms, mvs_labels
 
-    ctx = RunContext.load(store_path)
+    ctx, h, done = open_stage(store_path, "labels", ("method", "mvs"), upstream)
     cfg = ctx.config
-    h = cfg.stage_hash("method", "mvs")
-    if ctx.store.is_complete("labels", h, upstream):
+    if done:
         return ctx.store.fingerprint("labels")
     t0 = time.perf_counter()
     sel = as_index(ctx.store.read("select", "indices"))

@@ -293,6 +293,26 @@ class CoverageRows:
 
 
 @numba.njit(cache=True, nogil=True)
+def _nearest_mode(pts, q, modes, order, uniq, n_ord):
+    """Slot ``a`` of the surviving mode nearest to point ``q`` (first in order on ties), and its
+    squared distance; ``(-1, inf)`` when no mode survives."""
+    bd = np.inf
+    ba = -1
+    for a in range(n_ord):
+        if not uniq[a]:
+            continue
+        ka = order[a]
+        dx = pts[q, 0] - modes[ka, 0]
+        dy = pts[q, 1] - modes[ka, 1]
+        dz = pts[q, 2] - modes[ka, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < bd:
+            bd = d2
+            ba = a
+    return ba, bd
+
+
+@numba.njit(cache=True, nogil=True)
 def _mean_shift_one(pts, m, h, kernel_gauss, max_iter, modes, intens, order, uniq):
     """Mean shift of the ``m`` points ``pts[:m]`` (m, 3) seeded at every point.
 
@@ -401,19 +421,7 @@ def _mean_shift_one(pts, m, h, kernel_gauss, max_iter, modes, intens, order, uni
         intens[order[a]] = 0
     best_a = -1
     for q in range(m):
-        bd = np.inf
-        ba = -1
-        for a in range(n_ord):
-            if not uniq[a]:
-                continue
-            ka = order[a]
-            dx = pts[q, 0] - modes[ka, 0]
-            dy = pts[q, 1] - modes[ka, 1]
-            dz = pts[q, 2] - modes[ka, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 < bd:
-                bd = d2
-                ba = a
+        ba, bd = _nearest_mode(pts, q, modes, order, uniq, n_ord)
         if ba >= 0:
             intens[order[ba]] += 1
     best_cnt = 0
@@ -427,19 +435,7 @@ def _mean_shift_one(pts, m, h, kernel_gauss, max_iter, modes, intens, order, uni
     ss = 0.0
     size = 0
     for q in range(m):
-        bd = np.inf
-        ba = -1
-        for a in range(n_ord):
-            if not uniq[a]:
-                continue
-            ka = order[a]
-            dx = pts[q, 0] - modes[ka, 0]
-            dy = pts[q, 1] - modes[ka, 1]
-            dz = pts[q, 2] - modes[ka, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 < bd:
-                bd = d2
-                ba = a
+        ba, bd = _nearest_mode(pts, q, modes, order, uniq, n_ord)
         if ba == best_a:
             size += 1
             ss += bd
