@@ -36,6 +36,7 @@ import numpy as np
 import skimage.data
 
 from consistentex.align.sift_flow import SiftFlowConfig, sift_flow
+from consistentex.align.known_flow import smooth_flow_field, warp_with_flow
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sift_flow.json"
 MESHES = Path("/work/shared/data/meshes")
@@ -77,20 +78,6 @@ def load_photo(name: str, size: int) -> np.ndarray:
     return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_AREA)
 
 
-def smooth_field(h: int, w: int, amp: float, seed: int, cells: int = 3) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    g = rng.standard_normal((cells, cells, 2)).astype(np.float32)
-    f = cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
-    return f * np.float32(amp / max(float(np.abs(f).max()), 1e-6))
-
-
-def warp_pair(target: np.ndarray, flow: np.ndarray):
-    h, w = target.shape[:2]
-    xx, yy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    mx, my = xx + flow[..., 0], yy + flow[..., 1]
-    source = cv2.remap(target, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-    valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-    return source, valid
 
 
 def informative(img: np.ndarray) -> np.ndarray:
@@ -143,8 +130,8 @@ def run_accuracy(images, size, seeds):
     for name in images:
         target0 = load_photo(name, size)
         for seed in seeds:
-            gt = smooth_field(size, size, AMP, seed + 17 * len(name))
-            source, valid = warp_pair(target0, gt)
+            gt = smooth_flow_field(size, size, AMP, seed + 17 * len(name))
+            source, valid = warp_with_flow(target0, gt)
             inf = valid & informative(source)
             for cond in CONDITIONS:
                 target = target0 if cond == "clean" else appearance(target0, cond, seed)
@@ -185,8 +172,8 @@ def summarize(rows):
 
 def run_speed(n_runs):
     img = load_photo("astronaut", 512)
-    gt = smooth_field(512, 512, AMP, 3)
-    source, _ = warp_pair(img, gt)
+    gt = smooth_flow_field(512, 512, AMP, 3)
+    source, _ = warp_with_flow(img, gt)
     out = {}
     for meth, fn in METHODS.items():
         fn(source, img)  # warm-up (numba compile / caches)

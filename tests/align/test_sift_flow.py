@@ -25,6 +25,7 @@ from consistentex.align.sift_flow import (
     sift_flow_energy,
 )
 from consistentex.errors import InputError
+from consistentex.align.known_flow import smooth_flow_field, warp_with_flow
 
 DATA = Path("/work/shared/data/meshes")
 N = 128
@@ -45,22 +46,6 @@ def _photo(name: str, size: int = N) -> np.ndarray:
     return cv2.resize(np.ascontiguousarray(img[:, :, :3]), (size, size), interpolation=cv2.INTER_AREA)
 
 
-def _smooth_field(h: int, w: int, amp: float, seed: int, cells: int = 3) -> np.ndarray:
-    """A random low-frequency (H, W, 2) float32 displacement field with max |component| = amp."""
-    rng = np.random.default_rng(seed)
-    g = rng.standard_normal((cells, cells, 2)).astype(np.float32)
-    f = cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
-    return f * np.float32(amp / max(float(np.abs(f).max()), 1e-6))
-
-
-def _warp_pair(target: np.ndarray, flow: np.ndarray):
-    """source(x) = target(x + flow(x)): then ``flow`` is the exact source->target ground truth."""
-    h, w = target.shape[:2]
-    xx, yy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    mx, my = xx + flow[..., 0], yy + flow[..., 1]
-    source = cv2.remap(target, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-    valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-    return source, valid
 
 
 def _epe(flow, gt, valid):
@@ -106,8 +91,8 @@ def _appearance_change(img: np.ndarray, seed: int) -> np.ndarray:
 )
 def test_recovers_smooth_warp(name, amp, seed, informative_only, limit):
     target = _photo(name)
-    gt = _smooth_field(N, N, amp, seed)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, amp, seed)
+    source, valid = warp_with_flow(target, gt)
     flow = sift_flow(source, target)
     assert flow.shape == (N, N, 2) and flow.dtype == np.float32
     assert np.isfinite(flow).all()
@@ -119,8 +104,8 @@ def test_recovers_smooth_warp(name, amp, seed, informative_only, limit):
 @pytest.mark.parametrize("name,seed,informative_only,limit", [("astronaut", 5, False, 1.0), ("rocket", 6, True, 1.2)])
 def test_bounded_under_appearance_change(name, seed, informative_only, limit):
     target = _photo(name)
-    gt = _smooth_field(N, N, 8, seed)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, 8, seed)
+    source, valid = warp_with_flow(target, gt)
     flow = sift_flow(source, _appearance_change(target, seed))
     if informative_only:
         valid &= _informative(source)
@@ -129,8 +114,8 @@ def test_bounded_under_appearance_change(name, seed, informative_only, limit):
 
 def test_subpixel_refinement_lowers_epe():
     target = _photo("astronaut")
-    gt = _smooth_field(N, N, 3, 7) + np.array([0.45, -0.35], dtype=np.float32)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, 3, 7) + np.array([0.45, -0.35], dtype=np.float32)
+    source, valid = warp_with_flow(target, gt)
     integer = sift_flow(source, target, config=SiftFlowConfig(subpixel=False))
     refined = sift_flow(source, target)
     assert np.all(integer == np.round(integer))
@@ -141,8 +126,8 @@ def test_subpixel_refinement_lowers_epe():
 
 def test_grayscale_input():
     target = cv2.cvtColor(_photo("coffee"), cv2.COLOR_RGB2GRAY)
-    gt = _smooth_field(N, N, 6, 8)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, 6, 8)
+    source, valid = warp_with_flow(target, gt)
     assert _epe(sift_flow(source, target), gt, valid) < 1.0
 
 
@@ -289,8 +274,8 @@ def test_flat_region_filled_smoothly_under_noise_and_gain():
     target = tex.copy()
     target[32:96, 32:96] = target[32:96, 32:96].mean(axis=(0, 1))
     target = cv2.GaussianBlur(target, (0, 0), 0.7).astype(np.uint8)
-    gt = _smooth_field(N, N, 6, 11)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, 6, 11)
+    source, valid = warp_with_flow(target, gt)
     yy, xx = np.mgrid[:N, :N].astype(np.float32)
     gain = 0.75 + 0.5 * xx / (N - 1)
     changed = np.clip(target.astype(np.float32) * gain[..., None] + rng.normal(0, 6, target.shape), 0, 255).astype(np.uint8)
@@ -372,8 +357,8 @@ def test_bp_on_tiny_loopy_grid_close_to_bruteforce():
 
 def test_mask_zero_outside_and_accurate_inside():
     target = _photo("astronaut")
-    gt = _smooth_field(N, N, 8, 9)
-    source, valid = _warp_pair(target, gt)
+    gt = smooth_flow_field(N, N, 8, 9)
+    source, valid = warp_with_flow(target, gt)
     yy, xx = np.mgrid[:N, :N]
     mask = (yy - 64) ** 2 + (xx - 60) ** 2 < 45**2
     mask[60:70, 55:65] = False  # a hole
