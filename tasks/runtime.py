@@ -174,6 +174,17 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTask
     env = worker_env()
     if address:
         return ConsistentexDaskTaskRunner(address=address, worker_env=env)
+    # Two defaults of distributed slow these long numpy/numba tasks down (pair_flow on the mug at
+    # 512x512, 16 pairs on 2 workers: 1.38 s per pair in a plain process, 1.95 s in a default
+    # worker, 1.53 s with both changes; plain-Dask fan-out 16.4 s -> 13.5 s):
+    # - the nannies' MALLOC_TRIM_THRESHOLD_=65536 turns off glibc's dynamic mmap threshold, so
+    #   every large temporary is mmapped and unmapped again (None unsets it, as documented);
+    # - the statistical profiler samples every thread's stack every 10 ms, holding the GIL.
+    # Workers of a local cluster inherit this config; an existing cluster keeps its own.
+    import dask
+
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                     "distributed.worker.profile.enabled": False})
     return ConsistentexDaskTaskRunner(
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
