@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ class RunContext:
     out_dir: Path
     texture: str | None
     views_path: str | None
+    _cameras: list | None = field(default=None, init=False, repr=False)
 
     @classmethod
     def create(cls, store_path: str | Path, mesh: Mesh, mesh_path: str, config: RunConfig, out_dir: str | Path,
@@ -59,9 +60,13 @@ class RunContext:
     # cameras are stored as small arrays under cameras/
     def write_cameras(self, cams: list[Camera], stage_hash: str, inputs: str = "", attrs: dict | None = None) -> None:
         self.store.write_stage("cameras", stack_cameras(cams), stage_hash, inputs, attrs)
+        self._cameras = None
 
-    def cameras(self, group: str = "cameras") -> list[Camera]:
-        return unstack_cameras({k: self.store.read(group, k) for k in ("K", "R", "t", "size")})
+    def cameras(self) -> list[Camera]:
+        """The candidate cameras of the run (read from the store once per context)."""
+        if self._cameras is None:
+            self._cameras = unstack_cameras({k: self.store.read("cameras", k) for k in ("K", "R", "t", "size")})
+        return self._cameras
 
 
 def thread_limits() -> None:
