@@ -329,10 +329,8 @@ def _real_candidates(name: str, rig, seeds):
 def bench_real_speed(n_azimuth: int, size: int = 512) -> dict:
     """Stage II on rendered mug candidates: observations separately, then scores + consistency +
     coverage + all SDP rounds (the budget: < 3 s on 2 cores)."""
-    from consistentex.correspond import face_visibility, vertex_observations
     from consistentex.rig import RigConfig
-    from consistentex.select.scores import selection_inputs
-    from consistentex.select.stage import reliable_samples
+    from consistentex.select.stage import select_candidates
 
     rig = RigConfig(width=size, height=size, n_azimuth=n_azimuth, elevations_deg=(-25, 5, 35), top=False, bottom=False)
     sd, mesh, gb, cams, images, bad = next(_real_candidates("mug", rig, [0]))
@@ -341,24 +339,17 @@ def bench_real_speed(n_azimuth: int, size: int = 512) -> dict:
     # once-per-worker cost, not part of selecting views for a mesh.
     warm = np.eye(3, dtype=bool)
     select_views(np.zeros(3), np.zeros((3, 3)), warm, **cfg.sdp_kwargs())
-    t0 = time.perf_counter()
-    colors, visible = vertex_observations(mesh, gb, cams, images)
-    t1 = time.perf_counter()
-    fv = face_visibility(mesh, gb, cams)
-    t2 = time.perf_counter()
-    rel = reliable_samples(mesh, gb, cams, cfg.score_min_cos, cfg.silhouette_margin_px)
-    t3 = time.perf_counter()
-    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
-    t4 = time.perf_counter()
-    r = select_views(s, S, C, **cfg.sdp_kwargs())
-    t5 = time.perf_counter()
+    st = select_candidates(mesh, gb, cams, images, cfg)  # exactly what the flow's select task runs
+    r, sec = st.selection, st.seconds
     out = dict(mesh="mug", n_faces=int(mesh.n_faces), n_vertices=int(len(mesh.vertices)), n_views=len(cams),
-               size=size, vertex_observations_s=t1 - t0, face_visibility_s=t2 - t1, reliable_samples_s=t3 - t2,
-               scores_consistency_coverage_s=t4 - t3, sdp_s=t5 - t4, budget_total_s=t5 - t3,
+               size=size, vertex_observations_s=sec["vertex_observations"], face_visibility_s=sec["face_visibility"],
+               reliable_samples_s=sec["reliable_samples"], scores_consistency_coverage_s=sec["scores"],
+               sdp_s=sec["sdp"], budget_total_s=sec["scores"] + sec["sdp"],
                rounds=len(r.z_rounds), selected=len(r.indices), corrupted=bad,
                corrupted_selected=sorted(set(r.indices) & set(bad)))
-    print(f"  mug n={len(cams)} {size}px: obs {t1 - t0:.2f}+{t2 - t1:.2f}+{t3 - t2:.2f} s; scores+S+C {t4 - t3:.2f} s, "
-          f"SDP {t5 - t4:.2f} s ({out['rounds']} rounds) -> {t5 - t3:.2f} s")
+    print(f"  mug n={len(cams)} {size}px: obs {sec['vertex_observations']:.2f}+{sec['face_visibility']:.2f}+"
+          f"{sec['reliable_samples']:.2f} s; scores+S+C {sec['scores']:.2f} s, "
+          f"SDP {sec['sdp']:.2f} s ({out['rounds']} rounds) -> {out['budget_total_s']:.2f} s")
     return out
 
 

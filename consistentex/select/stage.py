@@ -86,18 +86,22 @@ def select_candidates(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], ima
     """Image scores, consistency, coverage and the sequential SDP on candidate ``images``
     ``(n, H, W, 3) uint8 sRGB`` seen through ``gbuffers`` of ``cameras``.
 
-    ``seconds``: ``observations`` (vertex colors, face visibility, reliable samples),
-    ``scores`` (mean shift, s, S, C), ``sdp`` (all rounds), ``total``.
+    ``seconds``: ``vertex_observations``, ``face_visibility``, ``reliable_samples``,
+    ``observations`` (their sum), ``scores`` (mean shift, s, S, C), ``sdp`` (all rounds), ``total``.
     """
     cfg = config or SelectConfig()
-    t0 = time.perf_counter()
+    t = [time.perf_counter()]
     colors, visible = vertex_observations(mesh, gbuffers, cameras, images)
+    t.append(time.perf_counter())
     fv = face_visibility(mesh, gbuffers, cameras)
+    t.append(time.perf_counter())
     rel = reliable_samples(mesh, gbuffers, cameras, cfg.score_min_cos, cfg.silhouette_margin_px)
-    t1 = time.perf_counter()
+    t.append(time.perf_counter())
     s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
-    t2 = time.perf_counter()
+    t.append(time.perf_counter())
     res = select_views(s, S, C, **cfg.sdp_kwargs())
-    t3 = time.perf_counter()
-    return StageIIResult(res, s, S, {"observations": t1 - t0, "scores": t2 - t1, "sdp": t3 - t2, "total": t3 - t0},
+    t.append(time.perf_counter())
+    seconds = {"vertex_observations": t[1] - t[0], "face_visibility": t[2] - t[1], "reliable_samples": t[3] - t[2],
+               "observations": t[3] - t[0], "scores": t[4] - t[3], "sdp": t[5] - t[4], "total": t[5] - t[0]}
+    return StageIIResult(res, s, S, seconds,
                          coverage=C, reliable=visible & rel)
