@@ -194,18 +194,13 @@ def bake_texture(
         filled from its surface neighbours and counted in ``n_unseen_texels``.
     """
     t0 = time.perf_counter()
-    size = _check_size(size)
-    gutter = _check_gutter(gutter)
-    k = _check_views(mesh, atlas, cameras, views, gbuffers)
+    k, tp, normals, sampler, gutter = _setup(mesh, atlas, cameras, views, gbuffers, size, gutter, color_fn, warp_fn,
+                                             depth_tol)
     labels = np.asarray(labels)
     if labels.shape != (atlas.n_faces,) or labels.dtype.kind not in "iu":
         raise InputError(f"labels must be an integer array of shape ({atlas.n_faces},), got {labels.dtype} {labels.shape}")
     if labels.size and (labels.min() < -1 or labels.max() >= k):
         raise InputError(f"labels must be in [-1, {k - 1}] (view indices or -1), got range [{labels.min()}, {labels.max()}]")
-    tp = texel_points(atlas, size, mesh.to_unit)
-    normals = _face_normals_unit(mesh, atlas)[tp.face]
-    sampler = _ViewSampler(cameras, views, gbuffers, color_fn, warp_fn, depth_tol)
-
     N = tp.n
     colors = np.zeros((N, 3), dtype=np.float32)
     done = np.zeros(N, dtype=bool)
@@ -268,14 +263,10 @@ def average_texture(
     :func:`bake_texture`; ``label_texel_counts`` counts the texels each view contributed to.
     """
     t0 = time.perf_counter()
-    size = _check_size(size)
-    gutter = _check_gutter(gutter)
-    k = _check_views(mesh, atlas, cameras, views, gbuffers)
     if not np.isfinite(power) or power < 0:
         raise InputError(f"power must be a finite number >= 0, got {power!r}")
-    tp = texel_points(atlas, size, mesh.to_unit)
-    normals = _face_normals_unit(mesh, atlas)[tp.face]
-    sampler = _ViewSampler(cameras, views, gbuffers, color_fn, warp_fn, depth_tol)
+    k, tp, normals, sampler, gutter = _setup(mesh, atlas, cameras, views, gbuffers, size, gutter, color_fn, warp_fn,
+                                             depth_tol)
     N = tp.n
     acc = np.zeros((N, 3), dtype=np.float64)
     wsum = np.zeros(N, dtype=np.float64)
@@ -352,6 +343,17 @@ class _ViewSampler:
                 raise InputError(f"color_fn must return rgb of shape {rgb.shape}, got {out.shape}")
             rgb = out
         return vis, np.clip(rgb, 0.0, 1.0)
+
+
+def _setup(mesh, atlas, cameras, views, gbuffers, size, gutter, color_fn, warp_fn, depth_tol):
+    """Checked inputs of a bake: view count, texel points, their unit-frame normals, the sampler,
+    and the gutter."""
+    size = _check_size(size)
+    gutter = _check_gutter(gutter)
+    k = _check_views(mesh, atlas, cameras, views, gbuffers)
+    tp = texel_points(atlas, size, mesh.to_unit)
+    normals = _face_normals_unit(mesh, atlas)[tp.face]
+    return k, tp, normals, _ViewSampler(cameras, views, gbuffers, color_fn, warp_fn, depth_tol), gutter
 
 
 def _finish(tp: TexelPoints, colors: np.ndarray, done: np.ndarray, normals: np.ndarray, gutter: int) -> tuple[np.ndarray, int]:
