@@ -496,6 +496,9 @@ def _smooth_sweep(fu, fv, a, b, c, gu, gv, active, lam, color):
 # ---------------------------------------------------------------------------------------------
 
 
+_ROWS_PER_BLOCK = 4
+
+
 def _range_term(c: np.ndarray, r: int, eta: float) -> np.ndarray:
     labels = np.arange(-r, r + 1, dtype=np.float32)
     return (np.float32(eta) * np.abs(c[:, :, None].astype(np.float32) + labels)).astype(np.float32)
@@ -533,7 +536,10 @@ def _dual_layer_bp(
     Uv = np.empty((H, W, Lv), dtype=np.float32)
     s, dd = np.float32(alpha), np.float32(d)
     strips = max(1, min(W, 4 * get_num_threads()))
-    blocks = max(1, min(H, 4 * get_num_threads()))
+    # Row blocks of _ROWS_PER_BLOCK rows: enough independent chains to hide a chain's latency, few
+    # enough that their messages stay in cache (512 x 512, 5 labels, one thread: 13.4 ms per
+    # sweep against 26 ms with 128-row blocks; two threads 6.8 against 11.7 ms).
+    blocks = max(1, -(-H // _ROWS_PER_BLOCK))
     _dual_update(D, Ru, Mu, Rv, Uv, active, True)
     _dual_update(D, Rv, Mv, Ru, Uu, active, False)
     for count in range(n_iterations):

@@ -20,6 +20,8 @@ from consistentex.align.dense_sift import (
 from consistentex.align.sift_flow import (
     SiftFlowConfig,
     _dual_layer_bp,
+    _pass_h,
+    _pass_v,
     _range_term,
     sift_flow,
     sift_flow_energy,
@@ -348,6 +350,26 @@ def test_bp_on_tiny_loopy_grid_close_to_bruteforce():
         assert e_min - 1e-4 <= e_bp <= 1.25 * e_min
         exact += e_bp <= e_min + 1e-4
     assert exact >= 6
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_sweeps_do_not_depend_on_their_blocking(forward):
+    """Rows (columns) are independent chains: any grouping into parallel blocks sends the same
+    messages (the block size is a cache tuning, see _ROWS_PER_BLOCK)."""
+    rng = np.random.default_rng(3)
+    H, W, L, r = 13, 11, 5, 2
+    M0 = rng.random((H, W, 4, L)).astype(np.float32)
+    U = rng.random((H, W, L)).astype(np.float32)
+    c = rng.integers(-2, 3, (H, W)).astype(np.int32)
+    active = rng.random((H, W)) > 0.1
+    for sweep, n in ((_pass_h, H), (_pass_v, W)):
+        ref = M0.copy()
+        sweep(ref, U, c, active, r, np.float32(1.0), np.float32(3.0), forward, 1)
+        assert not np.array_equal(ref, M0)
+        for blocks in (2, 4, n):
+            M = M0.copy()
+            sweep(M, U, c, active, r, np.float32(1.0), np.float32(3.0), forward, blocks)
+            assert np.array_equal(M, ref), (sweep.__name__, blocks)
 
 
 # ---------------------------------------------------------------------------------------------
