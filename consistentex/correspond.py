@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cameras import Camera
+from .errors import InputError
 from .mesh import Mesh
 from .render import GBuffers, surface_points
 
@@ -88,16 +89,25 @@ def correspondence(mesh: Mesh, gb: GBuffers, cameras: list[Camera], i: int, j: i
     return coords, overlap
 
 
-def overlap_fractions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], tol: float = DEPTH_TOLERANCE) -> np.ndarray:
-    """(n, n) float64: fraction of view i's foreground that view j also sees (diagonal 1)."""
+def overlap_fractions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], tol: float = DEPTH_TOLERANCE,
+                      stride: int = 1) -> np.ndarray:
+    """(n, n) float64: fraction of view i's foreground that view j also sees (diagonal 1).
+
+    ``stride`` > 1 estimates each fraction from view i's pixels on a ``stride`` x ``stride`` grid
+    (1/stride^2 of them; at 512 x 512 and stride 4 still ~10^4 samples of a typical object, a
+    standard error under 0.005); visibility in view j is always tested at full resolution.
+    """
+    if int(stride) < 1:
+        raise InputError(f"stride must be >= 1, got {stride}")
+    s = int(stride)
     n = gb.n_views
     out = np.eye(n)
     for i in range(n):
-        m = gb.mask[i]
+        m = gb.mask[i][::s, ::s]
         if not m.any():
             continue
-        pts = surface_points(mesh, gb.face_id[i], gb.bary[i])[m]
-        nrm = gb.normal[i][m].astype(np.float64)
+        pts = surface_points(mesh, gb.face_id[i][::s, ::s], gb.bary[i][::s, ::s])[m]
+        nrm = gb.normal[i][::s, ::s][m].astype(np.float64)
         for j in range(n):
             if j != i:
                 out[i, j] = visible_in(pts, nrm, cameras[j], gb.depth[j], gb.mask[j], tol)[1].mean()

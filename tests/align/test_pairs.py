@@ -139,7 +139,7 @@ def test_spot_texture_pair_no_worse_than_direct_sift_flow(scene):
 def test_overlapping_pairs_match_overlap_fractions(scene):
     mesh, cams, gb, _ = scene
     views = [0, 1, 2, 4, 8, 9]
-    frac = overlap_fractions(mesh, gb, cams)
+    frac = overlap_fractions(mesh, gb, cams)  # 128 x 128 views: the default stride is 1
     want = [(a, b) for k, a in enumerate(views) for b in views[k + 1:] if max(frac[a, b], frac[b, a]) >= 0.05]
     got = overlapping_pairs(mesh, gb, cams, views, min_fraction=0.05)
     assert got == want
@@ -151,6 +151,18 @@ def test_overlapping_pairs_match_overlap_fractions(scene):
         overlapping_pairs(mesh, gb, cams, [0, 99])
     with pytest.raises(InputError):
         overlapping_pairs(mesh, gb, cams, [0, 1], min_fraction=1.5)
+
+
+def test_overlap_fractions_on_a_pixel_grid_estimate_the_full_ones(scene):
+    mesh, cams, gb, _ = scene
+    full = overlap_fractions(mesh, gb, cams)
+    # 128 x 128 views, ~3000 foreground pixels each; stride 2 keeps a quarter of them (measured
+    # 0.033 at most; at 512 x 512 stride 4 is within 0.006)
+    est = overlap_fractions(mesh, gb, cams, stride=2)
+    assert np.allclose(np.diag(est), 1.0)
+    assert np.abs(est - full).max() < 0.05
+    with pytest.raises(InputError, match="stride"):
+        overlap_fractions(mesh, gb, cams, stride=0)
 
 
 def test_mask_is_overlap_minus_silhouette_bands(scene):
