@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,12 +74,10 @@ def thread_limits() -> None:
     """One BLAS/torch/numba thread per worker process: two workers must not fight over two cores."""
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(v, "1")
-    try:
-        import torch
-
+    # Only a torch that is already loaded: importing it here cost every task process ~1 s.
+    torch = sys.modules.get("torch")
+    if torch is not None:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    except Exception:  # torch is optional for the tasks that do not use it
-        pass
 
 
 def as_index(a) -> np.ndarray:
