@@ -197,7 +197,7 @@ def main() -> None:
 
 def _cut_pairs(store_path: str, t: int, pairs: list[tuple[int, int]]) -> None:
     """Prepare ``iter/<t>/flow`` for only ``pairs`` (for --max-pairs), with a valid pending marker."""
-    from consistentex.tasks.flows_pairs import prepare_pairs_task
+    from consistentex.tasks.flows_pairs import create_flow_arrays, prepare_pairs_task
     from consistentex.tasks.store import RunStore
 
     prepare_pairs_task.fn(store_path, t)
@@ -205,12 +205,7 @@ def _cut_pairs(store_path: str, t: int, pairs: list[tuple[int, int]]) -> None:
     st = f"iter/{t}/flow"
     g = s.root[st]
     H, W = g["f_ij"].shape[1:3]
-    P = len(pairs)
-    s.write_array(st, "pairs", np.asarray(pairs, dtype=np.int64), chunk_first=P)
-    for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
-                               ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
-                               ("seconds", (P,), np.float64), ("done", (P,), bool)):
-        s.create_array(st, name, shape, dtype, chunk_first=1)
+    create_flow_arrays(s, st, pairs, H, W)
     g.attrs["prepare_seconds"] = 0.0
 
 

@@ -8,7 +8,8 @@ pair tasks in different processes write disjoint chunks)::
     f_ji    (P, H, W, 2) float32   flow in view j's frame
     mask_i  (P, H, W) bool         O_ij in view i
     mask_j  (P, H, W) bool         O_ji in view j
-    seconds (P,) float64           wall time of each pair
+    seconds (P,) float64           wall time of each pair's two flows (``pair_flow``)
+    task_seconds (P,) float64      wall time of its task body: store reads, flows, writes
     done    (P,) bool              set by each pair task after its other arrays
 
 ``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks fill one slot
@@ -39,7 +40,7 @@ from .store import config_hash
 
 #: A pair is aligned when one view sees at least this fraction of the other's foreground.
 MIN_FRACTION = 0.05
-FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "done")
+FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "task_seconds", "done")
 
 
 def flow_stage(t: int) -> str:
@@ -75,6 +76,17 @@ def _slot(pairs: np.ndarray, i: int, j: int, where: str) -> int:
     return int(hit[0])
 
 
+def create_flow_arrays(s, stage: str, pairs, H: int, W: int) -> None:
+    """``pairs`` and the empty per-pair arrays of ``stage`` (one pair per chunk), replacing any."""
+    P = len(pairs)
+    s.write_array(stage, "pairs", np.asarray(pairs, dtype=np.int64).reshape(P, 2), chunk_first=max(P, 1))
+    for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
+                               ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
+                               ("seconds", (P,), np.float64), ("task_seconds", (P,), np.float64),
+                               ("done", (P,), bool)):
+        s.create_array(stage, name, shape, dtype, chunk_first=1)
+
+
 @task(name="prepare-pairs", **TASK_OPTS)
 def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``.
@@ -101,13 +113,8 @@ def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     pairs = overlapping_pairs(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=MIN_FRACTION)
     s.begin_stage(stage)
     n, H, W = gb.mask.shape
-    P = len(pairs)
-    s.write_array(stage, "pairs", np.asarray(pairs, dtype=np.int64).reshape(P, 2), chunk_first=max(P, 1))
-    for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
-                               ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
-                               ("seconds", (P,), np.float64), ("done", (P,), bool)):
-        s.create_array(stage, name, shape, dtype, chunk_first=1)
-    s.root[stage].attrs.update({"pending": {"config_hash": h, "inputs": inputs}, "n_pairs": P,
+    create_flow_arrays(s, stage, pairs, H, W)
+    s.root[stage].attrs.update({"pending": {"config_hash": h, "inputs": inputs}, "n_pairs": len(pairs),
                                 "selected": sel.tolist(), "min_fraction": MIN_FRACTION, "erode_px": ERODE_PX,
                                 "prepare_seconds": round(time.perf_counter() - t0, 4)})
     return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs], "todo": [list(p) for p in pairs]}
@@ -138,6 +145,7 @@ def _focus(ctx: RunContext, t: int, i: int, j: int):
 @task(name="pair-flow", **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
+    t0 = time.perf_counter()
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
@@ -158,6 +166,7 @@ def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     g["mask_i"][p] = pf.mask_i
     g["mask_j"][p] = pf.mask_j
     g["seconds"][p] = pf.seconds
+    g["task_seconds"][p] = time.perf_counter() - t0
     g["done"][p] = True  # last: a pair killed before this line is recomputed
     return f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
 
