@@ -2,7 +2,8 @@
 
 Every field is documented where it is defined (``RigConfig`` in :mod:`consistentex.rig`,
 ``PerturbConfig`` in :mod:`consistentex.perturb`, ``SelectConfig`` in
-:mod:`consistentex.select.scores`, ``MvsConfig`` in :mod:`consistentex.stitch.mvs`); the
+:mod:`consistentex.select.scores`, ``MvsConfig`` in :mod:`consistentex.stitch.mvs`,
+``AlignConfig`` in :mod:`consistentex.align.config`); the
 defaults are the paper's values. The resolved config is written to ``config.yaml`` of every run
 and each stage's hash is part of its completion marker in the run store.
 """
@@ -17,6 +18,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .align.config import AlignConfig
 from .errors import ConfigError
 from .perturb import PerturbConfig
 from .rig import RigConfig
@@ -59,6 +61,7 @@ class RunConfig(BaseModel):
     perturb: PerturbConfig = Field(default_factory=PerturbConfig, description="Synthetic inconsistencies of the candidates.")
     selection: SelectConfig = Field(default_factory=SelectConfig, description="Stage II view selection.")
     mvs: MvsConfig = Field(default_factory=MvsConfig, description="MVS-Texturing labeling (method 'mvs' and 'best-view' data term).")
+    align: AlignConfig = Field(default_factory=AlignConfig, description="Stage III b pairwise SIFT Flow, and the Dask cluster it runs on.")
     bake: BakeConfig = Field(default_factory=BakeConfig, description="Atlas and baking.")
     eval: EvalConfig = Field(default_factory=EvalConfig, description="Evaluation against ground truth.")
 
