@@ -1,22 +1,32 @@
 """Benchmark: Stage III b pairwise flows, serial loop vs Dask fan-out (2 one-thread workers).
 
-Usage: ``python benchmarks/bench_pairwise_flows.py [--size 512] [--workers 2] [--max-pairs N] [--quick]``
+Usage: ``python benchmarks/bench_pairwise_flows.py [--size 512] [--workers 2] [--rounds 3] [--quick]``
 
 The run store: the mug (``../shared/data/meshes/mug/mug.obj``, its own texture as ground truth)
 seen by 8 cameras on one ring (elevation 10 degrees), synthetic perturbed views as the
 ``texture_mesh`` flow makes them (content, illumination, drift; default PerturbConfig), all 8
-views selected. Timed:
+views selected: 16 overlapping pairs.
 
-* serial: ``pair_flow`` over every overlapping pair in this process (one numba/BLAS thread, like
-  each worker), inputs already in memory;
-* parallel: the ``pairwise_flows`` flow (prepare in this process, one task per pair on Dask,
-  finish) on an already running ``LocalCluster`` of ``--workers`` processes and an already
-  running loopback Prefect server; their start-up, and a warm-up that loads numba's cached
-  kernels in every worker (and here), are reported separately.
+The 2 cores are shared and their speed drifts by 10-30 % within minutes, so the modes are
+interleaved: every round times, back to back,
 
-Parallel efficiency = serial / (workers * parallel). Other engineers share the 2 cores: the
-load average before and after every phase is in the JSON. Writes
-``benchmarks/results/pairwise_flows.json`` (temporary name, then rename).
+* ``serial``: ``pair_flow`` over every pair in this process (one numba/BLAS thread, like each
+  worker), inputs in memory: the work itself;
+* ``dask``: the pair tasks' bodies (``pair_flow_task.fn``: store reads, flows, store writes) on
+  the running ``LocalCluster`` through plain ``client.map``: the fan-out without Prefect;
+* ``prefect``: the ``pairwise_flows`` flow (prepare, one Prefect task per pair on the same
+  running cluster through ``DaskTaskRunner``, finish), workers warm: a long-lived cluster's
+  steady state;
+
+and each round's efficiencies use that round's serial time. Parallel efficiency = serial /
+(workers x parallel). Once, at the end, ``prefect_fresh_cluster``: ``pairwise_flows`` starting
+its own local cluster (what ``consistentex flows`` does), cluster start-up and cold workers
+included. The Prefect server and the first cluster's start-up are reported separately.
+
+For the Prefect runs the JSON also has where the time goes: CPU seconds per process (this
+process: flow engine, Dask scheduler and nannies; the Prefect server; the workers), the first
+task's start after the call, the idle gap between a worker's consecutive tasks, and task time
+beyond ``pair_flow`` (store reads and writes). Writes ``benchmarks/results/pairwise_flows.json``.
 """
 
 from __future__ import annotations
@@ -48,17 +58,6 @@ def load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def warm_up() -> float:
-    """Load numba's cached SIFT Flow kernels (first call of each) on a tiny pair."""
-    from consistentex.align.sift_flow import sift_flow
-
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(0)
-    a = (rng.random((48, 48, 3)) * 255).astype(np.uint8)
-    sift_flow(a, np.roll(a, 1, axis=1))
-    return time.perf_counter() - t0
-
-
 def build_store(out: Path, size: int, n_views: int) -> str:
     from consistentex.config import RunConfig
     from consistentex.mesh import load_mesh
@@ -75,138 +74,216 @@ def build_store(out: Path, size: int, n_views: int) -> str:
     return sp
 
 
+class CpuMeter:
+    """CPU seconds (user + system) of this process and its descendants, by role."""
+
+    def __init__(self):
+        import psutil
+
+        self.me = psutil.Process()
+
+    def _now(self) -> dict[int, tuple[str, float]]:
+        import psutil
+
+        out = {}
+        for p in [self.me, *self.me.children(recursive=True)]:
+            try:
+                cmd = " ".join(p.cmdline())
+                c = p.cpu_times()
+            except psutil.Error:
+                continue
+            role = ("parent" if p.pid == self.me.pid else "prefect_server" if "prefect server" in cmd
+                    else "workers" if "multiprocessing" in cmd and "resource_tracker" not in cmd else "other")
+            out[p.pid] = (role, c.user + c.system)
+        return out
+
+    def __enter__(self):
+        self.start = self._now()
+        return self
+
+    def __exit__(self, *exc):
+        end = self._now()
+        self.seconds: dict[str, float] = {}
+        for pid, (role, v) in end.items():
+            self.seconds[role] = round(self.seconds.get(role, 0.0) + v - self.start.get(pid, (role, 0.0))[1], 3)
+        return False
+
+
+def timeline(spans: np.ndarray, t0: float, workers: int) -> dict:
+    """First start, idle gaps between consecutive tasks of a worker, busy fraction.
+
+    ``spans`` (P, 2) epoch start/end of every task body; tasks are put back on ``workers``
+    lanes greedily (a task goes to the lane that finished last before it started), which is
+    exact when a worker's next task starts only after its previous one ended.
+    """
+    order = np.argsort(spans[:, 0])
+    lanes = [t0] * workers
+    gaps = []
+    for k in order:
+        s, e = spans[k]
+        free = [i for i in range(workers) if lanes[i] <= s + 1e-3]
+        i = max(free, key=lambda i: lanes[i]) if free else int(np.argmin(lanes))
+        if lanes[i] > t0:
+            gaps.append(s - lanes[i])
+        lanes[i] = e
+    first, last = float(spans[:, 0].min() - t0), float(spans[:, 1].max() - t0)
+    busy = float((spans[:, 1] - spans[:, 0]).sum())
+    return {"first_task_start_s": round(first, 3), "last_task_end_s": round(last, 3),
+            "mean_gap_between_tasks_s": round(float(np.mean(gaps)) if gaps else 0.0, 3),
+            "tail_idle_s": round(last - float(np.sort(spans[:, 1])[-workers]) if len(spans) >= workers else 0.0, 3),
+            "busy_fraction": round(busy / (workers * (last - first)), 3) if last > first else None}
+
+
+def _stage_figures(store_path: str, t: int) -> dict:
+    from consistentex.tasks.flows_pairs import flow_stage
+    from consistentex.tasks.store import RunStore
+
+    s = RunStore.open_existing(store_path)
+    st = flow_stage(t)
+    secs = np.asarray(s.read(st, "seconds"), dtype=np.float64)
+    spans = np.asarray(s.read(st, "task_span"), dtype=np.float64)
+    return {"secs": secs, "spans": spans, "f_ij": [np.asarray(s.read(st, "f_ij", k)) for k in range(len(secs))],
+            "pairs": [tuple(p) for p in np.asarray(s.read(st, "pairs")).tolist()]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--max-pairs", type=int, default=None, help="time only the first N pairs (both modes)")
-    ap.add_argument("--quick", action="store_true", help="256x256, at most 4 pairs")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="256x256, one round")
     ap.add_argument("--out", default=None, help="folder of the run store (default: a temporary one)")
     args = ap.parse_args()
     if args.quick:
-        args.size, args.max_pairs = 256, args.max_pairs or 4
+        args.size, args.rounds = 256, 1
 
     from distributed import Client, LocalCluster
 
     from consistentex.align.pairs import pair_flow
+    from consistentex.align.sift_flow import warm_up
     from consistentex.flows.align import pairwise_flows
     from consistentex.tasks.context import RunContext
-    from consistentex.tasks.flows_pairs import flow_stage, prepare_pairs_task
-    from consistentex.tasks.runtime import ensure_prefect_server, worker_env
+    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
+    from consistentex.tasks.runtime import ensure_prefect_server, warm_worker, worker_env
     from consistentex.tasks.stages import load_gbuffers
-    from consistentex.tasks.store import RunStore
 
     tmp = tempfile.TemporaryDirectory(prefix="bench-pairs-")
     out = Path(args.out or tmp.name)
     timings: dict = {}
     loads: dict = {"start": load()}
-    print(f"mug, {args.views} views at {args.size}x{args.size}, {args.workers} workers; load {loads['start']}")
+    w = args.workers
+    print(f"mug, {args.views} views at {args.size}x{args.size}, {w} workers, {args.rounds} rounds; load {loads['start']}")
 
     with timed(timings, "build_store"):
         sp = build_store(out, args.size, args.views)
     with timed(timings, "prepare_pairs"):
         prep = prepare_pairs_task.fn(sp, 0)
     pairs = [tuple(p) for p in prep["pairs"]]
-    n_all = len(pairs)
-    if args.max_pairs:
-        pairs = pairs[: args.max_pairs]
-    print(f"{n_all} overlapping pairs, timing {len(pairs)}: {pairs}")
+    print(f"{len(pairs)} overlapping pairs: {pairs}")
 
-    # ---- serial -----------------------------------------------------------------------------
     ctx = RunContext.load(sp)
     gb, cams, images = load_gbuffers(ctx), ctx.cameras(), ctx.store.read("views", "images")
     mesh = ctx.mesh
+    acfg = ctx.config.align
     timings["warm_up_parent_s"] = round(warm_up(), 3)
-    loads["before_serial"] = load()
-    serial = []
-    t0 = time.perf_counter()
-    for i, j in pairs:
-        serial.append(pair_flow(mesh, gb, cams, images, i, j))
-    serial_s = time.perf_counter() - t0
-    loads["after_serial"] = load()
-    per_pair = [round(p.seconds, 3) for p in serial]
-    print(f"serial: {serial_s:.2f} s, per pair {np.mean(per_pair):.2f} s (min {min(per_pair):.2f}, max {max(per_pair):.2f})")
 
-    # ---- parallel ---------------------------------------------------------------------------
-    # Twice on the same cluster: t=1 with cold workers (they import the task modules and load
-    # the mesh on their first pair), t=2 with warm ones (a long-lived cluster's steady state).
-    runs = {}
+    def serial() -> tuple[float, list]:
+        t0 = time.perf_counter()
+        res = [pair_flow(mesh, gb, cams, images, i, j, config=acfg.sift_flow, erode_px=acfg.erode_px) for i, j in pairs]
+        return time.perf_counter() - t0, res
+
+    rounds, t_next = [], 1
     with ensure_prefect_server() as url:
         from consistentex.tasks.runtime import ensure_prefect_server as eps
 
         timings["prefect_server_start_s"] = round(eps.last_start_seconds or 0.0, 3)
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        with LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None,
                           env=worker_env()) as cluster, Client(cluster) as client:
             timings["dask_cluster_start_s"] = round(time.perf_counter() - t0, 3)
             t0 = time.perf_counter()
-            client.run(warm_up)
+            client.run(warm_worker, sp)
             timings["warm_up_workers_s"] = round(time.perf_counter() - t0, 3)
-            for name, t_par in (("cold_workers", 1), ("warm_workers", 2)):
-                if args.max_pairs and len(pairs) < n_all:
-                    _cut_pairs(sp, t_par, pairs)
-                loads[f"before_parallel_{name}"] = load()
-                t0 = time.perf_counter()
-                pairwise_flows(sp, t_par, address=cluster.scheduler_address, n_workers=args.workers)
-                runs[name] = (t_par, time.perf_counter() - t0)
-                loads[f"after_parallel_{name}"] = load()
-                print(f"parallel ({name}): {runs[name][1]:.2f} s")
-    s = RunStore.open_existing(sp)
-    w = args.workers
-    parallel = {}
-    for name, (t_par, secs) in runs.items():
-        st = flow_stage(t_par)
-        got = [tuple(p) for p in np.asarray(s.read(st, "pairs")).tolist()]
-        assert got == pairs, (got, pairs)
-        wp = [round(float(x), 3) for x in s.read(st, "seconds")]
-        prep_s = float(s.attrs(st).get("prepare_seconds", 0.0))
-        parallel[name] = {
-            "total_s": round(secs, 3), "prepare_in_flow_s": round(prep_s, 3),
-            "per_pair_in_worker_s": wp, "mean_pair_in_worker_s": round(float(np.mean(wp)), 3),
-            "efficiency": round(serial_s / (w * secs), 3), "speedup": round(serial_s / secs, 3),
-            "max_abs_diff_f_ij_vs_serial": max(float(np.abs(s.read(st, "f_ij", k) - p.f_ij).max())
-                                               for k, p in enumerate(serial)),
-        }
-    parallel_s = runs["warm_workers"][1]
+            # one untimed Prefect run: the task modules and Prefect's engine loaded in the workers
+            pairwise_flows(sp, t_next, address=cluster.scheduler_address, n_workers=w)
+            t_next += 1
+            for r in range(args.rounds):
+                row: dict = {"load_before": load()}
+                s_wall, ref = serial()
+                row["serial_s"] = round(s_wall, 3)
+                row["serial_mean_pair_s"] = round(float(np.mean([p.seconds for p in ref])), 3)
+
+                t_dask, t_next = t_next, t_next + 1
+                prepare_pairs_task.fn(sp, t_dask)
+                with CpuMeter() as cpu:
+                    t0 = time.perf_counter()
+                    futs = client.map(pair_flow_task.fn, [sp] * len(pairs), [t_dask] * len(pairs),
+                                      [p[0] for p in pairs], [p[1] for p in pairs], pure=False)
+                    client.gather(futs)
+                    finish_pairs_task.fn(sp, t_dask)
+                    d_wall = time.perf_counter() - t0
+                fig = _stage_figures(sp, t_dask)
+                row["dask"] = {"total_s": round(d_wall, 3), "efficiency": round(s_wall / (w * d_wall), 3),
+                               "mean_pair_in_worker_s": round(float(fig["secs"].mean()), 3), "cpu_s": cpu.seconds}
+
+                t_pf, t_next = t_next, t_next + 1
+                with CpuMeter() as cpu:
+                    t0, e0 = time.perf_counter(), time.time()
+                    pairwise_flows(sp, t_pf, address=cluster.scheduler_address, n_workers=w)
+                    p_wall = time.perf_counter() - t0
+                fig = _stage_figures(sp, t_pf)
+                assert fig["pairs"] == pairs, (fig["pairs"], pairs)
+                row["prefect"] = {
+                    "total_s": round(p_wall, 3), "efficiency": round(s_wall / (w * p_wall), 3),
+                    "mean_pair_in_worker_s": round(float(fig["secs"].mean()), 3),
+                    "mean_task_beyond_pair_s": round(float((fig["spans"][:, 1] - fig["spans"][:, 0] - fig["secs"]).mean()), 3),
+                    "cpu_s": cpu.seconds, **timeline(fig["spans"], e0, w),
+                    "max_abs_diff_f_ij_vs_serial": max(float(np.abs(a - p.f_ij).max()) for a, p in zip(fig["f_ij"], ref)),
+                }
+                row["load_after"] = load()
+                rounds.append(row)
+                print(f"round {r}: serial {s_wall:.2f} s ({row['serial_mean_pair_s']:.2f} s/pair)   "
+                      f"dask {d_wall:.2f} s (efficiency {row['dask']['efficiency']:.2f})   "
+                      f"prefect {p_wall:.2f} s (efficiency {row['prefect']['efficiency']:.2f}; "
+                      f"first task at {row['prefect']['first_task_start_s']:.2f} s, "
+                      f"gap {row['prefect']['mean_gap_between_tasks_s']:.3f} s; cpu {row['prefect']['cpu_s']})", flush=True)
+
+        # What `consistentex flows` does: the flow starts its own local cluster (cold workers).
+        t_cold = t_next
+        with CpuMeter() as cpu:
+            t0, e0 = time.perf_counter(), time.time()
+            pairwise_flows(sp, t_cold, n_workers=w)
+            c_wall = time.perf_counter() - t0
+        fig = _stage_figures(sp, t_cold)
+        serial_med = float(np.median([r["serial_s"] for r in rounds]))
+        fresh = {"total_s": round(c_wall, 3), "efficiency_vs_median_serial": round(serial_med / (w * c_wall), 3),
+                 "mean_pair_in_worker_s": round(float(fig["secs"].mean()), 3), "cpu_s": cpu.seconds,
+                 **timeline(fig["spans"], e0, w)}
+        print(f"prefect, fresh local cluster: {c_wall:.2f} s (efficiency {fresh['efficiency_vs_median_serial']:.2f} "
+              f"against the median serial {serial_med:.2f} s; first task at {fresh['first_task_start_s']:.2f} s)")
+
+    med = {k: float(np.median([r[k]["efficiency"] for r in rounds])) for k in ("dask", "prefect")}
     result = {
-        "note": ("2 CPU cores shared with other engineers running tests and benchmarks at the same time; "
-                 "timings are noisy, see load_average (1/5/15 min) before and after each phase"),
-        "load_average": loads,
-        "mesh": str(MUG), "views": args.views, "size": args.size, "workers": w,
-        "threads_per_worker": 1, "serial_threads": 1,
-        "n_overlapping_pairs": n_all, "n_pairs_timed": len(pairs), "pairs": [list(p) for p in pairs],
-        "serial": {"total_s": round(serial_s, 3), "per_pair_s": per_pair, "mean_pair_s": round(float(np.mean(per_pair)), 3),
-                   "what": "pair_flow over the pairs in one process, one thread, inputs in memory"},
-        "parallel": parallel,
-        "parallel_what": ("pairwise_flows flow (prepare: pair list from overlap fractions + arrays, in this process; "
-                          "one Dask task per pair; finish), on a running LocalCluster and Prefect server: their "
-                          "start-up is under 'startup'"),
-        "efficiency": parallel["warm_workers"]["efficiency"],
-        "efficiency_definition": "serial_s / (workers * parallel_s)",
+        "note": ("2 CPU cores shared with other jobs, whose speed drifts within minutes: the modes are interleaved "
+                 "per round and every efficiency uses its own round's serial time; load averages are per round"),
+        "load_average": {**loads, "end": load()},
+        "mesh": str(MUG), "views": args.views, "size": args.size, "workers": w, "threads_per_worker": 1,
+        "serial_threads": 1, "n_pairs": len(pairs), "pairs": [list(p) for p in pairs],
+        "rounds": rounds,
+        "efficiency": round(med["prefect"], 3),
+        "efficiency_what": "median over rounds of serial_s / (workers * prefect total_s), warm workers",
+        "efficiency_dask_without_prefect": round(med["dask"], 3),
+        "prefect_fresh_cluster": fresh,
         "startup": {k: timings.get(k) for k in ("prefect_server_start_s", "dask_cluster_start_s", "warm_up_workers_s",
                                                 "warm_up_parent_s")},
         "build_store_s": timings["build_store"]["seconds"], "prepare_pairs_s": timings["prepare_pairs"]["seconds"],
         "prefect_api": url,
     }
-    print(f"parallel (warm workers): {parallel_s:.2f} s, efficiency {result['efficiency']}; cold workers: "
-          f"{runs['cold_workers'][1]:.2f} s, efficiency {parallel['cold_workers']['efficiency']}")
+    print(f"parallel efficiency (median of {len(rounds)} rounds): Prefect tasks {med['prefect']:.2f}, "
+          f"plain Dask {med['dask']:.2f}; fresh cluster {fresh['efficiency_vs_median_serial']:.2f}")
     print(f"startup: {result['startup']}")
     write_results("pairwise_flows", result)
-
-
-def _cut_pairs(store_path: str, t: int, pairs: list[tuple[int, int]]) -> None:
-    """Prepare ``iter/<t>/flow`` for only ``pairs`` (for --max-pairs), with a valid pending marker."""
-    from consistentex.tasks.flows_pairs import create_flow_arrays, prepare_pairs_task
-    from consistentex.tasks.store import RunStore
-
-    prepare_pairs_task.fn(store_path, t)
-    s = RunStore.open_existing(store_path)
-    st = f"iter/{t}/flow"
-    g = s.root[st]
-    H, W = g["f_ij"].shape[1:3]
-    create_flow_arrays(s, st, pairs, H, W)
-    g.attrs["prepare_seconds"] = 0.0
 
 
 if __name__ == "__main__":

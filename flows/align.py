@@ -3,37 +3,63 @@
 from __future__ import annotations
 
 from prefect import flow, unmapped
+from prefect.futures import as_completed
 
-from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
+from consistentex.tasks.context import RunContext
+from consistentex.tasks.flows_pairs import (
+    finish_pairs_task,
+    flow_stage,
+    flow_stage_complete,
+    pair_flow_task,
+    prepare_pairs_task,
+)
 from consistentex.tasks.runtime import dask_task_runner, ensure_prefect_server
 
 
-@flow(name="pairwise-flows-fan-out", validate_parameters=False)
-def _fan_out(store_path: str, t: int, pairs: list[list[int]]) -> list[str]:
-    """One ``pair_flow_task`` per pair on this flow's task runner; waits for all."""
-    futures = pair_flow_task.map(unmapped(store_path), unmapped(t), [int(p[0]) for p in pairs],
-                                 [int(p[1]) for p in pairs])
-    return [f.result() for f in futures]
+@flow(name="pairwise-flows-on-dask", validate_parameters=False)
+def _on_dask(store_path: str, t: int, progress: bool) -> str:
+    """Prepare in this process (the runner has already started the cluster, whose workers warm
+    up meanwhile), one ``pair_flow_task`` per pair on Dask, then the completion marker."""
+    from tqdm import tqdm
 
-
-@flow(name="pairwise-flows", validate_parameters=False)
-def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int = 2) -> str:
-    """f_ij / f_ji of every overlapping pair of selected views -> ``iter/<t>/flow/``.
-
-    Prepare (pair list, arrays) in this process, the pairs on Dask (an existing cluster at
-    ``address``, or a local cluster of ``n_workers`` one-thread processes), then the completion
-    marker. Returns the stage's fingerprint. Run it inside :func:`ensure_prefect_server` (or with
-    ``PREFECT_API_URL`` set) so that the Dask workers share one Prefect API server.
-    """
     prep = prepare_pairs_task(store_path, t)
+    todo = prep["todo"]
     results: list[str] = []
-    if prep["todo"]:
-        runner = dask_task_runner(address=address, n_workers=n_workers)
-        results = _fan_out.with_options(task_runner=runner)(store_path, t, prep["todo"])
+    if todo:
+        futures = pair_flow_task.map(unmapped(store_path), unmapped(t), [int(p[0]) for p in todo],
+                                     [int(p[1]) for p in todo])
+        with tqdm(total=len(todo), desc=f"SIFT Flow pairs ({flow_stage(t)})", unit="pair",
+                  disable=not progress, leave=False) as bar:
+            for fut in as_completed(futures):
+                results.append(fut.result())
+                bar.update(1)
     return finish_pairs_task(store_path, t, results)
 
 
-def run_pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int = 2) -> str:
+@flow(name="pairwise-flows", validate_parameters=False)
+def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
+                   progress: bool = False) -> str:
+    """f_ij / f_ji of every overlapping pair of selected views -> ``iter/<t>/flow/``.
+
+    The pairs run on Dask: an existing cluster at ``address``, or a local cluster of
+    ``n_workers`` one-thread processes (both default to the run's ``align`` config:
+    ``dask_address``, ``workers``). A stage already complete returns at once, without a
+    cluster; a half-done one computes only its missing pairs. Returns the stage's fingerprint.
+    Run it inside :func:`ensure_prefect_server` (or with ``PREFECT_API_URL`` set) so that the Dask
+    workers share one Prefect API server (:func:`run_pairwise_flows` does).
+    """
+    ctx = RunContext.load(store_path)
+    if flow_stage_complete(ctx, t):
+        return ctx.store.fingerprint(flow_stage(t))
+    acfg = ctx.config.align
+    address = address if address is not None else acfg.dask_address
+    n_workers = int(n_workers if n_workers is not None else acfg.workers)
+    runner = dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
+    return _on_dask.with_options(task_runner=runner)(store_path, t, progress)
+
+
+def run_pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
+                       progress: bool = False) -> str:
     """:func:`pairwise_flows` with a Prefect server on loopback when none is configured."""
     with ensure_prefect_server():
-        return pairwise_flows(store_path, t, address, n_workers)
+        return pairwise_flows(store_path, t, address, n_workers, progress)

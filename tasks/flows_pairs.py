@@ -9,11 +9,13 @@ pair tasks in different processes write disjoint chunks)::
     mask_i  (P, H, W) bool         O_ij in view i
     mask_j  (P, H, W) bool         O_ji in view j
     seconds (P,) float64           wall time of each pair's two flows (``pair_flow``)
-    task_seconds (P,) float64      wall time of its task body: store reads, flows, writes
+    task_span (P, 2) float64       epoch seconds (time.time) at the start and end of its task
+                                   body (store reads, flows, writes): a timeline of the fan-out
     done    (P,) bool              set by each pair task after its other arrays
+    overlap_px (P,) float64        estimated overlap of the pair, pixels, both views (its cost)
 
-``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks fill one slot
-each, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
+``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks (submitted
+largest overlap first) fill one slot each, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
 killed half-way keeps its finished pairs: when the stage's ``pending`` attribute still matches
 the config and inputs, prepare keeps the arrays and only the pairs not yet done run again.
 
@@ -29,8 +31,7 @@ import time
 import numpy as np
 from prefect import task
 
-from consistentex.align.pairs import ERODE_PX, overlapping_pairs, pair_flow
-from consistentex.align.sift_flow import SiftFlowConfig
+from consistentex.align.pairs import pair_flow, pair_overlaps
 from consistentex.errors import StoreError
 from consistentex.render import GBuffers
 
@@ -38,9 +39,7 @@ from .context import RunContext, as_index, thread_limits
 from .stages import RENDER_KEYS, TASK_OPTS, load_gbuffers
 from .store import config_hash
 
-#: A pair is aligned when one view sees at least this fraction of the other's foreground.
-MIN_FRACTION = 0.05
-FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "task_seconds", "done")
+FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "task_span", "done")
 
 
 def flow_stage(t: int) -> str:
@@ -51,10 +50,8 @@ def focus_stage(t: int) -> str:
     return f"iter/{int(t)}/focus"
 
 
-def _stage_hash() -> str:
-    # RunConfig has no alignment section yet: the defaults used here are the stage's config.
-    return config_hash({"sift_flow": SiftFlowConfig().model_dump(mode="json"), "erode_px": ERODE_PX,
-                        "min_fraction": MIN_FRACTION})
+def _stage_hash(ctx: RunContext) -> str:
+    return config_hash(ctx.config.align.stage_dict())
 
 
 def _inputs(ctx: RunContext, t: int) -> str:
@@ -63,6 +60,11 @@ def _inputs(ctx: RunContext, t: int) -> str:
     if s.has(focus_stage(t)):
         parts.append(s.fingerprint(focus_stage(t)))
     return config_hash(parts)  # short: the fingerprint travels as the flow's return value
+
+
+def flow_stage_complete(ctx: RunContext, t: int) -> bool:
+    """Whether ``iter/<t>/flow`` is complete for the run's current config and inputs."""
+    return ctx.store.is_complete(flow_stage(t), _stage_hash(ctx), _inputs(ctx, t))
 
 
 def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
@@ -82,7 +84,7 @@ def create_flow_arrays(s, stage: str, pairs, H: int, W: int) -> None:
     s.write_array(stage, "pairs", np.asarray(pairs, dtype=np.int64).reshape(P, 2), chunk_first=max(P, 1))
     for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
                                ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
-                               ("seconds", (P,), np.float64), ("task_seconds", (P,), np.float64),
+                               ("seconds", (P,), np.float64), ("task_span", (P, 2), np.float64),
                                ("done", (P,), bool)):
         s.create_array(stage, name, shape, dtype, chunk_first=1)
 
@@ -92,32 +94,44 @@ def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``.
 
     Returns a small dict: ``{"stage", "complete", "pairs": [[i, j], ...], "todo": [[i, j], ...]}``
-    (``todo``: the pairs not yet computed; empty when the stage is complete).
+    (``todo``: the pairs not yet computed, largest estimated overlap first; empty when the stage
+    is complete).
     """
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
-    h, inputs = _stage_hash(), _inputs(ctx, t)
-    if s.is_complete(stage, h, inputs):
+    h, inputs = _stage_hash(ctx), _inputs(ctx, t)
+    if flow_stage_complete(ctx, t):
         return {"stage": stage, "complete": True, "pairs": _pairs(ctx, t), "todo": []}
     pending = s.attrs(stage).get("pending") or {}
     if pending == {"config_hash": h, "inputs": inputs} and all(s.has(stage, k) for k in ("pairs",) + FLOW_ARRAYS):
         pairs = _pairs(ctx, t)
         done = np.asarray(s.read(stage, "done"), dtype=bool)
-        return {"stage": stage, "complete": False, "pairs": pairs,
-                "todo": [p for p, d in zip(pairs, done) if not d]}
+        area = np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(len(pairs))
+        return {"stage": stage, "complete": False, "pairs": pairs, "todo": _largest_first(pairs, area, done)}
     t0 = time.perf_counter()
     thread_limits()
     sel = as_index(s.read("select", "indices"))
     gb = load_gbuffers(ctx)
-    pairs = overlapping_pairs(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=MIN_FRACTION)
+    acfg = ctx.config.align
+    pairs, area = pair_overlaps(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=acfg.min_overlap)
     s.begin_stage(stage)
     n, H, W = gb.mask.shape
     create_flow_arrays(s, stage, pairs, H, W)
+    s.write_array(stage, "overlap_px", area, chunk_first=max(len(pairs), 1))
     s.root[stage].attrs.update({"pending": {"config_hash": h, "inputs": inputs}, "n_pairs": len(pairs),
-                                "selected": sel.tolist(), "min_fraction": MIN_FRACTION, "erode_px": ERODE_PX,
+                                "selected": sel.tolist(), "min_overlap": acfg.min_overlap, "erode_px": acfg.erode_px,
                                 "prepare_seconds": round(time.perf_counter() - t0, 4)})
-    return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs], "todo": [list(p) for p in pairs]}
+    return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs],
+            "todo": _largest_first(pairs, area, np.zeros(len(pairs), bool))}
+
+
+def _largest_first(pairs, area: np.ndarray, done: np.ndarray) -> list[list[int]]:
+    """The pairs not done, largest estimated overlap first: Dask starts independent tasks in
+    submission order, so the small pairs fill the end and the workers finish together
+    (longest-processing-time-first scheduling)."""
+    order = np.argsort(-np.asarray(area, dtype=np.float64), kind="stable")
+    return [[int(pairs[k][0]), int(pairs[k][1])] for k in order if not done[k]]
 
 
 def _read_pair_inputs(ctx: RunContext, i: int, j: int):
@@ -145,7 +159,7 @@ def _focus(ctx: RunContext, t: int, i: int, j: int):
 @task(name="pair-flow", **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
-    t0 = time.perf_counter()
+    started = time.time()
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
@@ -158,7 +172,9 @@ def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     thread_limits()
     gb, cams, images = _read_pair_inputs(ctx, i, j)
     focus_i, focus_j = _focus(ctx, t, i, j)
-    pf = pair_flow(ctx.mesh, gb, cams, images, 0, 1, focus_i=focus_i, focus_j=focus_j)
+    acfg = ctx.config.align
+    pf = pair_flow(ctx.mesh, gb, cams, images, 0, 1, focus_i=focus_i, focus_j=focus_j, config=acfg.sift_flow,
+                   erode_px=acfg.erode_px)
     g = s.root[stage]
     # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
     g["f_ij"][p] = pf.f_ij
@@ -166,7 +182,7 @@ def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     g["mask_i"][p] = pf.mask_i
     g["mask_j"][p] = pf.mask_j
     g["seconds"][p] = pf.seconds
-    g["task_seconds"][p] = time.perf_counter() - t0
+    g["task_span"][p] = [started, time.time()]
     g["done"][p] = True  # last: a pair killed before this line is recomputed
     return f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
 
@@ -177,7 +193,7 @@ def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = N
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
-    h, inputs = _stage_hash(), _inputs(ctx, t)
+    h, inputs = _stage_hash(ctx), _inputs(ctx, t)
     if s.is_complete(stage, h, inputs):
         return s.fingerprint(stage)
     pending = s.attrs(stage).get("pending") or {}

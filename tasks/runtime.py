@@ -63,7 +63,7 @@ def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     url = current_api_url()
     if url:
         env["PREFECT_API_URL"] = url
-    for k in ("PYOPENGL_PLATFORM", "PREFECT_HOME", "CONSISTENTEX_MESHES"):
+    for k in ("PYOPENGL_PLATFORM", "PREFECT_HOME", "CONSISTENTEX_MESHES", "PREFECT_API_SSL_CERT_FILE"):
         if os.environ.get(k):
             env[k] = os.environ[k]
     env.update(extra or {})
@@ -111,18 +111,55 @@ def worker_report() -> dict:
     return rep
 
 
+def warm_worker(store_path: str | None = None) -> dict:
+    """Do a fresh worker's one-time work before its first task: import the task modules (Prefect's
+    task engine, zarr, numba: ~2 s), load the SIFT Flow kernels from numba's cache, and load the
+    run's mesh into this process's cache (``RunContext.mesh``). Returns seconds per step."""
+    done = {}
+    t0 = time.perf_counter()
+    import consistentex.tasks.flows_pairs  # noqa: F401  (what unpickling the first task imports)
+
+    done["imports_s"] = round(time.perf_counter() - t0, 3)
+    from consistentex.align.sift_flow import warm_up
+
+    done["kernels_s"] = round(warm_up(), 3)
+    if store_path:
+        from consistentex.tasks.context import RunContext
+
+        t0 = time.perf_counter()
+        RunContext.load(store_path).mesh
+        done["mesh_s"] = round(time.perf_counter() - t0, 3)
+    return done
+
+
+def _warm_in_background(store_path: str | None) -> None:
+    try:
+        log.debug("worker warm-up: %s", warm_worker(store_path))
+    except Exception as exc:  # a failed warm-up only costs the first task its time
+        log.warning("worker warm-up failed (the first task will do it): %s", exc)
+
+
 class WorkerSetup(WorkerPlugin):
-    """Sets the worker's environment (one thread per library, the Prefect API URL) and caps the
-    thread pools already loaded; registered on every worker the runner's client reaches."""
+    """Sets the worker's environment (one thread per library, the Prefect API URL), caps the
+    thread pools already loaded and, with ``warm``, starts :func:`warm_worker` in a background
+    thread (so that a new worker imports and loads while the parent still prepares); registered
+    on every worker the runner's client reaches."""
 
     name = "consistentex-worker-setup"
 
-    def __init__(self, env: dict[str, str]):
+    def __init__(self, env: dict[str, str], warm: bool = False, store_path: str | None = None):
         self.env = dict(env)
+        self.warm = bool(warm)
+        self.store_path = store_path
 
     def setup(self, worker) -> None:  # noqa: D401 - distributed's hook
         os.environ.update(self.env)
         limit_threads(int(self.env.get("OMP_NUM_THREADS", "1")))
+        if self.warm:
+            import threading
+
+            threading.Thread(target=_warm_in_background, args=(self.store_path,), name="consistentex-warm-up",
+                             daemon=True).start()
 
     def teardown(self, worker) -> None:
         # Flush queued Prefect logs/events while the API still answers. drain_all returns a
@@ -135,29 +172,53 @@ class WorkerSetup(WorkerPlugin):
         th.join(3.5)
 
 
+def _in_dask_worker() -> bool:
+    from distributed import get_worker
+
+    try:
+        get_worker()
+        return True
+    except ValueError:
+        return False
+
+
 class ConsistentexDaskTaskRunner(DaskTaskRunner):
     """``DaskTaskRunner`` that registers :class:`WorkerSetup` on its cluster's workers."""
 
-    def __init__(self, *args, worker_env: dict[str, str] | None = None, **kwargs):
+    def __init__(self, *args, worker_env: dict[str, str] | None = None, warm: bool = False,
+                 store_path: str | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         self.worker_env = dict(worker_env or {})
+        self.warm, self.store_path = bool(warm), store_path
         self._setup_done = False
 
     def duplicate(self):
         dup = super().duplicate()
         dup.worker_env = dict(self.worker_env)
+        dup.warm, dup.store_path = self.warm, self.store_path
         return dup
+
+    def __enter__(self):
+        out = super().__enter__()
+        # Start the cluster and register the setup plugin now, so that the workers warm up while
+        # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
+        # the parent flow's runner around every task it runs (hydrated_context), and registering
+        # the plugin from there again cost every task a round trip to all workers.
+        if not _in_dask_worker():
+            self.client  # noqa: B018
+        return out
 
     @property
     def client(self):
         client = super().client
         if not self._setup_done:
-            client.register_plugin(WorkerSetup(self.worker_env))
+            client.register_plugin(WorkerSetup(self.worker_env, self.warm, self.store_path))
             self._setup_done = True
         return client
 
 
-def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTaskRunner:
+def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool = False,
+                     store_path: str | None = None) -> DaskTaskRunner:
     """A Dask task runner for coarse, CPU-bound tasks.
 
     Parameters
@@ -165,6 +226,8 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTask
     address : scheduler address of an existing Dask cluster (``tcp://host:8786``); None starts a
         ``distributed.LocalCluster`` of ``n_workers`` processes with one thread each.
     n_workers : workers of the local cluster (ignored with ``address``).
+    warm : start :func:`warm_worker` on every worker as soon as the runner starts (with
+        ``store_path``, the run's mesh is loaded too).
 
     Every worker gets :func:`worker_env` (one BLAS/torch/numba thread, this process's Prefect API
     URL): a local cluster through its nannies' ``env`` (set before the worker process starts), an
@@ -173,7 +236,7 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTask
     """
     env = worker_env()
     if address:
-        return ConsistentexDaskTaskRunner(address=address, worker_env=env)
+        return ConsistentexDaskTaskRunner(address=address, worker_env=env, warm=warm, store_path=store_path)
     # Two defaults of distributed slow these long numpy/numba tasks down (pair_flow on the mug at
     # 512x512, 16 pairs on 2 workers: 1.38 s per pair in a plain process, 1.95 s in a default
     # worker, 1.53 s with both changes; plain-Dask fan-out 16.4 s -> 13.5 s):
@@ -189,7 +252,7 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2) -> DaskTask
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
                         "dashboard_address": None},
-        worker_env=env,
+        worker_env=env, warm=warm, store_path=store_path,
     )
 
 
@@ -240,7 +303,7 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
     if url:
         yield url
         return
-    from prefect.settings import PREFECT_API_URL, temporary_settings
+    from prefect.settings import PREFECT_API_SSL_CERT_FILE, PREFECT_API_URL, temporary_settings
 
     port = port or _free_port()
     own_home = home is None
@@ -248,14 +311,18 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
     home_dir.mkdir(parents=True, exist_ok=True)
     url = f"http://127.0.0.1:{port}/api"
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(home_dir), PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_UI_ENABLED="false")
+    env.update(PREFECT_HOME=str(home_dir), PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_UI_ENABLED="false",
+               **LOOPBACK_SERVER_ENV)
+    template = _template_db() if own_home and _default_database() else None
+    if template is not None and template.is_file():
+        shutil.copyfile(template, home_dir / "prefect.db")
     log_path = home_dir / "server.log"
     t0 = time.perf_counter()
     with open(log_path, "wb") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
                                  "--port", str(port), "--no-ui", "--analytics-off"],
                                 env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
-    old_env = os.environ.get("PREFECT_API_URL")
+    saved = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_API_SSL_CERT_FILE")}
     try:
         while not _healthy(url):
             if proc.poll() is not None or time.perf_counter() - t0 > timeout:
@@ -265,18 +332,85 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
             time.sleep(0.25)
         ensure_prefect_server.last_start_seconds = time.perf_counter() - t0
         log.info("Prefect server at %s up in %.1f s", url, ensure_prefect_server.last_start_seconds)
+        if template is not None and not template.is_file():
+            _save_template(home_dir / "prefect.db", template)
+        updates = {PREFECT_API_URL: url}
         os.environ["PREFECT_API_URL"] = url
-        with temporary_settings(updates={PREFECT_API_URL: url}):
+        if not saved["PREFECT_API_SSL_CERT_FILE"]:
+            ca = _small_ca_file(home_dir)
+            if ca:
+                os.environ["PREFECT_API_SSL_CERT_FILE"] = ca
+                updates[PREFECT_API_SSL_CERT_FILE] = ca
+        with temporary_settings(updates=updates):
             yield url
     finally:
         drain_prefect_services()
-        if old_env is None:
-            os.environ.pop("PREFECT_API_URL", None)
-        else:
-            os.environ["PREFECT_API_URL"] = old_env
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         _stop(proc)
         if own_home:
             shutil.rmtree(home_dir, ignore_errors=True)
+
+
+#: Services a private per-run API server does not need (no deployments, schedules, workers or
+#: automations): they woke every 5-20 s, 1.2 s of CPU per idle 20 s against 0.7 s without them.
+#: What a run records (events, task and flow runs) stays.
+LOOPBACK_SERVER_ENV = {f"PREFECT_SERVER_SERVICES_{k}_ENABLED": "false" for k in (
+    "SCHEDULER", "LATE_RUNS", "FOREMAN", "PAUSE_EXPIRATIONS", "REPOSSESSOR", "CANCELLATION_CLEANUP", "TRIGGERS",
+    "CLEANUP_RECONCILER")}
+
+
+def _default_database() -> bool:
+    """Whether the server would use its default sqlite file ``$PREFECT_HOME/prefect.db``."""
+    return not any(os.environ.get(k) for k in ("PREFECT_API_DATABASE_CONNECTION_URL",
+                                               "PREFECT_SERVER_DATABASE_CONNECTION_URL"))
+
+
+def _template_db() -> Path:
+    """Where a freshly migrated, empty Prefect database is kept, per Prefect version: a new server
+    starting from a copy skips the migrations (measured: 13.9 s -> 5.7 s to a healthy API)."""
+    import prefect
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "consistentex"
+    return cache / f"prefect-{prefect.__version__}-empty.db"
+
+
+def _save_template(db: Path, template: Path) -> None:
+    """Snapshot the just-migrated database (sqlite's online backup; the server may be writing)."""
+    import sqlite3
+
+    try:
+        template.parent.mkdir(parents=True, exist_ok=True)
+        tmp = template.with_name(f"{template.name}.{os.getpid()}.tmp")
+        with sqlite3.connect(db) as src, sqlite3.connect(tmp) as dst:
+            src.backup(dst)
+        os.replace(tmp, template)
+    except (OSError, sqlite3.Error) as exc:  # only start-up time is lost
+        log.debug("could not keep a Prefect database template at %s: %s", template, exc)
+
+
+def _small_ca_file(home: Path) -> str | None:
+    """A one-certificate trust store for the plain-HTTP loopback API.
+
+    Prefect's client builds a verifying SSL context for every client it creates, even for
+    ``http://`` URLs: 17 ms idle, 40-80 ms on two busy cores, twice per task run in a Dask
+    worker. TLS is never negotiated with this server, so any valid CA file will do; the first
+    certificate of certifi's bundle loads in 0.4 ms.
+    """
+    try:
+        import certifi
+
+        pem = Path(certifi.where()).read_text()
+        end = "-----END CERTIFICATE-----"
+        one = pem[pem.index("-----BEGIN CERTIFICATE-----"):pem.index(end) + len(end)]
+        path = home / "loopback-ca.pem"
+        path.write_text(one + "\n")
+        return str(path)
+    except (ImportError, OSError, ValueError):
+        return None
 
 
 ensure_prefect_server.last_start_seconds = None

@@ -43,7 +43,7 @@ from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers
 
-__all__ = ["PairFlow", "overlapping_pairs", "pair_flow", "pair_mask", "warp_to_view", "subset_gbuffers"]
+__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "pair_mask", "warp_to_view", "subset_gbuffers"]
 
 #: Default width, pixels, of the band along each silhouette left out of the masks.
 ERODE_PX = 2
@@ -102,6 +102,14 @@ def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=No
     -------
     list of (i, j) with ``i < j``, indices into ``gb`` / ``cams``, sorted.
     """
+    return pair_overlaps(mesh, gb, cams, views_idx, min_fraction, stride)[0]
+
+
+def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, min_fraction: float = 0.05,
+                  stride: int | None = None) -> tuple[list[tuple[int, int]], np.ndarray]:
+    """:func:`overlapping_pairs`, and for each pair the estimated overlap area in pixels, both
+    directions together (``frac_ij * foreground_i + frac_ji * foreground_j``): what its two SIFT
+    Flows cost, roughly (mug, 16 pairs: correlation 0.79 with their seconds)."""
     if not 0.0 <= min_fraction <= 1.0:
         raise InputError(f"min_fraction must be in [0, 1], got {min_fraction}")
     idx = np.arange(gb.n_views) if views_idx is None else np.unique(np.asarray(views_idx, dtype=np.int64).reshape(-1))
@@ -110,12 +118,14 @@ def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=No
     if stride is None:
         stride = max(1, min(gb.mask.shape[1:3]) // 128)
     frac = overlap_fractions(mesh, subset_gbuffers(gb, idx), [cams[k] for k in idx], stride=stride)
-    out = []
+    fg = gb.mask[idx].reshape(len(idx), -1).sum(axis=1).astype(np.float64)
+    out, area = [], []
     for a in range(len(idx)):
         for b in range(a + 1, len(idx)):
             if max(frac[a, b], frac[b, a]) >= min_fraction and (frac[a, b] > 0 or frac[b, a] > 0):
                 out.append((int(idx[a]), int(idx[b])))
-    return out
+                area.append(frac[a, b] * fg[a] + frac[b, a] * fg[b])
+    return out, np.asarray(area, dtype=np.float64)
 
 
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:

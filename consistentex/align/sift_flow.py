@@ -70,6 +70,7 @@ descriptors is coarser than a variational method on intensities); heavy noise on
 
 from __future__ import annotations
 
+import time
 from typing import Literal
 
 import cv2
@@ -875,3 +876,14 @@ def sift_flow(
     flow = np.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
     flow[~mask] = 0.0
     return flow
+
+
+def warm_up() -> float:
+    """Run every numba kernel of SIFT Flow once, on a 48 x 48 pair: loads them from numba's
+    on-disk cache (or compiles them), so that a fresh worker's first real pair runs at full speed.
+    Returns the seconds it took."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    a = (rng.random((48, 48, 3)) * 255).astype(np.uint8)
+    sift_flow(a, np.roll(a, 1, axis=1))
+    return time.perf_counter() - t0

@@ -42,14 +42,13 @@ def serial(store):
     """The reference: pair_flow on every overlapping pair, one process, from the same store."""
     from consistentex.align.pairs import overlapping_pairs, pair_flow
     from consistentex.tasks.context import RunContext
-    from consistentex.tasks.flows_pairs import MIN_FRACTION
     from consistentex.tasks.stages import load_gbuffers
 
     ctx = RunContext.load(store)
     gb, cams = load_gbuffers(ctx), ctx.cameras()
     images = ctx.store.read("views", "images")
     sel = ctx.store.read("select", "indices")
-    pairs = overlapping_pairs(ctx.mesh, gb, cams, sel, min_fraction=MIN_FRACTION)
+    pairs = overlapping_pairs(ctx.mesh, gb, cams, sel, min_fraction=ctx.config.align.min_overlap)
     return pairs, [pair_flow(ctx.mesh, gb, cams, images, i, j) for i, j in pairs]
 
 
@@ -108,6 +107,44 @@ def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
     assert dict(RunStore.open_existing(store).root[st].attrs)["marker"] == marker
     with pytest.raises(StoreError, match="not among"):
         pair_flow_task.fn(store, 0, 0, 2)
+
+
+def test_complete_stage_returns_without_a_cluster(store, dask_run, monkeypatch):
+    import consistentex.flows.align as fa
+
+    def no_cluster(*a, **k):
+        raise AssertionError("a complete stage must not start a cluster")
+
+    monkeypatch.setattr(fa, "dask_task_runner", no_cluster)
+    assert fa.pairwise_flows(store, 0) == dask_run
+
+
+def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
+    from consistentex.tasks.flows_pairs import _largest_first
+    from consistentex.tasks.store import RunStore
+
+    s = RunStore.open_existing(store)
+    area = np.asarray(s.read("iter/0/flow", "overlap_px"))
+    masks = [int(s.read("iter/0/flow", "mask_i", k).sum() + s.read("iter/0/flow", "mask_j", k).sum())
+             for k in range(len(area))]
+    assert np.all(area > 0)
+    # the estimate (overlap fractions on a pixel grid) tracks the flows' masks (minus the bands)
+    assert np.corrcoef(area, masks)[0, 1] > 0.8
+    pairs = [[0, 1], [0, 2], [1, 2]]
+    assert _largest_first(pairs, np.array([5.0, 9.0, 7.0]), np.zeros(3, bool)) == [[0, 2], [1, 2], [0, 1]]
+    assert _largest_first(pairs, np.array([5.0, 9.0, 7.0]), np.array([False, True, False])) == [[1, 2], [0, 1]]
+
+
+def test_warm_worker_caches_the_runs_mesh(store):
+    from consistentex.tasks.context import RunContext, _cached_mesh
+    from consistentex.tasks.runtime import warm_worker
+
+    _cached_mesh.cache_clear()
+    done = warm_worker(store)
+    assert {"imports_s", "kernels_s", "mesh_s"} <= set(done)
+    hits = _cached_mesh.cache_info().hits
+    RunContext.load(store).mesh
+    assert _cached_mesh.cache_info().hits == hits + 1
 
 
 @task(cache_policy=NO_CACHE)
