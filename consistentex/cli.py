@@ -1,4 +1,4 @@
-"""The ``consistentex`` command line: ``texture`` and ``demo``.
+"""The ``consistentex`` command line: ``texture``, ``flows`` and ``demo``.
 
 Bad input is reported as one line on stderr with exit code 2, never a traceback.
 """
@@ -94,6 +94,41 @@ def texture(
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
+
+
+@app.command()
+def flows(
+    run_dir: str = typer.Argument(..., help="Output folder of a `consistentex texture` run (holds run.zarr)."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Worker processes of the local Dask cluster (default: the run's align.workers, 2)."),
+    dask_address: Optional[str] = typer.Option(None, "--dask-address", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786 (default: a local cluster)."),
+    iteration: int = typer.Option(0, "--iteration", min=0, help="Alternation whose flows to compute (iter/<t>/flow in the run store)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Stage III b: SIFT Flow f_ij / f_ji of every overlapping pair of the run's selected views,
+    one Prefect task per pair on Dask, into RUN_DIR/run.zarr; a picture in RUN_DIR/flows_iter<t>.png."""
+    try:
+        store = Path(run_dir) / "run.zarr"
+        if not store.is_dir():
+            _fail(f"no run store at {store}: give the --out folder of a `consistentex texture` run")
+        if dask_address is not None and "://" not in dask_address:
+            _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
+        _quiet_prefect()
+        from .flows.align import run_pairwise_flows
+        from .tasks.context import RunContext
+        from .tasks.flows_pairs import flow_stage
+
+        ctx = RunContext.load(store)
+        for stage in ("render", "views", "select"):
+            if not ctx.store.has(stage) or not ctx.store.attrs(stage).get("marker", {}).get("complete"):
+                _fail(f"run store {store} has no complete {stage!r} stage: run `consistentex texture` to the end first")
+        run_pairwise_flows(str(store), iteration, dask_address, workers, progress=not quiet, picture=True)
+        s = ctx.store
+        st = flow_stage(iteration)
+        secs = s.read(st, "seconds")
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    typer.echo(f"{len(secs)} pairs, {float(secs.sum()):.1f} s of SIFT Flow in {store}/{st}")
+    typer.echo(f"wrote {Path(run_dir) / f'flows_iter{iteration}.png'}")
 
 
 @app.command()

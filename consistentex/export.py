@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .fileio import atomic_write
+from .fileio import atomic_write, png_bytes
 
 
 def export_glb(
@@ -72,7 +72,7 @@ def export_glb(
     tc = np.stack([UV[:, 0], 1.0 - UV[:, 1]], axis=1).astype(np.float32)  # glTF: origin top-left
     idx_type = np.uint16 if len(V) < 65535 else np.uint32
     idx = F.astype(idx_type).reshape(-1)
-    png = _png_bytes(tex)
+    png = png_bytes(tex)
 
     blob = bytearray()
     views = []
@@ -179,7 +179,7 @@ def export_obj(
     buf.write(f"usemtl {material_name}\n")
     f1 = F + 1
     np.savetxt(buf, np.repeat(f1, 3, axis=1), fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
-    atomic_write(png, _png_bytes(tex))
+    atomic_write(png, png_bytes(tex))
     atomic_write(mtl, mtl_text.encode())
     atomic_write(obj, buf.getvalue().encode())
     return obj
@@ -231,13 +231,5 @@ def _check(vertices, faces, uv, texture, normals):
             raise InputError(f"normals must be non-zero, got {int((norm < 1e-12).sum())} zero rows")
         N = N / norm
     return V, F, UV, np.ascontiguousarray(tex), N
-
-
-def _png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    bio = io.BytesIO()
-    Image.fromarray(img).save(bio, format="PNG")
-    return bio.getvalue()
 
 

@@ -33,3 +33,14 @@ def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
             pass
         raise
     return path
+
+
+def png_bytes(img) -> bytes:
+    """PNG encoding of an ``(H, W[, 3|4]) uint8`` image."""
+    import io
+
+    from PIL import Image
+
+    bio = io.BytesIO()
+    Image.fromarray(img).save(bio, format="PNG")
+    return bio.getvalue()

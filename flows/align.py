@@ -10,6 +10,7 @@ from consistentex.tasks.flows_pairs import (
     finish_pairs_task,
     flow_stage,
     flow_stage_complete,
+    flows_picture_task,
     pair_flow_task,
     prepare_pairs_task,
 )
@@ -38,28 +39,34 @@ def _on_dask(store_path: str, t: int, progress: bool) -> str:
 
 @flow(name="pairwise-flows", validate_parameters=False)
 def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
-                   progress: bool = False) -> str:
+                   progress: bool = False, picture: bool = False) -> str:
     """f_ij / f_ji of every overlapping pair of selected views -> ``iter/<t>/flow/``.
 
     The pairs run on Dask: an existing cluster at ``address``, or a local cluster of
     ``n_workers`` one-thread processes (both default to the run's ``align`` config:
     ``dask_address``, ``workers``). A stage already complete returns at once, without a
-    cluster; a half-done one computes only its missing pairs. Returns the stage's fingerprint.
+    cluster; a half-done one computes only its missing pairs. ``picture``: also write
+    ``<out>/flows_iter<t>.png`` (``flows_picture_task``, about 1 s in this process). Returns the
+    stage's fingerprint.
     Run it inside :func:`ensure_prefect_server` (or with ``PREFECT_API_URL`` set) so that the Dask
     workers share one Prefect API server (:func:`run_pairwise_flows` does).
     """
     ctx = RunContext.load(store_path)
     if flow_stage_complete(ctx, t):
-        return ctx.store.fingerprint(flow_stage(t))
-    acfg = ctx.config.align
-    address = address if address is not None else acfg.dask_address
-    n_workers = int(n_workers if n_workers is not None else acfg.workers)
-    runner = dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
-    return _on_dask.with_options(task_runner=runner)(store_path, t, progress)
+        fingerprint = ctx.store.fingerprint(flow_stage(t))
+    else:
+        acfg = ctx.config.align
+        address = address if address is not None else acfg.dask_address
+        n_workers = int(n_workers if n_workers is not None else acfg.workers)
+        runner = dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
+        fingerprint = _on_dask.with_options(task_runner=runner)(store_path, t, progress)
+    if picture:
+        flows_picture_task(store_path, t)
+    return fingerprint
 
 
 def run_pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
-                       progress: bool = False) -> str:
+                       progress: bool = False, picture: bool = False) -> str:
     """:func:`pairwise_flows` with a Prefect server on loopback when none is configured."""
     with ensure_prefect_server():
-        return pairwise_flows(store_path, t, address, n_workers, progress)
+        return pairwise_flows(store_path, t, address, n_workers, progress, picture)

@@ -31,8 +31,9 @@ import time
 import numpy as np
 from prefect import task
 
-from consistentex.align.pairs import pair_flow, pair_overlaps
+from consistentex.align.pairs import pair_flow, pair_overlaps, warped_into
 from consistentex.errors import StoreError
+from consistentex.fileio import atomic_write, png_bytes
 from consistentex.render import GBuffers
 
 from .context import RunContext, as_index, thread_limits
@@ -209,3 +210,34 @@ def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = N
     s.mark_complete(stage, h, inputs)
     s.root.require_group("timings").attrs[stage] = round(float(secs.sum()), 4)
     return s.fingerprint(stage)
+
+
+@task(name="flows-picture", **TASK_OPTS)
+def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
+    """``<out>/flows_iter<t>.png``: for the ``max_pairs`` pairs of largest overlap, view i, view
+    j brought into view i by the geometry, f_ij colour-coded, and view j through geometry and
+    f_ij, with the mean colour difference to view i before and after the flow. Returns its path."""
+    from consistentex.align.viz import contact_sheet, pair_row
+
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    stage = flow_stage(t)
+    if not s.is_complete(stage, _stage_hash(ctx), _inputs(ctx, t)):
+        raise StoreError(f"{s.path}/{stage} is not complete: run the pairwise flows first")
+    pairs = _pairs(ctx, t)
+    area = np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(len(pairs))
+    show = _largest_first(pairs, area, np.zeros(len(pairs), bool))[: max(1, int(max_pairs))]
+    views = sorted({v for p in show for v in p})
+    gb = load_gbuffers(ctx, views)
+    cams = [ctx.cameras()[v] for v in views]
+    images = np.stack([s.read("views", "images", v) for v in views])
+    rows = []
+    for i, j in show:
+        k = _slot(as_index(s.read(stage, "pairs")).reshape(-1, 2), i, j, f"{s.path}/{stage}")
+        a, b = views.index(i), views.index(j)
+        warped = warped_into(ctx.mesh, gb, cams, images, a, b)
+        rows.append(pair_row(images[a], warped, np.asarray(s.read(stage, "f_ij", k)),
+                             np.asarray(s.read(stage, "mask_i", k), dtype=bool), f"pair ({i}, {j})"))
+    path = ctx.out_dir / f"flows_iter{int(t)}.png"
+    atomic_write(path, png_bytes(contact_sheet(rows)))
+    return str(path)

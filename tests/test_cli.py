@@ -35,3 +35,32 @@ def test_bad_input_is_one_line_exit_2(args, msg, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("consistentex: error:"), err
     assert msg in lines[0]
     assert "Traceback" not in err
+
+
+def test_flows_refuses_a_folder_without_a_run_store(tmp_path):
+    code, err = _run(["flows", str(tmp_path)])
+    assert code == 2 and "no run store at" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_flows_refuses_a_bad_dask_address(tmp_path):
+    (tmp_path / "run.zarr").mkdir()
+    code, err = _run(["flows", str(tmp_path), "--dask-address", "myhost:8786"])
+    assert code == 2 and "is not a scheduler address" in err
+
+
+def test_flows_refuses_an_unfinished_run(tmp_path):
+    """A store whose stages stop after the cameras: one line naming the missing stage."""
+    from consistentex.config import RunConfig
+    from consistentex.mesh import load_mesh
+    from consistentex.tasks.context import RunContext
+    from consistentex.tasks.stages import cameras_task
+
+    mesh = mesh_path("spot", "spot_triangulated.obj")
+    cfg = RunConfig.model_validate({"rig": {"width": 32, "height": 32, "n_azimuth": 2, "elevations_deg": [0.0],
+                                            "top": False, "bottom": False}})
+    ctx = RunContext.create(tmp_path / "run.zarr", load_mesh(mesh), str(mesh), cfg, tmp_path)
+    cameras_task.fn(str(ctx.store.path))
+    code, err = _run(["flows", str(tmp_path)])
+    assert code == 2 and "no complete 'render' stage" in err, err
+    assert len(err.strip().splitlines()) == 1

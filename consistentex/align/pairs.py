@@ -43,7 +43,7 @@ from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers
 
-__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "pair_mask", "warp_to_view", "subset_gbuffers"]
+__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "pair_mask", "warp_to_view", "subset_gbuffers"]
 
 #: Default width, pixels, of the band along each silhouette left out of the masks.
 ERODE_PX = 2
@@ -219,14 +219,24 @@ def _check(gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int,
     return images
 
 
+def warped_into(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, a: int, b: int,
+                coords=None, overlap=None) -> np.ndarray:
+    """View ``b`` brought into view ``a``'s frame through the ground-truth map (the image SIFT
+    Flow aligns view ``a`` to: see :func:`warp_to_view`); ``coords, overlap`` of
+    ``correspondence(mesh, gb, cams, a, b)`` when already computed."""
+    if coords is None or overlap is None:
+        coords, overlap = correspondence(mesh, gb, cams, a, b)
+    use = overlap & _sample_mask(_erode(gb.mask[b], 1), coords)
+    return warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
+
+
 def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px) -> tuple[np.ndarray, np.ndarray]:
     coords, overlap = correspondence(mesh, gb, cams, a, b)
     m = pair_mask(overlap, coords, gb.mask[a], gb.mask[b], focus, erode_px)
     H, W = m.shape
     if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
         return np.zeros((H, W, 2), np.float32), m
-    use = overlap & _sample_mask(_erode(gb.mask[b], 1), coords)
-    warped = warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
+    warped = warped_into(mesh, gb, cams, images, a, b, coords, overlap)
     return sift_flow(images[a], warped, mask=m, config=config), m
 
 

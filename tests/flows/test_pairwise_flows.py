@@ -184,3 +184,25 @@ def test_workers_get_one_thread_and_the_harness_api():
         assert rep["env"]["OMP_NUM_THREADS"] == "1" and rep["env"]["MKL_NUM_THREADS"] == "1"
         assert rep["env"]["PREFECT_API_URL"] == url and rep["api_url"] == url
         assert rep.get("numba_threads", 1) == 1
+
+
+def test_cli_flows_on_a_finished_run(store):
+    """`consistentex flows RUN_DIR`: the flows of another alternation index, the one-line summary
+    and the picture (one row of 4 tiles per pair shown)."""
+    from pathlib import Path
+
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from consistentex.cli import app
+    from consistentex.tasks.store import RunStore
+
+    run_dir = Path(store).parent
+    r = CliRunner().invoke(app, ["flows", str(run_dir), "--iteration", "1", "--workers", "2", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "4 pairs" in r.output and "flows_iter1.png" in r.output
+    s = RunStore.open_existing(store)
+    assert s.attrs("iter/1/flow")["marker"]["complete"] is True
+    np.testing.assert_allclose(s.read("iter/1/flow", "f_ij"), s.read("iter/0/flow", "f_ij"), atol=1e-5)
+    png = np.asarray(Image.open(run_dir / "flows_iter1.png"))
+    assert png.shape[0] == 4 * 320 and png.shape[1] == 4 * 320 and png.std() > 10
