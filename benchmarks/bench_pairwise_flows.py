@@ -12,6 +12,9 @@ interleaved: every round times, back to back,
 
 * ``serial``: ``pair_flow`` over every pair in this process (one numba/BLAS thread, like each
   worker), inputs in memory: the work itself;
+* ``processes``: the same ``pair_flow`` calls, inputs in memory, in ``workers`` plain processes
+  (``ProcessPoolExecutor``, loaded and warmed before timing): what the hardware allows when every
+  core runs one of these memory-heavy kernels (no Dask, no store, no Prefect);
 * ``dask``: the pair tasks' bodies (``pair_flow_task.fn``: store reads, flows, store writes) on
   the running ``LocalCluster`` through plain ``client.map``: the fan-out without Prefect;
 * ``prefect``: the ``pairwise_flows`` flow (prepare, one Prefect task per pair on the same
@@ -134,6 +137,34 @@ def timeline(spans: np.ndarray, t0: float, workers: int) -> dict:
             "busy_fraction": round(busy / (workers * (last - first)), 3) if last > first else None}
 
 
+_PROC: dict = {}
+
+
+def _proc_init(store_path: str) -> None:
+    """Worker of the ``processes`` mode: the run's inputs in memory, kernels loaded."""
+    from consistentex.align.sift_flow import warm_up
+    from consistentex.tasks.context import RunContext
+    from consistentex.tasks.stages import load_gbuffers
+
+    ctx = RunContext.load(store_path)
+    _PROC.update(mesh=ctx.mesh, gb=load_gbuffers(ctx), cams=ctx.cameras(), images=ctx.store.read("views", "images"),
+                 acfg=ctx.config.align)
+    warm_up()
+
+
+def _proc_pair(pair: tuple[int, int]) -> float:
+    from consistentex.align.pairs import pair_flow
+
+    a = _PROC["acfg"]
+    return pair_flow(_PROC["mesh"], _PROC["gb"], _PROC["cams"], _PROC["images"], *pair, config=a.sift_flow,
+                     erode_px=a.erode_px).seconds
+
+
+def _proc_ready(_: int) -> int:
+    time.sleep(0.5)  # every process of the pool gets one (they are all busy at once)
+    return os.getpid()
+
+
 def _stage_figures(store_path: str, t: int) -> dict:
     from consistentex.tasks.flows_pairs import flow_stage
     from consistentex.tasks.store import RunStore
@@ -208,11 +239,23 @@ def main() -> None:
             # one untimed Prefect run: the task modules and Prefect's engine loaded in the workers
             pairwise_flows(sp, t_next, address=cluster.scheduler_address, n_workers=w)
             t_next += 1
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(w, mp_context=mp.get_context("spawn"), initializer=_proc_init, initargs=(sp,))
+            assert len(set(pool.map(_proc_ready, range(w)))) == w
             for r in range(args.rounds):
                 row: dict = {"load_before": load()}
                 s_wall, ref = serial()
                 row["serial_s"] = round(s_wall, 3)
                 row["serial_mean_pair_s"] = round(float(np.mean([p.seconds for p in ref])), 3)
+
+                with CpuMeter() as cpu:
+                    t0 = time.perf_counter()
+                    secs = list(pool.map(_proc_pair, pairs))
+                    q_wall = time.perf_counter() - t0
+                row["processes"] = {"total_s": round(q_wall, 3), "efficiency": round(s_wall / (w * q_wall), 3),
+                                    "mean_pair_s": round(float(np.mean(secs)), 3), "cpu_s": cpu.seconds}
 
                 t_dask, t_next = t_next, t_next + 1
                 prepare_pairs_task.fn(sp, t_dask)
@@ -244,10 +287,13 @@ def main() -> None:
                 row["load_after"] = load()
                 rounds.append(row)
                 print(f"round {r}: serial {s_wall:.2f} s ({row['serial_mean_pair_s']:.2f} s/pair)   "
+                      f"processes {q_wall:.2f} s (efficiency {row['processes']['efficiency']:.2f}, "
+                      f"{row['processes']['mean_pair_s']:.2f} s/pair)   "
                       f"dask {d_wall:.2f} s (efficiency {row['dask']['efficiency']:.2f})   "
                       f"prefect {p_wall:.2f} s (efficiency {row['prefect']['efficiency']:.2f}; "
                       f"first task at {row['prefect']['first_task_start_s']:.2f} s, "
                       f"gap {row['prefect']['mean_gap_between_tasks_s']:.3f} s; cpu {row['prefect']['cpu_s']})", flush=True)
+            pool.shutdown()
 
         # What `consistentex flows` does: the flow starts its own local cluster (cold workers).
         t_cold = t_next
@@ -263,7 +309,7 @@ def main() -> None:
         print(f"prefect, fresh local cluster: {c_wall:.2f} s (efficiency {fresh['efficiency_vs_median_serial']:.2f} "
               f"against the median serial {serial_med:.2f} s; first task at {fresh['first_task_start_s']:.2f} s)")
 
-    med = {k: float(np.median([r[k]["efficiency"] for r in rounds])) for k in ("dask", "prefect")}
+    med = {k: float(np.median([r[k]["efficiency"] for r in rounds])) for k in ("processes", "dask", "prefect")}
     result = {
         "note": ("2 CPU cores shared with other jobs, whose speed drifts within minutes: the modes are interleaved "
                  "per round and every efficiency uses its own round's serial time; load averages are per round"),
@@ -274,6 +320,9 @@ def main() -> None:
         "efficiency": round(med["prefect"], 3),
         "efficiency_what": "median over rounds of serial_s / (workers * prefect total_s), warm workers",
         "efficiency_dask_without_prefect": round(med["dask"], 3),
+        "efficiency_plain_processes": round(med["processes"], 3),
+        "efficiency_plain_processes_what": "the same pair_flow calls in plain processes, inputs in memory: the hardware's ceiling",
+        "prefect_share_of_ceiling": round(med["prefect"] / med["processes"], 3) if med["processes"] else None,
         "prefect_fresh_cluster": fresh,
         "startup": {k: timings.get(k) for k in ("prefect_server_start_s", "dask_cluster_start_s", "warm_up_workers_s",
                                                 "warm_up_parent_s")},
@@ -281,7 +330,8 @@ def main() -> None:
         "prefect_api": url,
     }
     print(f"parallel efficiency (median of {len(rounds)} rounds): Prefect tasks {med['prefect']:.2f}, "
-          f"plain Dask {med['dask']:.2f}; fresh cluster {fresh['efficiency_vs_median_serial']:.2f}")
+          f"plain Dask {med['dask']:.2f}, plain processes {med['processes']:.2f}; "
+          f"fresh cluster {fresh['efficiency_vs_median_serial']:.2f}")
     print(f"startup: {result['startup']}")
     write_results("pairwise_flows", result)
 
