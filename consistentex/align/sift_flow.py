@@ -179,6 +179,7 @@ def _data_cost(s1, s2, cu, cv, ru, rv, active):
         for x in range(W):
             if not active[y, x]:
                 continue
+            a = s1[y, x].astype(np.int16)  # widened once per pixel, not once per label
             for j in range(Lv):
                 yy = y + cv[y, x] + j - rv
                 for i in range(Lu):
@@ -186,9 +187,10 @@ def _data_cost(s1, s2, cu, cv, ru, rv, active):
                     if yy < 0 or yy >= H2 or xx < 0 or xx >= W2:
                         D[y, x, j, i] = -1.0
                         continue
-                    acc = 0
+                    b = s2[yy, xx]
+                    acc = np.int32(0)
                     for c in range(C):
-                        acc += abs(np.int32(s1[y, x, c]) - np.int32(s2[yy, xx, c]))
+                        acc += abs(a[c] - np.int16(b[c]))
                     D[y, x, j, i] = acc * inv
     return D
 
@@ -653,7 +655,7 @@ def _solve_level(s1, s2, active, cu, cv, r, eta, cfg: SiftFlowConfig, n_iter) ->
     else:
         # a strided sample of the window costs (no copy of D): the median is a robust statistic
         idx = np.flatnonzero(active.ravel())
-        vals = D.reshape(-1, D.shape[2] * D.shape[3])[idx[:: max(1, idx.size // 20000)]].ravel()
+        vals = D.reshape(-1, D.shape[2] * D.shape[3])[idx[:: max(1, idx.size // 4000)]].ravel()
         vals = vals[vals >= 0]
         t = np.float32(np.median(vals)) if vals.size else np.float32(1.0)
         t = max(t, np.float32(1e-3))
