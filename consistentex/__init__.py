@@ -53,6 +53,8 @@ _EXPORTS = {
     "SiftFlowConfig": "align.sift_flow",
     "pair_flow": "align.pairs",
     "overlapping_pairs": "align.pairs",
+    "AlignConfig": "align.config",
+    "flow_to_rgb": "align.viz",
     "RunConfig": "config",
     "load_config": "config",
 }

@@ -231,13 +231,17 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     gb = load_gbuffers(ctx, views)
     cams = [ctx.cameras()[v] for v in views]
     images = np.stack([s.read("views", "images", v) for v in views])
-    rows = []
+    rows, errors = [], {}
     for i, j in show:
         k = _slot(as_index(s.read(stage, "pairs")).reshape(-1, 2), i, j, f"{s.path}/{stage}")
         a, b = views.index(i), views.index(j)
         warped = warped_into(ctx.mesh, gb, cams, images, a, b)
-        rows.append(pair_row(images[a], warped, np.asarray(s.read(stage, "f_ij", k)),
-                             np.asarray(s.read(stage, "mask_i", k), dtype=bool), f"pair ({i}, {j})"))
+        row, err = pair_row(images[a], warped, np.asarray(s.read(stage, "f_ij", k)),
+                            np.asarray(s.read(stage, "mask_i", k), dtype=bool), f"pair ({i}, {j})")
+        rows.append(row)
+        errors[f"{i},{j}"] = [round(e, 3) for e in err]
     path = ctx.out_dir / f"flows_iter{int(t)}.png"
     atomic_write(path, png_bytes(contact_sheet(rows)))
+    # mean |view i - view j| in O_ij, uint8 levels: through the geometry, then also the flow
+    s.root[stage].attrs["picture_error_before_after"] = errors
     return str(path)

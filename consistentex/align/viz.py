@@ -38,10 +38,11 @@ def _caption(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def pair_row(image_i: np.ndarray, warped_j: np.ndarray, flow: np.ndarray, mask: np.ndarray, label: str,
-             tile: int = 320) -> np.ndarray:
+             tile: int = 320) -> tuple[np.ndarray, tuple[float, float]]:
     """One row of the contact sheet: view i | view j through the geometry | f_ij | view j
     through the geometry and f_ij, with the mean absolute difference to view i inside ``mask``
-    before and after the flow in the captions (lower after: the flow aligned the details)."""
+    before and after the flow in the captions (lower after: the flow aligned the details).
+    Returns the row and those two differences (uint8 levels)."""
     aligned, _ = warp_with_flow(warped_j, flow)
     aligned = np.where(mask[..., None], aligned, warped_j)
 
@@ -53,7 +54,7 @@ def pair_row(image_i: np.ndarray, warped_j: np.ndarray, flow: np.ndarray, mask: 
               (warped_j, f"view j via geometry, err {err(warped_j):.1f}"),
               (flow_to_rgb(flow, mask), f"f_ij: mean {mag.mean():.1f} px, max {mag.max():.1f} px"),
               (aligned, f"j via geometry + f_ij, err {err(aligned):.1f}")]
-    return np.concatenate([_caption(_fit(im, tile), text) for im, text in images], axis=1)
+    return np.concatenate([_caption(_fit(im, tile), text) for im, text in images], axis=1), (err(warped_j), err(aligned))
 
 
 def _fit(img: np.ndarray, tile: int) -> np.ndarray:

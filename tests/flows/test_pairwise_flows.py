@@ -206,3 +206,5 @@ def test_cli_flows_on_a_finished_run(store):
     np.testing.assert_allclose(s.read("iter/1/flow", "f_ij"), s.read("iter/0/flow", "f_ij"), atol=1e-5)
     png = np.asarray(Image.open(run_dir / "flows_iter1.png"))
     assert png.shape[0] == 4 * 320 and png.shape[1] == 4 * 320 and png.std() > 10
+    errs = s.attrs("iter/1/flow")["picture_error_before_after"]
+    assert len(errs) == 4 and all(after <= before + 0.5 for before, after in errs.values())
