@@ -113,9 +113,14 @@ def flows(
         if dask_address is not None and "://" not in dask_address:
             _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
         _quiet_prefect()
+        import logging
+
         from .flows.align import run_pairwise_flows
         from .tasks.context import RunContext
         from .tasks.flows_pairs import flow_stage
+
+        # Prefect's log handler would print distributed's INFO lines (cluster start-up, workers)
+        logging.getLogger("distributed").setLevel(logging.WARNING)
 
         ctx = RunContext.load(store)
         for stage in ("render", "views", "select"):
