@@ -133,7 +133,7 @@ def timeline(spans: np.ndarray, t0: float, workers: int) -> dict:
     busy = float((spans[:, 1] - spans[:, 0]).sum())
     return {"first_task_start_s": round(first, 3), "last_task_end_s": round(last, 3),
             "mean_gap_between_tasks_s": round(float(np.mean(gaps)) if gaps else 0.0, 3),
-            "tail_idle_s": round(last - float(np.sort(spans[:, 1])[-workers]) if len(spans) >= workers else 0.0, 3),
+            "tail_idle_s": round(float(spans[:, 1].max() - np.sort(spans[:, 1])[-workers]) if len(spans) >= workers else 0.0, 3),
             "busy_fraction": round(busy / (workers * (last - first)), 3) if last > first else None}
 
 
@@ -303,7 +303,8 @@ def main() -> None:
             c_wall = time.perf_counter() - t0
         fig = _stage_figures(sp, t_cold)
         serial_med = float(np.median([r["serial_s"] for r in rounds]))
-        fresh = {"total_s": round(c_wall, 3), "efficiency_vs_median_serial": round(serial_med / (w * c_wall), 3),
+        fresh = {"cpu_s_what": "the workers have exited when it is read: parent and server only",
+                 "total_s": round(c_wall, 3), "efficiency_vs_median_serial": round(serial_med / (w * c_wall), 3),
                  "mean_pair_in_worker_s": round(float(fig["secs"].mean()), 3), "cpu_s": cpu.seconds,
                  **timeline(fig["spans"], e0, w)}
         print(f"prefect, fresh local cluster: {c_wall:.2f} s (efficiency {fresh['efficiency_vs_median_serial']:.2f} "
