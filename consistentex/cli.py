@@ -96,6 +96,21 @@ def texture(
     _summary(metrics, out)
 
 
+def _check_scheduler(address: str, timeout: float = 5.0) -> None:
+    """Fail in one line, within ``timeout`` s, when a tcp:// scheduler does not accept connections
+    (distributed itself would wait 30 s and end in a traceback)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    u = urlsplit(address)
+    if u.scheme not in ("tcp", "tls") or not u.hostname or not u.port:
+        return  # other comms (ucx, inproc): left to distributed
+    try:
+        socket.create_connection((u.hostname, u.port), timeout=timeout).close()
+    except OSError as exc:
+        _fail(f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}")
+
+
 @app.command()
 def flows(
     run_dir: str = typer.Argument(..., help="Output folder of a `consistentex texture` run (holds run.zarr)."),
@@ -126,7 +141,13 @@ def flows(
         for stage in ("render", "views", "select"):
             if not ctx.store.has(stage) or not ctx.store.attrs(stage).get("marker", {}).get("complete"):
                 _fail(f"run store {store} has no complete {stage!r} stage: run `consistentex texture` to the end first")
-        run_pairwise_flows(str(store), iteration, dask_address, workers, progress=not quiet, picture=True)
+        address = dask_address or ctx.config.align.dask_address
+        if address:
+            _check_scheduler(address)
+        try:
+            run_pairwise_flows(str(store), iteration, dask_address, workers, progress=not quiet, picture=True)
+        except OSError as exc:  # the cluster went away, or a store / output write failed
+            _fail(f"flows of {store} failed: {exc}")
         s = ctx.store
         st = flow_stage(iteration)
         secs = s.read(st, "seconds")

@@ -64,3 +64,22 @@ def test_flows_refuses_an_unfinished_run(tmp_path):
     code, err = _run(["flows", str(tmp_path)])
     assert code == 2 and "no complete 'render' stage" in err, err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_unreachable_scheduler_fails_fast_in_one_line(capsys):
+    import socket
+    import time
+
+    import typer
+
+    from consistentex.cli import _check_scheduler
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.perf_counter()
+    with pytest.raises(typer.Exit) as exc:
+        _check_scheduler(f"tcp://127.0.0.1:{port}")
+    assert exc.value.exit_code == 2 and time.perf_counter() - t0 < 6
+    err = capsys.readouterr().err
+    assert err.startswith("consistentex: error: cannot reach the Dask scheduler at tcp://127.0.0.1:") and err.count("\n") == 1
