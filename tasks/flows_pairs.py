@@ -34,10 +34,9 @@ from prefect import task
 from consistentex.align.pairs import pair_flow, pair_overlaps, warped_into
 from consistentex.errors import StoreError
 from consistentex.fileio import atomic_write, png_bytes
-from consistentex.render import GBuffers
 
 from .context import RunContext, as_index, thread_limits
-from .stages import RENDER_KEYS, TASK_OPTS, load_gbuffers
+from .stages import TASK_OPTS, load_gbuffers
 from .store import config_hash
 
 FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "task_span", "done")
@@ -137,11 +136,8 @@ def _largest_first(pairs, area: np.ndarray, done: np.ndarray) -> list[list[int]]
 
 def _read_pair_inputs(ctx: RunContext, i: int, j: int):
     """G-buffers, cameras and images of views i and j only (two chunks of each array)."""
-    s = ctx.store
-    gb = GBuffers(*(np.stack([s.read("render", k, i), s.read("render", k, j)]) for k in RENDER_KEYS), albedo=None)
     cams = ctx.cameras()
-    images = np.stack([s.read("views", "images", i), s.read("views", "images", j)])
-    return gb, [cams[i], cams[j]], images
+    return load_gbuffers(ctx, [i, j]), [cams[i], cams[j]], ctx.store.read("views", "images", np.array([i, j]))
 
 
 def _focus(ctx: RunContext, t: int, i: int, j: int):
@@ -230,10 +226,11 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     views = sorted({v for p in show for v in p})
     gb = load_gbuffers(ctx, views)
     cams = [ctx.cameras()[v] for v in views]
-    images = np.stack([s.read("views", "images", v) for v in views])
+    images = s.read("views", "images", np.asarray(views))
     rows, errors = [], {}
+    stored = as_index(s.read(stage, "pairs")).reshape(-1, 2)
     for i, j in show:
-        k = _slot(as_index(s.read(stage, "pairs")).reshape(-1, 2), i, j, f"{s.path}/{stage}")
+        k = _slot(stored, i, j, f"{s.path}/{stage}")
         a, b = views.index(i), views.index(j)
         warped = warped_into(ctx.mesh, gb, cams, images, a, b)
         row, err = pair_row(images[a], warped, np.asarray(s.read(stage, "f_ij", k)),

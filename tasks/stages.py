@@ -43,12 +43,12 @@ def _timed(ctx: RunContext, stage: str, seconds: float) -> None:
 
 
 def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:
+    """The G-buffers of all views, or of ``views`` only (reading just their chunks)."""
     s = ctx.store
-    gb = GBuffers(*(s.read("render", k) for k in RENDER_KEYS), albedo=None)
-    if views is not None:
-        idx = as_index(views)
-        gb = GBuffers(*(getattr(gb, k)[idx] for k in RENDER_KEYS), albedo=None)
-    return gb
+    if views is None:
+        return GBuffers(*(s.read("render", k) for k in RENDER_KEYS), albedo=None)
+    idx = as_index(views)  # orthogonal selection: zarr reads only those views' chunks
+    return GBuffers(*(s.read("render", k, idx) for k in RENDER_KEYS), albedo=None)
 
 
 def open_stage(store_path: str, stage: str, parts: tuple[str, ...], upstream: str = "", sources: bool = False):
