@@ -43,7 +43,7 @@ from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers
 
-__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "pair_mask", "warp_to_view", "subset_gbuffers"]
+__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers"]
 
 #: Default width, pixels, of the band along each silhouette left out of the masks.
 ERODE_PX = 2
@@ -126,6 +126,53 @@ def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, 
                 out.append((int(idx[a]), int(idx[b])))
                 area.append(frac[a, b] * fg[a] + frac[b, a] * fg[b])
     return out, np.asarray(area, dtype=np.float64)
+
+
+def drift_residual(mesh: Mesh, gb: GBuffers, cams: list[Camera], i: int, j: int,
+                   drift_i: np.ndarray | None = None, drift_j: np.ndarray | None = None,
+                   iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The f_ij that :func:`pair_flow` should find when views i and j were drifted.
+
+    A drifted view shows ``output(x) = clean(x + drift(x))`` (``perturb.apply_drift``). View i's
+    pixel p then shows the content of its clean pixel ``p* = p + drift_i(p)``, which view j's
+    clean image has at ``q = g(p*)``; in the drifted view j that content sits at ``s`` with
+    ``s + drift_j(s) = q`` (solved by ``iterations`` fixed-point steps, a contraction for
+    smooth drift), and ``warped_j`` has view j's pixel s at ``g_ji(s)``. So the residual is
+    ``f_ij(p) = g_ji(s) - p``. ``drift_*`` are ``(H, W, 2)`` or None (not drifted).
+
+    Returns ``(f (H, W, 2) float32, valid (H, W) bool)``: valid where p is in the overlap, p*
+    lands well inside it, s lands well inside the j -> i overlap, and ``g_ji(g(p))`` returns to
+    within half a pixel of p (no depth discontinuity in the lookups).
+    """
+    g, ov = correspondence(mesh, gb, cams, i, j)
+    g_ji, ov_ji = correspondence(mesh, gb, cams, j, i)
+    H, W = ov.shape
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    grid = np.stack([xx, yy], -1)
+
+    def at(a, pos):
+        return cv2.remap(np.ascontiguousarray(a, dtype=np.float32), np.ascontiguousarray(pos[..., 0]),
+                         np.ascontiguousarray(pos[..., 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    p_star = grid if drift_i is None else grid + drift_i.astype(np.float32)
+    q = at(g, p_star) if drift_i is not None else g
+    s = q.copy()
+    if drift_j is not None:
+        for _ in range(int(iterations)):
+            s = q - at(drift_j, s)
+    back = at(g_ji, s)
+    inner = _erode(ov_ji, 2)
+    xi = np.clip(np.rint(s[..., 0]).astype(int), 0, W - 1)
+    yi = np.clip(np.rint(s[..., 1]).astype(int), 0, H - 1)
+    xs = np.clip(np.rint(p_star[..., 0]).astype(int), 0, W - 1)
+    ys = np.clip(np.rint(p_star[..., 1]).astype(int), 0, H - 1)
+    # forward-backward check of the undrifted maps: bilinear lookups of g_ji blend the two sides
+    # of a depth discontinuity inside the overlap (tens of pixels off); leave those pixels out
+    round_trip = at(g_ji, g) - grid
+    valid = ov & inner[yi, xi] & (np.hypot(round_trip[..., 0], round_trip[..., 1]) < 0.5)
+    if drift_i is not None:  # bilinear lookups of g at p* must not mix in g = -1 from outside the overlap
+        valid &= _erode(ov, 1)[ys, xs]
+    return (back - grid).astype(np.float32), valid
 
 
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:

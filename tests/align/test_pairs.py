@@ -107,6 +107,30 @@ def test_drift_recovered_in_both_frames(scene, drifted):
     assert epe_ij < 0.6 * zero_ij and epe_ij < direct + 0.6, (epe_ij, zero_ij, direct)
 
 
+def test_drift_residual_matches_both_references(scene, drifted):
+    """drift_residual against (a) the fixed-point construction above for a drifted view j and
+    (b) the drift itself for a drifted view i (p + d(p) goes to view j and back: identity)."""
+    from consistentex.align.pairs import drift_residual
+
+    mesh, cams, gb, _ = scene
+    d, _, _ = drifted
+    want, ok = _expected_f_ij(mesh, gb, cams, I, J, d)
+    got, valid = drift_residual(mesh, gb, cams, I, J, drift_j=d)
+    sel = ok & valid
+    assert sel.sum() > 0.9 * ok.sum()
+    assert np.abs(got - want)[sel].max() < 1e-3
+    back, v2 = drift_residual(mesh, gb, cams, J, I, drift_i=d)
+    inner = v2 & ndimage.binary_erosion(gb.mask[J], np.ones((3, 3), bool), iterations=3)
+    assert inner.sum() > 300
+    assert _epe(back, d, inner) < 0.1  # round trip through two correspondences: sub-pixel
+    zero, v0 = drift_residual(mesh, gb, cams, I, J)
+    _, overlap = correspondence(mesh, gb, cams, I, J)
+    # no drift: g_ji(g(p)) - p, which the validity test bounds by 0.5 px; its mean is far below
+    # the bound. At 128 x 128 the 2-px erosion of the j -> i overlap leaves 46% of the overlap.
+    assert v0.sum() > 0.4 * overlap.sum()
+    assert np.hypot(*zero[v0].T).mean() < 0.05
+
+
 def test_flow_is_zero_outside_masks(drifted):
     _, _, pf = drifted
     assert not pf.f_ij[~pf.mask_i].any()
