@@ -101,14 +101,14 @@ def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     s = ctx.store
     stage = flow_stage(t)
     h, inputs = _stage_hash(ctx), _inputs(ctx, t)
-    if flow_stage_complete(ctx, t):
+    if s.is_complete(stage, h, inputs):
         return {"stage": stage, "complete": True, "pairs": _pairs(ctx, t), "todo": []}
     pending = s.attrs(stage).get("pending") or {}
     if pending == {"config_hash": h, "inputs": inputs} and all(s.has(stage, k) for k in ("pairs",) + FLOW_ARRAYS):
         pairs = _pairs(ctx, t)
         done = np.asarray(s.read(stage, "done"), dtype=bool)
-        area = np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(len(pairs))
-        return {"stage": stage, "complete": False, "pairs": pairs, "todo": _largest_first(pairs, area, done)}
+        todo = [pairs[k] for k in _largest_first(_overlap_px(ctx, t, len(pairs))) if not done[k]]
+        return {"stage": stage, "complete": False, "pairs": pairs, "todo": todo}
     t0 = time.perf_counter()
     thread_limits()
     sel = as_index(s.read("select", "indices"))
@@ -123,15 +123,20 @@ def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
                                 "selected": sel.tolist(), "min_overlap": acfg.min_overlap, "erode_px": acfg.erode_px,
                                 "prepare_seconds": round(time.perf_counter() - t0, 4)})
     return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs],
-            "todo": _largest_first(pairs, area, np.zeros(len(pairs), bool))}
+            "todo": [[int(pairs[k][0]), int(pairs[k][1])] for k in _largest_first(area)]}
 
 
-def _largest_first(pairs, area: np.ndarray, done: np.ndarray) -> list[list[int]]:
-    """The pairs not done, largest estimated overlap first: Dask starts independent tasks in
+def _overlap_px(ctx: RunContext, t: int, n: int) -> np.ndarray:
+    """The stage's per-pair overlap estimates (zeros for a stage prepared before they existed)."""
+    s, stage = ctx.store, flow_stage(t)
+    return np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(n)
+
+
+def _largest_first(area: np.ndarray) -> list[int]:
+    """Pair indices, largest estimated overlap first: Dask starts independent tasks in
     submission order, so the small pairs fill the end and the workers finish together
     (longest-processing-time-first scheduling)."""
-    order = np.argsort(-np.asarray(area, dtype=np.float64), kind="stable")
-    return [[int(pairs[k][0]), int(pairs[k][1])] for k in order if not done[k]]
+    return [int(k) for k in np.argsort(-np.asarray(area, dtype=np.float64), kind="stable")]
 
 
 def _read_pair_inputs(ctx: RunContext, i: int, j: int):
@@ -218,19 +223,17 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
-    if not s.is_complete(stage, _stage_hash(ctx), _inputs(ctx, t)):
+    if not flow_stage_complete(ctx, t):
         raise StoreError(f"{s.path}/{stage} is not complete: run the pairwise flows first")
     pairs = _pairs(ctx, t)
-    area = np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(len(pairs))
-    show = _largest_first(pairs, area, np.zeros(len(pairs), bool))[: max(1, int(max_pairs))]
-    views = sorted({v for p in show for v in p})
+    show = _largest_first(_overlap_px(ctx, t, len(pairs)))[: max(1, int(max_pairs))]
+    views = sorted({v for k in show for v in pairs[k]})
     gb = load_gbuffers(ctx, views)
     cams = [ctx.cameras()[v] for v in views]
     images = s.read("views", "images", np.asarray(views))
     rows, errors = [], {}
-    stored = as_index(s.read(stage, "pairs")).reshape(-1, 2)
-    for i, j in show:
-        k = _slot(stored, i, j, f"{s.path}/{stage}")
+    for k in show:
+        i, j = pairs[k]
         a, b = views.index(i), views.index(j)
         warped = warped_into(ctx.mesh, gb, cams, images, a, b)
         row, err = pair_row(images[a], warped, np.asarray(s.read(stage, "f_ij", k)),

@@ -131,8 +131,10 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     # the estimate (overlap fractions on a pixel grid) tracks the flows' masks (minus the bands)
     assert np.corrcoef(area, masks)[0, 1] > 0.8
     pairs = [[0, 1], [0, 2], [1, 2]]
-    assert _largest_first(pairs, np.array([5.0, 9.0, 7.0]), np.zeros(3, bool)) == [[0, 2], [1, 2], [0, 1]]
-    assert _largest_first(pairs, np.array([5.0, 9.0, 7.0]), np.array([False, True, False])) == [[1, 2], [0, 1]]
+    order = _largest_first(np.array([5.0, 9.0, 7.0]))
+    assert [pairs[k] for k in order] == [[0, 2], [1, 2], [0, 1]]
+    done = np.array([False, True, False])
+    assert [pairs[k] for k in order if not done[k]] == [[1, 2], [0, 1]]
 
 
 def test_warm_worker_caches_the_runs_mesh(store):
