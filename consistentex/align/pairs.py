@@ -154,25 +154,26 @@ def drift_residual(mesh: Mesh, gb: GBuffers, cams: list[Camera], i: int, j: int,
         return cv2.remap(np.ascontiguousarray(a, dtype=np.float32), np.ascontiguousarray(pos[..., 0]),
                          np.ascontiguousarray(pos[..., 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
-    p_star = grid if drift_i is None else grid + drift_i.astype(np.float32)
-    q = at(g, p_star) if drift_i is not None else g
+    def nearest(mask, pos):
+        xi = np.clip(np.rint(pos[..., 0]).astype(int), 0, W - 1)
+        yi = np.clip(np.rint(pos[..., 1]).astype(int), 0, H - 1)
+        return mask[yi, xi]
+
+    # forward-backward check of the undrifted maps: bilinear lookups of g_ji blend the two sides
+    # of a depth discontinuity inside the overlap (tens of pixels off); leave those pixels out
+    round_trip = at(g_ji, g) - grid
+    valid = ov & (np.hypot(round_trip[..., 0], round_trip[..., 1]) < 0.5)
+    q = g
+    if drift_i is not None:
+        p_star = grid + drift_i.astype(np.float32)
+        q = at(g, p_star)
+        valid &= nearest(_erode(ov, 1), p_star)  # bilinear lookups of g at p* must not mix in g = -1
     s = q.copy()
     if drift_j is not None:
         for _ in range(int(iterations)):
             s = q - at(drift_j, s)
-    back = at(g_ji, s)
-    inner = _erode(ov_ji, 2)
-    xi = np.clip(np.rint(s[..., 0]).astype(int), 0, W - 1)
-    yi = np.clip(np.rint(s[..., 1]).astype(int), 0, H - 1)
-    xs = np.clip(np.rint(p_star[..., 0]).astype(int), 0, W - 1)
-    ys = np.clip(np.rint(p_star[..., 1]).astype(int), 0, H - 1)
-    # forward-backward check of the undrifted maps: bilinear lookups of g_ji blend the two sides
-    # of a depth discontinuity inside the overlap (tens of pixels off); leave those pixels out
-    round_trip = at(g_ji, g) - grid
-    valid = ov & inner[yi, xi] & (np.hypot(round_trip[..., 0], round_trip[..., 1]) < 0.5)
-    if drift_i is not None:  # bilinear lookups of g at p* must not mix in g = -1 from outside the overlap
-        valid &= _erode(ov, 1)[ys, xs]
-    return (back - grid).astype(np.float32), valid
+    valid &= nearest(_erode(ov_ji, 2), s)
+    return (at(g_ji, s) - grid).astype(np.float32), valid
 
 
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:

@@ -49,12 +49,13 @@ def pair_row(image_i: np.ndarray, warped_j: np.ndarray, flow: np.ndarray, mask: 
     def err(x):
         return float(np.abs(x.astype(np.float32) - image_i.astype(np.float32))[mask].mean()) if mask.any() else 0.0
 
+    before, after = err(warped_j), err(aligned)
     mag = np.linalg.norm(flow[mask], axis=1) if mask.any() else np.zeros(1)
     images = [(image_i, f"{label}: view i"),
-              (warped_j, f"view j via geometry, err {err(warped_j):.1f}"),
+              (warped_j, f"view j via geometry, err {before:.1f}"),
               (flow_to_rgb(flow, mask), f"f_ij: mean {mag.mean():.1f} px, max {mag.max():.1f} px"),
-              (aligned, f"j via geometry + f_ij, err {err(aligned):.1f}")]
-    return np.concatenate([_caption(_fit(im, tile), text) for im, text in images], axis=1), (err(warped_j), err(aligned))
+              (aligned, f"j via geometry + f_ij, err {after:.1f}")]
+    return np.concatenate([_caption(_fit(im, tile), text) for im, text in images], axis=1), (before, after)
 
 
 def _fit(img: np.ndarray, tile: int) -> np.ndarray:
