@@ -29,7 +29,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_results  # noqa: E402
+from _common import build_ring_store, write_results  # noqa: E402
 
 MESHES = Path(os.environ.get("CONSISTENTEX_MESHES", Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"))
 CASES = {"mug": (MESHES / "mug" / "mug.obj", None),
@@ -38,21 +38,13 @@ CASES = {"mug": (MESHES / "mug" / "mug.obj", None),
 
 def run_case(name: str, size: int, n_views: int, out: Path) -> dict:
     from consistentex.align.pairs import drift_residual, pair_flow, pair_overlaps
-    from consistentex.config import RunConfig
-    from consistentex.mesh import load_mesh
     from consistentex.perturb import perturb_views
     from consistentex.tasks.context import RunContext
-    from consistentex.tasks.stages import cameras_task, load_gbuffers, render_task, select_task, views_task
+    from consistentex.tasks.stages import load_gbuffers
 
     mesh_path, texture = CASES[name]
-    cfg = RunConfig.model_validate({"rig": {"width": size, "height": size, "n_azimuth": n_views,
-                                            "elevations_deg": [10.0], "top": False, "bottom": False}})
-    ctx = RunContext.create(out / name / "run.zarr", load_mesh(mesh_path), str(mesh_path), cfg, out / name,
-                            texture=str(texture) if texture else None)
-    sp = str(ctx.store.path)
-    fp = cameras_task.fn(sp)
-    for stage in (render_task, views_task, select_task):
-        fp = stage.fn(sp, fp)
+    ctx = RunContext.load(build_ring_store(out / name, mesh_path, size, n_views, texture))
+    cfg = ctx.config
     s = ctx.store
     gb, cams = load_gbuffers(ctx), ctx.cameras()
     images = s.read("views", "images")

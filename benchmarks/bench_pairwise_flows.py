@@ -52,29 +52,13 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import timed, write_results  # noqa: E402
+from _common import build_ring_store, timed, write_results  # noqa: E402
 
 MUG = Path(os.environ.get("CONSISTENTEX_MESHES", Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes")) / "mug" / "mug.obj"
 
 
 def load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
-
-
-def build_store(out: Path, size: int, n_views: int) -> str:
-    from consistentex.config import RunConfig
-    from consistentex.mesh import load_mesh
-    from consistentex.tasks.context import RunContext
-    from consistentex.tasks.stages import cameras_task, render_task, select_task, views_task
-
-    cfg = RunConfig.model_validate({"rig": {"width": size, "height": size, "n_azimuth": n_views,
-                                            "elevations_deg": [10.0], "top": False, "bottom": False}})
-    ctx = RunContext.create(out / "run.zarr", load_mesh(MUG), str(MUG), cfg, out)
-    sp = str(ctx.store.path)
-    fp = cameras_task.fn(sp)
-    for stage in (render_task, views_task, select_task):
-        fp = stage.fn(sp, fp)
-    return sp
 
 
 class CpuMeter:
@@ -207,7 +191,7 @@ def main() -> None:
     print(f"mug, {args.views} views at {args.size}x{args.size}, {w} workers, {args.rounds} rounds; load {loads['start']}")
 
     with timed(timings, "build_store"):
-        sp = build_store(out, args.size, args.views)
+        sp = build_ring_store(out, MUG, args.size, args.views)
     with timed(timings, "prepare_pairs"):
         prep = prepare_pairs_task.fn(sp, 0)
     pairs = [tuple(p) for p in prep["pairs"]]
