@@ -145,7 +145,7 @@ def flows(
         if address:
             _check_scheduler(address)
         try:
-            run_pairwise_flows(str(store), iteration, dask_address, workers, progress=not quiet, picture=True)
+            run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
         except OSError as exc:  # the cluster went away, or a store / output write failed
             _fail(f"flows of {store} failed: {exc}")
         s = ctx.store
