@@ -3,7 +3,7 @@
 import pytest
 from typer.testing import CliRunner
 
-from consistentex.cli import app
+from consistentex.flows.cli import app
 
 from .conftest import mesh_path
 
@@ -72,7 +72,7 @@ def test_unreachable_scheduler_fails_fast_in_one_line(capsys):
 
     import typer
 
-    from consistentex.cli import _check_scheduler
+    from consistentex.flows.cli import _check_scheduler
 
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))

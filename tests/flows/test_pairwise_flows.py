@@ -196,7 +196,7 @@ def test_cli_flows_on_a_finished_run(store):
     from PIL import Image
     from typer.testing import CliRunner
 
-    from consistentex.cli import app
+    from consistentex.flows.cli import app
     from consistentex.tasks.store import RunStore
 
     run_dir = Path(store).parent

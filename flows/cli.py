@@ -12,7 +12,7 @@ from typing import List, Optional
 
 import typer
 
-from .errors import ConsistentexError
+from consistentex.errors import ConsistentexError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Consistent textures for 3D meshes from inconsistent views.")
 
@@ -50,7 +50,7 @@ def _summary(metrics: dict, out: str) -> None:
 
 def _check_mesh_path(mesh: str) -> None:
     """Cheap checks before the flow (and Prefect's start-up) begins; the loader checks the rest."""
-    from .mesh import SUPPORTED_FORMATS
+    from consistentex.mesh import SUPPORTED_FORMATS
 
     p = Path(mesh)
     if not p.is_file():
@@ -75,7 +75,7 @@ def texture(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Texture MESH from views (imported or synthetic) into --out."""
-    from .config import load_config
+    from consistentex.config import load_config
 
     try:
         if prompt is not None:
@@ -130,9 +130,9 @@ def flows(
         _quiet_prefect()
         import logging
 
-        from .flows.align import run_pairwise_flows
-        from .tasks.context import RunContext
-        from .tasks.flows_pairs import flow_stage
+        from consistentex.flows.align import run_pairwise_flows
+        from consistentex.tasks.context import RunContext
+        from consistentex.tasks.flows_pairs import flow_stage
 
         # Prefect's log handler would print distributed's INFO lines (cluster start-up, workers)
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -167,8 +167,8 @@ def demo(
     synthetic inconsistent views, texturing, metrics and report; no data or weights needed."""
     import trimesh
 
-    from .config import load_config
-    from .procedural import procedural_mesh
+    from consistentex.config import load_config
+    from consistentex.procedural import procedural_mesh
 
     try:
         out_dir = Path(out)
