@@ -1,0 +1,456 @@
+"""Sequential tree-reweighted message passing (TRW-S), the Stage IV MRF solver.
+
+Kolmogorov, "Convergent tree-reweighted message passing for energy minimization", PAMI 2006,
+for a pairwise MRF (the paper's Eq. :eq:`Eq:Labeling`; the paper uses OpenGM2's TRW-S)::
+
+    E(x) = sum_s theta_s(x_s) + sum_{e = (s, t)} w_e * theta_e(x_s, x_t)
+
+with a general pairwise term: one ``(K, K)`` matrix shared by all edges (times a per-edge weight)
+or one ``(K, K)`` matrix per edge.
+
+The algorithm (Kolmogorov 2006, Fig. 3 and Sec. 4): nodes are taken in index order; the edges are
+covered by chains monotonic in that order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))``
+chains (neighbours before / after it) and every message it sends is weighted by
+``gamma_s = 1 / n_s``. One iteration is a forward pass (nodes in increasing order; each node
+gathers its belief ``theta_s + sum of incoming messages`` and sends messages to its later
+neighbours) and a backward pass (decreasing order, messages to earlier neighbours)::
+
+    m_st(x_t) = min_{x_s} gamma_s * belief_s(x_s) - m_ts(x_s) + w_e * theta_e(x_s, x_t)
+
+normalized to minimum zero. The lower bound is gathered in the backward pass: the minimum of each
+belief plus the normalization constants of the messages sent. It is a valid bound for any
+messages (the energy splits exactly into one term per edge and one per node, each bounded by its
+minimum) and, by Kolmogorov's Theorem 3.6, non-decreasing. Labels are decoded in the forward pass
+as in Kolmogorov Sec. 4.2: ``x_s = argmin theta_s(x_s) + sum_{t<s} w_e theta_e(x_t, x_s) +
+sum_{t>s} m_ts(x_s)``, conditioning on the neighbours already labelled; the best labelling of
+all iterations is kept.
+
+Infeasible labels (``inf`` unary cost) are replaced inside by a finite cost larger than the
+spread of every feasible energy (so the bound stays finite and valid) and masked out when
+decoding, so a node is never given an infeasible label. Nodes without any feasible label get
+``-1`` and are left out with their edges. Messages and beliefs are float64: the infeasible cost
+is up to ``2 * sum`` of all cost ranges, which float32 would not resolve against unit costs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from ..errors import InputError
+
+# Pairwise kinds of the kernels.
+_PER_EDGE, _SHARED, _POTTS = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class TrwsResult:
+    """Outcome of :func:`trws`.
+
+    Attributes
+    ----------
+    labels : (N,) int32
+        The best labelling found, ``-1`` for nodes without a feasible label.
+    energy : float
+        Its energy (float64 sum; nodes labelled ``-1`` and their edges left out).
+    lower_bound : float
+        The largest lower bound found (every iteration's bound is valid).
+    energies : list of float
+        Energy of the labelling decoded in each iteration (not the best-so-far).
+    lower_bounds : list of float
+        Lower bound after each iteration's backward pass.
+    iterations : int
+        Iterations run (forward + backward pass each).
+    converged : bool
+        Stopped by the gap or the bound criterion rather than by ``max_iterations``.
+    seconds : float
+        Wall time of the call (validation included).
+    stop_reason : str
+        ``"gap"``, ``"bound"``, ``"max_iterations"`` or ``"trivial"`` (no edges or no live node:
+        solved exactly without message passing).
+    """
+
+    labels: np.ndarray
+    energy: float
+    lower_bound: float
+    energies: list = field(default_factory=list)
+    lower_bounds: list = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+    seconds: float = 0.0
+    stop_reason: str = ""
+
+
+# ---------------------------------------------------------------------------- validation
+
+def _as_float(a, name: str) -> np.ndarray:
+    x = np.asarray(a)
+    if x.dtype == object or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)
+                                 or x.dtype == bool):
+        raise InputError(f"{name} must be a numeric array, got dtype {x.dtype}")
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _check_problem(unary, edges, pairwise, edge_weight):
+    """Validated ``(unary (N,K) f8, edges (E,2) i8, pairwise (K,K)|(E,K,K) f8, weight (E,) f8)``."""
+    U = _as_float(unary, "unary")
+    if U.ndim != 2 or U.shape[1] < 1:
+        raise InputError(f"unary must have shape (N, K) with K >= 1, got {U.shape}")
+    N, K = U.shape
+    if np.isnan(U).any() or np.isneginf(U).any():
+        raise InputError("unary must not hold NaN or -inf (use +inf for an infeasible label), got some")
+    ed = np.asarray(edges)
+    if ed.size == 0:
+        ed = np.zeros((0, 2), dtype=np.int64)
+    if ed.ndim != 2 or ed.shape[1] != 2:
+        raise InputError(f"edges must have shape (E, 2), got {ed.shape}")
+    if not (np.issubdtype(ed.dtype, np.integer) or (np.issubdtype(ed.dtype, np.floating)
+                                                    and np.array_equal(ed, np.round(ed)))):
+        raise InputError(f"edges must hold integer node indices, got dtype {ed.dtype}")
+    ed = np.ascontiguousarray(ed, dtype=np.int64)
+    E = len(ed)
+    if E and (ed.min() < 0 or ed.max() >= N):
+        raise InputError(f"edges must index nodes in [0, {N}), got values in [{ed.min()}, {ed.max()}]")
+    if E and (ed[:, 0] == ed[:, 1]).any():
+        i = int(np.flatnonzero(ed[:, 0] == ed[:, 1])[0])
+        raise InputError(f"edges must join two different nodes, got edge {i} = ({ed[i, 0]}, {ed[i, 1]})")
+    P = _as_float(pairwise, "pairwise")
+    if P.shape not in ((K, K), (E, K, K)):
+        raise InputError(f"pairwise must have shape (K, K) = ({K}, {K}) or (E, K, K) = ({E}, {K}, {K}), got {P.shape}")
+    if not np.isfinite(P).all():
+        raise InputError("pairwise must be finite (any sign is allowed), got NaN or inf")
+    if edge_weight is None:
+        w = np.ones(E, dtype=np.float64)
+    else:
+        w = _as_float(edge_weight, "edge_weight").reshape(-1) if np.ndim(edge_weight) <= 1 else None
+        if w is None or len(w) != E:
+            raise InputError(f"edge_weight must have shape (E,) = ({E},), got {np.shape(edge_weight)}")
+        if not np.isfinite(w).all():
+            raise InputError("edge_weight must be finite (any sign is allowed), got NaN or inf")
+    return U, ed, P, w
+
+
+def _check_labels(labels, N: int, K: int, name: str) -> np.ndarray:
+    lab = np.asarray(labels)
+    if lab.shape != (N,) or not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"{name} must be an (N,) = ({N},) integer array, got shape {lab.shape} dtype {lab.dtype}")
+    if N and (lab.min() < -1 or lab.max() >= K):
+        raise InputError(f"{name} must hold labels in [-1, {K}), got values in [{lab.min()}, {lab.max()}]")
+    return lab.astype(np.int64)
+
+
+# ---------------------------------------------------------------------------- energy (reference)
+
+def mrf_energy(unary, edges, pairwise, labels, edge_weight=None) -> float:
+    """Energy of a labelling, in plain numpy (independent of the solver).
+
+    Parameters
+    ----------
+    unary : (N, K) float
+        Unary costs; ``inf`` = infeasible label.
+    edges : (E, 2) int
+        Node pairs ``(s, t)``, ``s != t``.
+    pairwise : (K, K) or (E, K, K) float
+        ``pairwise[x_s, x_t]`` (shared) or ``pairwise[e, x_s, x_t]`` for edge ``e = (s, t)``.
+    labels : (N,) int
+        Labels in ``[0, K)``, ``-1`` = node left out (its unary and edges count zero).
+    edge_weight : (E,) float, optional
+        Multiplies each edge's pairwise term (default 1).
+
+    Returns
+    -------
+    float
+        ``sum_s unary[s, x_s] + sum_e w_e * pairwise[(e,) x_s, x_t]`` over labelled nodes and edges
+        with both ends labelled; ``inf`` when a labelled node has an infeasible label.
+    """
+    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight)
+    lab = _check_labels(labels, *U.shape, "labels")
+    on = lab >= 0
+    e_un = float(U[np.flatnonzero(on), lab[on]].sum())
+    both = on[ed[:, 0]] & on[ed[:, 1]]
+    a, b = lab[ed[both, 0]], lab[ed[both, 1]]
+    vals = P[a, b] if P.ndim == 2 else P[np.flatnonzero(both), a, b]
+    return e_un + float((w[both] * vals).sum())
+
+
+# ---------------------------------------------------------------------------- kernels
+
+@njit(cache=True, inline="always")
+def _pw(kind, P, Pe, w, e, a, b):
+    """Weighted pairwise term of edge ``e`` at ``(x_first, x_second) = (a, b)``."""
+    if kind == 2:
+        return w[e] if a != b else 0.0
+    if kind == 1:
+        return w[e] * P[a, b]
+    return w[e] * Pe[e, a, b]
+
+
+@njit(cache=True)
+def _send(kind, P, Pe, w, e, side, h, out):
+    """``out[x_t] = min_{x_s} h[x_s] + pairwise_e``; normalize; return the constant removed.
+
+    ``side`` 0: the sender is the edge's first node (term ``[x_s, x_t]``), 1: its second
+    (term ``[x_t, x_s]``).
+    """
+    K = h.shape[0]
+    if kind == 2:
+        hmin = h[0]
+        for k in range(1, K):
+            if h[k] < hmin:
+                hmin = h[k]
+        we = w[e]
+        for k in range(K):
+            v = h[k] - hmin
+            out[k] = v if v < we else we
+        return hmin
+    for k in range(K):
+        out[k] = np.inf
+    if side == 0:  # out[xt] = min_xs h[xs] + W P[xs, xt]: rows contiguous
+        for xs in range(K):
+            hs = h[xs]
+            for xt in range(K):
+                v = hs + _pw(kind, P, Pe, w, e, xs, xt)
+                if v < out[xt]:
+                    out[xt] = v
+    else:  # out[xt] = min_xs h[xs] + W P[xt, xs]
+        for xt in range(K):
+            m = np.inf
+            for xs in range(K):
+                v = h[xs] + _pw(kind, P, Pe, w, e, xt, xs)
+                if v < m:
+                    m = v
+            out[xt] = m
+    c = out[0]
+    for k in range(1, K):
+        if out[k] < c:
+            c = out[k]
+    for k in range(K):
+        out[k] -= c
+    return c
+
+
+@njit(cache=True)
+def _pass(forward, kind, U, feas, ea, eb, P, Pe, w, ptr, adj_e, adj_side, gamma, live, msg, labels):
+    """One TRW-S pass over the live nodes (increasing index order when ``forward``).
+
+    ``msg[e, 0]``: message from ``ea[e]`` to ``eb[e]`` (a function of ``x_eb``); ``msg[e, 1]``:
+    the reverse. The forward pass decodes ``labels`` (Kolmogorov Sec. 4.2); the backward pass
+    returns the lower bound (the forward pass returns 0).
+    """
+    N, K = U.shape
+    theta = np.empty(K)
+    h = np.empty(K)
+    cost = np.empty(K)
+    bound = 0.0
+    for idx in range(N):
+        s = idx if forward else N - 1 - idx
+        if not live[s]:
+            continue
+        for k in range(K):
+            theta[k] = U[s, k]
+        for p in range(ptr[s], ptr[s + 1]):
+            mi = msg[adj_e[p], 1 - adj_side[p]]  # incoming: sent by the other end
+            for k in range(K):
+                theta[k] += mi[k]
+        if forward:
+            # Decode: the actual terms of already labelled (earlier) neighbours, the messages of
+            # the later ones.
+            for k in range(K):
+                cost[k] = U[s, k]
+            for p in range(ptr[s], ptr[s + 1]):
+                e = adj_e[p]
+                side = adj_side[p]
+                t = eb[e] if side == 0 else ea[e]
+                if t > s:
+                    mi = msg[e, 1 - side]
+                    for k in range(K):
+                        cost[k] += mi[k]
+                else:
+                    lt = labels[t]
+                    if side == 0:
+                        for k in range(K):
+                            cost[k] += _pw(kind, P, Pe, w, e, k, lt)
+                    else:
+                        for k in range(K):
+                            cost[k] += _pw(kind, P, Pe, w, e, lt, k)
+            best = -1
+            for k in range(K):
+                if feas[s, k] and (best < 0 or cost[k] < cost[best]):
+                    best = k
+            labels[s] = best
+        else:
+            vmin = theta[0]
+            for k in range(1, K):
+                if theta[k] < vmin:
+                    vmin = theta[k]
+            bound += vmin
+            for k in range(K):
+                theta[k] -= vmin
+        g = gamma[s]
+        for p in range(ptr[s], ptr[s + 1]):
+            e = adj_e[p]
+            side = adj_side[p]
+            t = eb[e] if side == 0 else ea[e]
+            if (t > s) != forward:
+                continue
+            mi = msg[e, 1 - side]
+            for k in range(K):
+                h[k] = g * theta[k] - mi[k]
+            c = _send(kind, P, Pe, w, e, side, h, msg[e, side])
+            if not forward:
+                bound += c
+    return bound
+
+
+@njit(cache=True)
+def _energy(kind, U, ea, eb, P, Pe, w, active, labels):
+    """Energy of ``labels`` (all live nodes labelled feasibly) over the active edges."""
+    tot = 0.0
+    for s in range(U.shape[0]):
+        if labels[s] >= 0:
+            tot += U[s, labels[s]]
+    for e in range(ea.shape[0]):
+        if active[e]:
+            tot += _pw(kind, P, Pe, w, e, labels[ea[e]], labels[eb[e]])
+    return tot
+
+
+# ---------------------------------------------------------------------------- driver
+
+def _is_potts(P: np.ndarray) -> tuple[bool, float]:
+    """``P == c * (1 - I)``: zero diagonal, one off-diagonal value ``c``."""
+    K = len(P)
+    if K == 1:
+        return True, 0.0
+    off = P[~np.eye(K, dtype=bool)]
+    return bool((np.diag(P) == 0).all() and (off == off[0]).all()), float(off[0])
+
+
+def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, tol: float = 1e-6,
+         init=None) -> TrwsResult:
+    """Minimize a pairwise MRF energy by sequential TRW-S (Kolmogorov 2006).
+
+    Parameters
+    ----------
+    unary : (N, K) float
+        Unary costs ``theta_s(x_s)``; ``+inf`` marks an infeasible label, never chosen for a node
+        that has a feasible one. NaN and ``-inf`` are rejected.
+    edges : (E, 2) int
+        Node pairs ``(s, t)``, ``s != t``, in ``[0, N)``. Duplicates are separate terms.
+    pairwise : (K, K) or (E, K, K) float
+        Pairwise term ``theta_e(x_s, x_t)``, shared by all edges or per edge; any finite values
+        (no metric or submodularity assumption; negative entries allowed). A shared
+        ``c * (1 - I)`` (Potts) matrix with ``c * edge_weight >= 0`` uses an O(K) message.
+    edge_weight : (E,) float, optional
+        Multiplies each edge's pairwise term (default 1); any finite values.
+    max_iterations : int
+        Iterations (one forward and one backward pass each), at least 1.
+    tol : float
+        Stop when ``(energy - bound) / |energy| < tol`` (best energy and bound so far) or when the
+        bound rose by less than ``tol * |bound|`` over the last iteration.
+    init : (N,) int, optional
+        A labelling to start from: the result is never worse than it. Entries that are ``-1`` or
+        infeasible at a node with a feasible label are replaced by that node's cheapest feasible
+        label. (Messages start at zero regardless.)
+
+    Returns
+    -------
+    TrwsResult
+        ``labels (N,) int32``, its ``energy``, the ``lower_bound`` and the per-iteration history.
+
+    Notes
+    -----
+    Deterministic: same inputs, same result bit for bit (one thread, fixed order, ties to the
+    lowest label).
+    """
+    t0 = time.perf_counter()
+    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
+    if not np.isfinite(tol) or tol < 0:
+        raise InputError(f"tol must be a finite number >= 0, got {tol!r}")
+    N, K = U.shape
+    E = len(ed)
+    feas = np.isfinite(U)
+    live = feas.any(axis=1)
+    active = live[ed[:, 0]] & live[ed[:, 1]] if E else np.zeros(0, dtype=bool)
+
+    # Pairwise kind: Potts O(K) messages when the shared matrix is c (1 - I) and c w >= 0.
+    if P.ndim == 3:
+        kind, Pk, Pe, wk = _PER_EDGE, np.zeros((1, 1)), P, w
+        ranges = np.abs(w) * (P.max(axis=(1, 2)) - P.min(axis=(1, 2))) if E else np.zeros(0)
+    else:
+        potts, c = _is_potts(P)
+        if potts and (c * w >= 0).all():
+            kind, Pk, Pe, wk = _POTTS, np.zeros((1, 1)), np.zeros((1, 1, 1)), c * w
+        else:
+            kind, Pk, Pe, wk = _SHARED, P, np.zeros((1, 1, 1)), w
+        ranges = np.abs(w) * (P.max() - P.min())
+    # Infeasible cost: above the spread of any feasible energy, so the LP never profits from it.
+    Uf = np.where(feas, U, np.nan)
+    spread = float(np.nansum(np.nanmax(Uf[live], axis=1) - np.nanmin(Uf[live], axis=1))) if live.any() else 0.0
+    spread += float(np.sum(ranges[active])) if E else 0.0
+    big = 1.0 + 2.0 * spread
+    Ub = np.where(feas, U, np.nanmax(np.abs(Uf)) + big if live.any() else big)
+    Ub = np.ascontiguousarray(Ub)
+
+    # Adjacency over the active edges (CSR by node; side 0 = the node is the edge's first end).
+    ae = np.flatnonzero(active)
+    node = np.concatenate([ed[ae, 0], ed[ae, 1]])
+    adj_e = np.concatenate([ae, ae])
+    adj_side = np.concatenate([np.zeros(len(ae), np.int64), np.ones(len(ae), np.int64)])
+    order = np.argsort(node, kind="stable")
+    adj_e, adj_side = np.ascontiguousarray(adj_e[order]), np.ascontiguousarray(adj_side[order])
+    ptr = np.zeros(N + 1, dtype=np.int64)
+    np.cumsum(np.bincount(node, minlength=N), out=ptr[1:])
+    other = np.where(adj_side == 0, ed[adj_e, 1], ed[adj_e, 0])
+    owner = np.repeat(np.arange(N), np.diff(ptr))
+    n_out = np.bincount(owner[other > owner], minlength=N)
+    n_in = np.bincount(owner[other < owner], minlength=N)
+    gamma = 1.0 / np.maximum(np.maximum(n_in, n_out), 1)
+
+    # Starting labelling: init (repaired) or the cheapest feasible unary label.
+    cheapest = np.where(live, np.argmin(Ub, axis=1), -1).astype(np.int64)
+    if init is None:
+        best_lab = cheapest
+    else:
+        best_lab = _check_labels(init, N, K, "init").copy()
+        ok = (best_lab >= 0) & feas[np.arange(N), np.maximum(best_lab, 0)]
+        best_lab = np.where(ok, best_lab, cheapest)
+    best_lab = np.ascontiguousarray(best_lab)
+    ea, eb = np.ascontiguousarray(ed[:, 0]), np.ascontiguousarray(ed[:, 1])
+    best_e = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, best_lab))
+
+    energies: list[float] = []
+    bounds: list[float] = []
+    if len(ae) == 0:
+        # No pairwise terms: the cheapest feasible label is optimal.
+        e0 = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, cheapest))
+        return TrwsResult(cheapest.astype(np.int32), e0, e0, [e0], [e0], 0, True,
+                          time.perf_counter() - t0, "trivial")
+
+    msg = np.zeros((E, 2, K), dtype=np.float64)
+    labels = np.full(N, -1, dtype=np.int64)
+    best_b = -np.inf
+    reason = "max_iterations"
+    it = 0
+    for it in range(1, max_iterations + 1):
+        _pass(True, kind, Ub, feas, ea, eb, Pk, Pe, wk, ptr, adj_e, adj_side, gamma, live, msg, labels)
+        e_it = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, labels))
+        b_it = float(_pass(False, kind, Ub, feas, ea, eb, Pk, Pe, wk, ptr, adj_e, adj_side, gamma, live, msg, labels))
+        energies.append(e_it)
+        bounds.append(b_it)
+        if e_it < best_e:
+            best_e, best_lab = e_it, labels.copy()
+        prev_b, best_b = best_b, max(best_b, b_it)
+        if best_e - best_b <= tol * max(abs(best_e), 1e-300):
+            reason = "gap"
+            break
+        if it > 1 and best_b - prev_b <= tol * max(abs(best_b), 1e-300):
+            reason = "bound"
+            break
+    return TrwsResult(best_lab.astype(np.int32), best_e, best_b, energies, bounds, it,
+                      reason != "max_iterations", time.perf_counter() - t0, reason)
