@@ -17,17 +17,32 @@ in different processes write disjoint chunks safely (zarr 3 is safe across proce
 chunk-aligned writes; arrays are created in the parent first).
 
 A stage group is complete only when its attrs hold the completion marker
-``{"complete": true, "config_hash": ..., "inputs": ...}``, written after every array; a stage
-killed half-way has no marker, so it is redone (its group is cleared first), never read.
+``{"complete": true, "config_hash": ..., "inputs": ..., "arrays": {name: {"shape", "dtype"}}}``,
+written after every array has been verified (present, with its shape and dtype, every chunk
+written: empty chunks are written too, see below); a stage killed half-way has no marker, so it
+is redone (its group is cleared first), never read. :meth:`RunStore.is_complete` checks the
+arrays of the marker again, so a store inconsistent anyway (a marker whose data went missing) is
+repaired by rerunning exactly the stages whose data is missing.
+
+The markers are the only cache key: a store accepts any config (a changed field reruns the
+stages whose marker names it, and what follows them); it refuses only another mesh.
+
+One run at a time: a run holds :func:`run_lock` on its run folder (``fcntl.flock`` on
+``<run folder>/.consistentex.lock``, released by the OS when the process ends, however it ends).
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
+import os
 import shutil
+import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import zarr
@@ -35,6 +50,70 @@ import zarr
 from consistentex.errors import StoreError
 
 FORMAT_VERSION = 1
+LOCK_FILE = ".consistentex.lock"
+
+# Every chunk is written, fill value or not, so that "all chunks present" is a cheap, exact test
+# of a complete array (zarr 3 skips chunks equal to the fill value by default). Set on import, so
+# every process that writes to a store (Dask workers included) does the same.
+zarr.config.set({"array.write_empty_chunks": True})
+
+
+class RunBusyError(StoreError):
+    """Another process holds the run folder's lock."""
+
+
+def _lock_holder(path: Path) -> str:
+    try:
+        info = path.read_text().strip()
+    except OSError:
+        info = ""
+    return f" ({info})" if info else ""
+
+
+@contextmanager
+def run_lock(folder: str | Path, wait: bool = False, on_wait: Callable[[str], None] | None = None) -> Iterator[Path]:
+    """Hold the lock of run folder ``folder`` (created when missing) for the ``with`` block.
+
+    ``fcntl.flock`` on ``folder/.consistentex.lock``: exclusive, released by the OS when the
+    process dies. The file holds the holder's pid (for the message) and is never removed.
+
+    Parameters
+    ----------
+    wait : block until the holder is done instead of raising
+    on_wait : called once with a one-line message when ``wait`` and the folder is busy
+
+    Raises
+    ------
+    RunBusyError
+        The folder is locked by another process and ``wait`` is False.
+    StoreError
+        ``folder`` exists and is not a directory, or the lock file cannot be created.
+    """
+    d = Path(folder)
+    if d.exists() and not d.is_dir():
+        raise StoreError(f"run folder {d} exists and is not a directory; give --out a folder")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        fd = os.open(d / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise StoreError(f"cannot write to run folder {d}: {exc.strerror or exc}") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise StoreError(f"cannot lock run folder {d}: {exc.strerror or exc}") from None
+            msg = f"run folder {d} is in use by another consistentex run{_lock_holder(d / LOCK_FILE)}"
+            if not wait:
+                raise RunBusyError(f"{msg}; wait for it to finish (or pass --wait), or use another --out") from None
+            if on_wait is not None:
+                on_wait(f"{msg}; waiting for it to finish")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode(), 0)
+        yield d
+    finally:
+        os.close(fd)  # closing the descriptor releases the flock
 
 
 def config_hash(obj: Any) -> str:
@@ -52,11 +131,14 @@ class RunStore:
         self.path = path
 
     @classmethod
-    def open(cls, path: str | Path, mesh_fingerprint: str, run_config_hash: str, create: bool = True) -> "RunStore":
-        """Open or create the store at ``path`` for this mesh and config.
+    def open(cls, path: str | Path, mesh_fingerprint: str, run_config_hash: str = "", create: bool = True) -> "RunStore":
+        """Open or create the store at ``path`` for this mesh.
 
-        Raises :class:`StoreError` when the store at ``path`` was made for another mesh or
-        another config, or is not a consistentex store.
+        Any config is accepted: the per-stage markers decide what is reused. ``run_config_hash``
+        is recorded in the root attrs (the config of the latest run) and checked nowhere.
+
+        Raises :class:`StoreError` when the store at ``path`` was made for another mesh, or is
+        not a consistentex store.
         """
         p = Path(path)
         if p.exists():
@@ -70,7 +152,7 @@ class RunStore:
             if attrs.get("mesh") != mesh_fingerprint:
                 raise StoreError(f"run store {p} was made for another mesh (fingerprint {attrs.get('mesh')}, this mesh {mesh_fingerprint}); use a new --out")
             if attrs.get("config_hash") != run_config_hash:
-                raise StoreError(f"run store {p} was made with another config (hash {attrs.get('config_hash')}, now {run_config_hash}); use a new --out or the same config")
+                root.attrs["config_hash"] = run_config_hash
             return cls(root, p)
         if not create:
             raise StoreError(f"run store not found: {p}")
@@ -91,11 +173,58 @@ class RunStore:
     # --- stages -----------------------------------------------------------------------------
 
     def is_complete(self, stage: str, stage_hash: str, inputs: str = "") -> bool:
-        """True when ``stage`` holds a completion marker matching this config and inputs."""
+        """True when ``stage`` holds a completion marker matching this config and inputs and
+        every array the marker lists is still there, whole (:meth:`intact`)."""
         if stage not in self.root:
             return False
         m = dict(self.root[stage].attrs).get("marker")
-        return bool(m) and m.get("complete") is True and m.get("config_hash") == stage_hash and m.get("inputs") == inputs
+        if not (bool(m) and m.get("complete") is True and m.get("config_hash") == stage_hash and m.get("inputs") == inputs):
+            return False
+        return self.intact(stage)
+
+    def intact(self, stage: str) -> bool:
+        """True when ``stage`` has a completion marker and every array it lists exists with the
+        recorded shape and dtype and all of its chunks (a marker without an array list, from an
+        older store, counts as not intact, so the stage is redone)."""
+        m = self.attrs(stage).get("marker") or {}
+        arrays = m.get("arrays")
+        if m.get("complete") is not True or not isinstance(arrays, dict):
+            return False
+        try:
+            return self._problems(stage, arrays) == []
+        except Exception:  # unreadable metadata: the stage is redone
+            return False
+
+    def _problems(self, stage: str, expected: dict) -> list[str]:
+        out = []
+        for name, spec in expected.items():
+            key = f"{stage}/{name}"
+            if key not in self.root:
+                out.append(f"{key} is missing")
+                continue
+            a = self.root[key]
+            if list(a.shape) != list(spec["shape"]) or str(a.dtype) != spec["dtype"]:
+                out.append(f"{key} is {a.dtype}{list(a.shape)}, expected {spec['dtype']}{list(spec['shape'])}")
+            elif a.nchunks_initialized != a.nchunks:
+                out.append(f"{key} has {a.nchunks_initialized} of {a.nchunks} chunks")
+        return out
+
+    def verify(self, stage: str, arrays: dict[str, tuple] | None = None) -> dict:
+        """Check the arrays of ``stage`` and return the manifest a marker records.
+
+        ``arrays``: ``{name: (shape, dtype)}`` that must be there; None = every array of the
+        group as it stands (each must still have all its chunks). Raises :class:`StoreError`
+        naming what is missing or wrong.
+        """
+        g = self.root.require_group(stage)
+        if arrays is None:
+            names = sorted(k for k, _ in g.arrays())
+            arrays = {k: (g[k].shape, g[k].dtype) for k in names}
+        manifest = {k: {"shape": [int(x) for x in shp], "dtype": str(np.dtype(dt))} for k, (shp, dt) in arrays.items()}
+        problems = self._problems(stage, manifest)
+        if problems:
+            raise StoreError(f"run store {self.path}: stage {stage!r} is not complete: {'; '.join(problems)}")
+        return manifest
 
     def begin_stage(self, stage: str) -> zarr.Group:
         """Clear any earlier (possibly half-written) content of ``stage`` and return its group."""
@@ -132,14 +261,22 @@ class RunStore:
         rest are stored as one chunk each.
         """
         self.begin_stage(stage)
+        expected = {}
         for k, v in arrays.items():
             self.write_array(stage, k, v, 1 if (per_view is True or k in per_view) else None)
+            a = np.asarray(v)
+            expected[k] = (a.shape if a.ndim else (1,), a.dtype)
         if attrs:
             self.root[stage].attrs.update(attrs)
-        self.mark_complete(stage, stage_hash, inputs)
+        self.mark_complete(stage, stage_hash, inputs, expected)
 
-    def mark_complete(self, stage: str, stage_hash: str, inputs: str = "") -> None:
-        self.root.require_group(stage).attrs["marker"] = {"complete": True, "config_hash": stage_hash, "inputs": inputs}
+    def mark_complete(self, stage: str, stage_hash: str, inputs: str = "", arrays: dict[str, tuple] | None = None) -> None:
+        """Write the completion marker of ``stage``, after :meth:`verify` (``arrays`` as there:
+        None = every array of the group). Raises :class:`StoreError` instead of marking a stage
+        whose data is missing."""
+        manifest = self.verify(stage, arrays)
+        self.root.require_group(stage).attrs["marker"] = {"complete": True, "config_hash": stage_hash, "inputs": inputs,
+                                                          "arrays": manifest}
 
     def read(self, stage: str, name: str, index: Any = ...) -> np.ndarray:
         try:
