@@ -1,0 +1,727 @@
+"""Stage III a: colour adjustment of the selected views on an FFD lattice (paper Sec. 3.3).
+
+Model (paper, "Color adjustment"). Per view ``i`` and channel ``x``, with ``B(p)`` the cubic
+B-spline (FFD) weights of pixel ``p`` on an ``L x L`` control lattice spanning the image::
+
+    Î_i(p) = B(p) c1 + I_i(p) B(p) (1 - c0 - c1)  =  I_i(p) + (1 - I_i(p)) B(p) c1 - I_i(p) B(p) c0
+
+``c1`` pulls the colour towards white and ``c0`` towards black; ``c0 = c1 = 0`` is the identity.
+Constraints: ``0 <= c0``, ``0 <= c1``, ``c0 + c1 <= 1`` (so ``Î`` stays in [0, 1]) and the
+controls whose support holds no foreground pixel (the paper's ``M_i``) fixed at 0.
+
+Objective, per channel (the channels are independent problems, solved together)::
+
+    E = (1/N) sum_{(i,j)} sum_{p in O_ij} (Î_i(p) - Î_j(g(p)))^2
+        + (mu / n_a) sum_i (c0_i^T L c0_i + c1_i^T L c1_i)
+        + (mu1 / n_a) sum_i (|c0_i|^2 + |c1_i|^2)
+
+over the ordered overlapping pairs (both directions of every pair of
+:func:`~consistentex.align.pairs.overlapping_pairs`), ``g = correspondence(mesh, gb, cams, i, j)``
+and ``O_ij`` the pixels of :func:`~consistentex.align.pairs.pair_mask` (well inside both
+silhouettes, times the focus mask) on a grid of step ``stride``; ``N`` is the number of those
+samples and ``n_a`` the number of active controls, so the weights do not depend on the
+resolution, the stride or the number of views.
+
+**The trivial minimiser and the fidelity term.** As printed, the QP is minimised by
+``c0 + c1 = 1`` with a constant ``c1``: every view becomes one flat colour and both printed
+terms vanish. The paper's model also can only *compress* contrast (it maps ``[0, 1]`` onto
+``[B c1, 1 - B c0]``), so any pull towards agreement is a pull towards grey. We exclude it the
+way the paper's own warp objective (its Eq. with ``mu1 |c - c^(0)|^2``) does: a fidelity term
+``mu1 |c|^2`` towards the identity ``c = 0``. It makes the problem strictly convex (one
+minimiser), fixes the global ambiguity (all views brightened or darkened together costs
+fidelity and gains nothing), and prefers the smallest adjustment that reconciles the views.
+The benchmark (``benchmarks/bench_color.py``) measures the contrast kept (per-view standard
+deviation of the adjusted foreground over that of the input and of the clean view).
+
+**Where the paper is silent** (choices made here):
+
+* the lattice: uniform cubic B-spline, control ``m`` at ``x = (m - 1)(W - 1)/(L - 3)`` so that
+  the ``L - 3`` spans cover the image exactly (one control beyond each border, as in Rueckert's
+  FFD); :func:`ffd_basis`;
+* ``L`` is the 4-neighbour graph Laplacian of the lattice *restricted to the active controls*
+  (inactive ones influence no foreground pixel; coupling to them would only act as an extra
+  pull to 0 along the silhouette);
+* ``Î_j(g(p))`` is evaluated as the model applied to the bilinear colour of view ``j`` at
+  ``g(p)`` with ``B(g(p))`` (the B-spline varies over ``W / (L - 3)`` pixels, so this differs
+  from the bilinear lookup of ``Î_j`` by far less than one grey level);
+* colour space: ``sRGB`` (default) or ``linear`` (the model and the residuals in linear light,
+  sRGB transfer function); the benchmark compares the two;
+* ``mu`` and ``mu1``: not given in the paper; set from the benchmark (spot/duck/mug/pepper).
+
+**Solver.** A Jacobi-preconditioned accelerated projected gradient (FISTA with
+gradient-based adaptive restart). The Hessian is never formed: the data term is applied through
+one sparse matrix of the samples' B-spline weights (16 per end of each residual), shared by the
+three channels and by ``c0``/``c1``; the projection onto ``{c0, c1 >= 0, c0 + c1 <= 1}`` is the
+closed-form projection onto a triangle, per control. Checked against cvxpy/Clarabel in the tests.
+
+Units: the images are ``uint8`` sRGB; inside, float ``[0, 1]``; ``residual_before`` /
+``residual_after`` are mean Euclidean RGB distances in sRGB ``[0, 255]`` units, measured on
+the returned ``uint8`` images over the same samples the objective uses.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from consistentex.align.pairs import ERODE_PX, _erode, overlapping_pairs
+from consistentex.cameras import Camera
+from consistentex.correspond import DEPTH_TOLERANCE, visible_in
+from consistentex.errors import ConfigError, InputError, SolverError
+from consistentex.mesh import Mesh
+from consistentex.render import GBuffers, surface_points
+
+__all__ = ["ColorConfig", "ColorResult", "ColorProblem", "adjust_colors", "apply_color_controls",
+           "color_problem", "solve_color_problem", "color_objective", "ffd_basis", "ffd_matrix",
+           "active_controls", "srgb_to_linear", "linear_to_srgb"]
+
+
+class ColorConfig(BaseModel):
+    """Stage III a: colour adjustment of the selected views (paper Sec. 3.3, "Color adjustment")."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    L: int = Field(20, ge=4, le=256, description="Control points per side of the FFD lattice spanning each image (the paper: 20).")
+    mu: float = Field(1.0, ge=0.0, description="Weight of the lattice Laplacian smoothness term c^T L c (per active control; the paper's mu, value not given).")
+    mu1: float = Field(
+        0.05, gt=0.0,
+        description="Weight of the fidelity term |c|^2 pulling the controls towards the identity c0 = c1 = 0 (per active "
+                    "control); excludes the QP's trivial flat-image minimiser. Must be > 0.")
+    color_space: Literal["srgb", "linear"] = Field(
+        "srgb", description="Where the model and the residuals live: 'srgb' (the images' own values) or 'linear' (linear light).")
+    stride: int | None = Field(
+        None, ge=1, le=64,
+        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 64) (8 at 512 x 512).")
+    erode_px: int = Field(ERODE_PX, ge=1, le=64, description="Band, pixels, along both silhouettes left out of the overlap samples (>= 1: bilinear lookups stay on the object).")
+    min_overlap: float = Field(
+        0.05, ge=0.0, le=1.0,
+        description="A pair of views counts when one of them sees at least this fraction of the other's foreground (as align.min_overlap).")
+    edge_gradient: float | None = Field(
+        0.05, gt=0.0,
+        description="Weight of each overlap sample: 1 / (1 + (|grad I_i(p)|^2 + |grad I_j(g(p))|^2) / edge_gradient^2), gradients in "
+                    "working-colour units per pixel (RMS over channels): samples on edges, where any misregistration shows, weigh "
+                    "less. None: all samples weigh 1 (the paper's plain sum).")
+    max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
+    tol: float = Field(1e-6, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
+
+    def __init__(self, **data):
+        try:
+            super().__init__(**data)
+        except ValidationError as e:
+            parts = [f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}, got {err.get('input')!r}" for err in e.errors()]
+            raise ConfigError("ColorConfig " + "; ".join(parts)) from None
+
+    def stride_for(self, height: int, width: int) -> int:
+        """The effective sample stride at ``height x width``."""
+        return int(self.stride) if self.stride is not None else max(1, min(height, width) // 64)
+
+
+@dataclass(frozen=True, eq=False)
+class ColorResult:
+    """Colour-adjusted views and the controls that produced them.
+
+    Attributes
+    ----------
+    images : (n, H, W, 3) uint8 sRGB
+        The adjusted views; pixels outside the masks are the input's, bit for bit.
+    c0, c1 : (n, 3, L, L) float64
+        Control weights towards black / white per view and channel (R, G, B), lattice rows = y.
+    active : (n, L, L) bool
+        Controls free in the QP (the others, the paper's M_i, are 0).
+    residual_before, residual_after : float
+        Mean Euclidean RGB distance between ``images[i](p)`` and ``images[j](g(p))`` (bilinear),
+        in sRGB [0, 255] units, over the same overlap samples (input images / adjusted images).
+    objective_before, objective_after : float
+        The QP objective (summed over channels) at ``c = 0`` and at the solution.
+    pairs : list of (i, j)
+        Ordered pairs whose overlap samples entered the data term (both directions of a pair).
+    samples : int
+        Number of overlap samples N (all ordered pairs together).
+    stride : int
+        Sample grid step used, pixels.
+    iterations : int
+        Solver iterations.
+    converged : bool
+        Whether the solver met ``tol`` before ``max_iter``.
+    seconds : dict
+        Wall time of ``setup`` (pairs, correspondences, samples), ``solve`` and ``apply``, and ``total``.
+    """
+
+    images: np.ndarray
+    c0: np.ndarray
+    c1: np.ndarray
+    active: np.ndarray
+    residual_before: float
+    residual_after: float
+    objective_before: float
+    objective_after: float
+    pairs: list
+    samples: int
+    stride: int
+    iterations: int
+    converged: bool
+    seconds: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# colour spaces
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """sRGB transfer function inverse: float sRGB in [0, 1] -> linear light in [0, 1] (same shape)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """Linear light in [0, 1] -> float sRGB in [0, 1] (same shape; clipped to [0, 1] first)."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def _to_work(images_u8: np.ndarray, space: str) -> np.ndarray:
+    f = images_u8.astype(np.float64) / 255.0
+    return srgb_to_linear(f) if space == "linear" else f
+
+
+def _to_u8(work: np.ndarray, space: str) -> np.ndarray:
+    f = linear_to_srgb(work) if space == "linear" else np.clip(work, 0.0, 1.0)
+    return np.rint(f * 255.0).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# the cubic B-spline lattice
+
+
+def ffd_basis(pos: np.ndarray, size: int, L: int) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform cubic B-spline weights of 1-D pixel positions on ``L`` controls spanning ``size`` pixels.
+
+    Control ``m`` (0-based) sits at pixel ``(m - 1) (size - 1) / (L - 3)``: the ``L - 3`` spans
+    cover ``[0, size - 1]`` and one control lies beyond each border. Positions outside
+    ``[0, size - 1]`` are clamped onto it.
+
+    Parameters
+    ----------
+    pos : (P,) float, pixel coordinates (pixel centres at integers).
+    size : int, pixels along this axis (>= 2).
+    L : int, controls along this axis (>= 4).
+
+    Returns
+    -------
+    index : (P, 4) int64, the controls ``k .. k + 3`` of each position's span.
+    weight : (P, 4) float64, their weights (non-negative, summing to 1).
+    """
+    u = np.clip(np.asarray(pos, dtype=np.float64), 0.0, size - 1) * ((L - 3) / (size - 1))
+    k = np.minimum(np.floor(u).astype(np.int64), L - 4)
+    t = u - k
+    t2, t3 = t * t, t * t * t
+    w = np.stack([(1 - t) ** 3, 3 * t3 - 6 * t2 + 4, -3 * t3 + 3 * t2 + 3 * t + 1, t3], axis=-1) / 6.0
+    return k[:, None] + np.arange(4), w
+
+
+def ffd_matrix(size: int, L: int) -> np.ndarray:
+    """(size, L) float64: row ``x`` holds the B-spline weights of pixel ``x`` (see :func:`ffd_basis`)."""
+    idx, w = ffd_basis(np.arange(size, dtype=np.float64), size, L)
+    out = np.zeros((size, L))
+    np.put_along_axis(out, idx, w, axis=1)
+    return out
+
+
+def active_controls(masks: np.ndarray, L: int) -> np.ndarray:
+    """(n, L, L) bool: controls whose support holds at least one foreground pixel of ``masks (n, H, W) bool``."""
+    n, H, W = masks.shape
+    by = ffd_matrix(H, L) > 0
+    bx = ffd_matrix(W, L) > 0
+    m = masks.astype(np.float64)
+    return np.stack([by.T.astype(np.float64) @ m[v] @ bx.astype(np.float64) for v in range(n)]) > 0
+
+
+def _basis_2d(x: np.ndarray, y: np.ndarray, H: int, W: int, L: int, view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Global control indices (P, 16) and weights (P, 16) of points (x, y) in the given views."""
+    ix, wx = ffd_basis(x, W, L)
+    iy, wy = ffd_basis(y, H, L)
+    idx = (view[:, None, None] * (L * L) + iy[:, :, None] * L + ix[:, None, :]).reshape(len(x), 16)
+    w = (wy[:, :, None] * wx[:, None, :]).reshape(len(x), 16)
+    return idx, w
+
+
+def _lattice_laplacian(active: np.ndarray) -> sp.csr_matrix:
+    """Graph Laplacian (4-neighbour) of each view's lattice restricted to its active controls,
+    block-diagonal over views: (n L^2, n L^2) csr."""
+    n, L, _ = active.shape
+    g = np.arange(n * L * L).reshape(n, L, L)
+    a_h = active[:, :, :-1] & active[:, :, 1:]
+    a_v = active[:, :-1, :] & active[:, 1:, :]
+    src = np.concatenate([g[:, :, :-1][a_h], g[:, :-1, :][a_v]])
+    dst = np.concatenate([g[:, :, 1:][a_h], g[:, 1:, :][a_v]])
+    N = n * L * L
+    A = sp.coo_matrix((np.ones(len(src)), (src, dst)), shape=(N, N))
+    A = (A + A.T).tocsr()
+    return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of (H, W, C) float ``img`` at float positions (P,) -> (P, C)."""
+    H, W = img.shape[:2]
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 2)
+    fx = np.clip(x - x0, 0.0, 1.0)[:, None]
+    fy = np.clip(y - y0, 0.0, 1.0)[:, None]
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bot * fy
+
+
+# --------------------------------------------------------------------------------------------
+# the problem
+
+
+@dataclass(frozen=True, eq=False)
+class ColorProblem:
+    """The assembled QP of one set of views (what :func:`solve_color_problem` solves).
+
+    Attributes
+    ----------
+    shape : (n, H, W)
+    L : int
+    pairs : list of (i, j), the ordered pairs with samples
+    view_i, view_j : (N,) int64, the two views of each sample
+    p : (N, 2) float64, sample position (x, y) in view i (integer pixels)
+    q : (N, 2) float64, its correspondence g(p) in view j
+    t_i, t_j : (N, 3) float64, colours of view i at p and of view j at q (bilinear), in the
+        working colour space, [0, 1]
+    weight : (N,) float64, the samples' weights in the data term (see ColorConfig.edge_gradient)
+    active : (n, L, L) bool
+    stride : int
+    """
+
+    shape: tuple
+    L: int
+    pairs: list
+    view_i: np.ndarray
+    view_j: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    t_i: np.ndarray
+    t_j: np.ndarray
+    weight: np.ndarray
+    active: np.ndarray
+    stride: int
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.view_i)
+
+
+def _check_inputs(gb: GBuffers, cameras, images, masks, focus) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(gb, GBuffers):
+        raise InputError(f"gb must be GBuffers, got {type(gb).__name__}")
+    n = gb.n_views
+    H, W = gb.mask.shape[1:]
+    if n < 2:
+        raise InputError(f"colour adjustment needs at least 2 views, got {n}")
+    try:
+        n_cams = len(cameras)
+    except TypeError:
+        raise InputError(f"cameras must be a list of Camera, got {type(cameras).__name__}") from None
+    if n_cams != n:
+        raise InputError(f"need one camera per view: {n} G-buffer views, {n_cams} cameras")
+    images = np.asarray(images)
+    if images.dtype != np.uint8:
+        raise InputError(f"images must be uint8 sRGB, got dtype {images.dtype}")
+    if images.shape != (n, H, W, 3):
+        raise InputError(f"images must be ({n}, {H}, {W}, 3) uint8 sRGB (one per G-buffer view), got {images.shape}")
+    fg = gb.mask
+    if masks is not None:
+        masks = np.asarray(masks)
+        if masks.dtype != np.bool_ or masks.shape != (n, H, W):
+            raise InputError(f"masks must be ({n}, {H}, {W}) bool or None, got {masks.shape} {masks.dtype}")
+        fg = fg & masks
+    if focus is not None:
+        if not isinstance(focus, dict):
+            raise InputError(f"focus must be None or a dict {{(i, j): (H, W) bool}}, got {type(focus).__name__}")
+        for key, f in focus.items():
+            ok = isinstance(key, tuple) and len(key) == 2 and all(isinstance(v, (int, np.integer)) for v in key)
+            if not ok or not (0 <= key[0] < n and 0 <= key[1] < n) or key[0] == key[1]:
+                raise InputError(f"focus keys must be ordered pairs (i, j) of two different views in [0, {n}), got {key!r}")
+            if not isinstance(f, np.ndarray) or f.dtype != np.bool_ or f.shape != (H, W):
+                raise InputError(f"focus[{key}] must be a ({H}, {W}) bool array, got {getattr(f, 'shape', type(f).__name__)} {getattr(f, 'dtype', '')}")
+    for name, a in (("depth", gb.depth), ("bary", gb.bary)):
+        if not np.isfinite(a).all():
+            raise InputError(f"G-buffer {name} holds NaN or infinite values; expected finite floats")
+    return images, fg
+
+
+def color_problem(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray, masks: np.ndarray | None = None,
+                  config: ColorConfig | None = None, focus: dict | None = None) -> ColorProblem:
+    """Gather the overlap samples of the colour-adjustment QP (see the module doc).
+
+    Parameters are those of :func:`adjust_colors`. The correspondences are those of
+    :func:`consistentex.correspond.correspondence` at the sampled pixels only (same depth test),
+    and the samples of ordered pair (i, j) are the pixels of
+    :func:`~consistentex.align.pairs.pair_mask` on the ``stride`` grid.
+
+    Raises
+    ------
+    InputError
+        Inconsistent shapes, wrong dtypes, fewer than 2 views, no overlapping pair.
+    """
+    config = _config(config)
+    images, fg = _check_inputs(gb, cameras, images, masks, focus)
+    n, H, W = fg.shape
+    s = config.stride_for(H, W)
+    pairs_u = overlapping_pairs(mesh, gb, cameras, min_fraction=config.min_overlap)
+    if not pairs_u:
+        raise InputError(f"no pair of the {n} views overlaps by at least min_overlap={config.min_overlap}; colour adjustment needs one")
+    work = _to_work(images, config.color_space)
+    eroded = np.stack([_erode(fg[v], config.erode_px) for v in range(n)])
+    # view i's sampled pixels, their surface points and normals, once per view
+    ys, xs = np.mgrid[0:H:s, 0:W:s]
+    per_view = {}
+    for v in range(n):
+        sel = eroded[v][::s, ::s]
+        fid = gb.face_id[v][::s, ::s]
+        bary = gb.bary[v][::s, ::s]
+        pts = surface_points(mesh, fid, bary)[sel]
+        nrm = gb.normal[v][::s, ::s][sel].astype(np.float64)
+        per_view[v] = (xs[sel], ys[sel], pts, nrm)
+    focus = focus or {}
+    out = {k: [] for k in ("vi", "vj", "p", "q")}
+    used = []
+    for a, b in pairs_u:
+        for i, j in ((a, b), (b, a)):
+            x, y, pts, nrm = per_view[i]
+            if len(x) == 0:
+                continue
+            uv, vis = visible_in(pts, nrm, cameras[j], gb.depth[j], gb.mask[j], DEPTH_TOLERANCE)
+            keep = vis.copy()
+            qx, qy = uv[:, 0], uv[:, 1]
+            # pair_mask: the correspondence lands (nearest pixel) well inside view j's foreground
+            xi, yi = np.rint(qx).astype(np.int64), np.rint(qy).astype(np.int64)
+            inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
+            keep &= inside
+            keep[keep] = eroded[j][yi[keep], xi[keep]]
+            if (i, j) in focus:
+                keep &= focus[(i, j)][y, x]
+            if not keep.any():
+                continue
+            used.append((int(i), int(j)))
+            k = int(keep.sum())
+            out["vi"].append(np.full(k, i, np.int64))
+            out["vj"].append(np.full(k, j, np.int64))
+            out["p"].append(np.stack([x[keep], y[keep]], -1).astype(np.float64))
+            out["q"].append(np.stack([qx[keep], qy[keep]], -1).astype(np.float64))
+    if not used:
+        raise InputError(f"the overlapping pairs {pairs_u} have no overlap pixels left inside both masks (stride {s}, erode_px {config.erode_px}, focus)")
+    vi, vj = np.concatenate(out["vi"]), np.concatenate(out["vj"])
+    p, q = np.concatenate(out["p"]), np.concatenate(out["q"])
+    t_i = work[vi, p[:, 1].astype(np.int64), p[:, 0].astype(np.int64)]
+    t_j = np.empty_like(t_i)
+    for j in np.unique(vj):
+        m = vj == j
+        t_j[m] = _bilinear(work[j], q[m, 0], q[m, 1])
+    weight = np.ones(len(vi))
+    if config.edge_gradient is not None:
+        g2_i = np.zeros(len(vi))
+        g2_j = np.zeros(len(vi))
+        for v in range(n):
+            mi, mj = vi == v, vj == v
+            if not (mi.any() or mj.any()):
+                continue
+            gy, gx = np.gradient(work[v], axis=(0, 1))
+            g2 = ((gx * gx + gy * gy).mean(axis=-1))[..., None]
+            g2_i[mi] = g2[p[mi, 1].astype(np.int64), p[mi, 0].astype(np.int64), 0]
+            g2_j[mj] = _bilinear(g2, q[mj, 0], q[mj, 1])[:, 0]
+        weight = 1.0 / (1.0 + (g2_i + g2_j) / config.edge_gradient ** 2)
+    return ColorProblem((n, H, W), config.L, used, vi, vj, p, q, t_i, t_j, weight, active_controls(fg, config.L), s)
+
+
+def _config(config) -> ColorConfig:
+    if config is None:
+        return ColorConfig()
+    if isinstance(config, dict):
+        return ColorConfig(**config)
+    if not isinstance(config, ColorConfig):
+        raise InputError(f"config must be a ColorConfig, a dict of its fields or None, got {type(config).__name__}")
+    return config
+
+
+class _Operator:
+    """The quadratic objective of a ColorProblem, matrix-free: controls X (n L^2, 6) = [c0 RGB | c1 RGB]."""
+
+    def __init__(self, prob: ColorProblem, config: ColorConfig):
+        n, H, W = prob.shape
+        L = prob.L
+        N = prob.n_samples
+        self.N = N
+        idx_i, w_i = _basis_2d(prob.p[:, 0], prob.p[:, 1], H, W, L, prob.view_i)
+        idx_j, w_j = _basis_2d(prob.q[:, 0], prob.q[:, 1], H, W, L, prob.view_j)
+        nv = n * L * L
+        indptr = np.arange(0, 32 * N + 1, 16)[: 2 * N + 1]
+        self.S = sp.csr_matrix((np.concatenate([w_i, w_j]).ravel(), np.concatenate([idx_i, idx_j]).ravel(), indptr), shape=(2 * N, nv))
+        self.ST = self.S.T.tocsr()
+        self.t_i, self.t_j = prob.t_i, prob.t_j
+        self.a = prob.t_i - prob.t_j  # residual at c = 0
+        self.w = (prob.weight / prob.weight.sum())[:, None]  # data weights, summing to 1
+        act = prob.active.reshape(-1)
+        self.active = act
+        self.n_a = max(int(act.sum()), 1)
+        self.lap = _lattice_laplacian(prob.active)
+        self.w_lap = config.mu / self.n_a
+        self.w_fid = config.mu1 / self.n_a
+        # diagonal of the Hessian (Jacobi preconditioner)
+        S2 = self.S.multiply(self.S).T.tocsr()
+        wts = np.concatenate([np.hstack([self.t_i ** 2, (1 - self.t_i) ** 2]), np.hstack([self.t_j ** 2, (1 - self.t_j) ** 2])])
+        d = 2.0 * (S2 @ (wts * np.vstack([self.w, self.w])))
+        d += 2 * self.w_lap * self.lap.diagonal()[:, None] + 2 * self.w_fid
+        d[~act] = 1.0
+        self.d = d
+        self._R = np.empty((2 * N, 6))
+
+    def residual(self, X: np.ndarray, with_constant: bool = True) -> np.ndarray:
+        """(N, 3): Î_i(p) - Î_j(q) per channel."""
+        U = self.S @ X
+        N = self.N
+        # Î_i - Î_j = a + (1 - t_i) B_i c1 - t_i B_i c0 - (1 - t_j) B_j c1 + t_j B_j c0
+        r = U[:N, 3:] - self.t_i * (U[:N, 3:] + U[:N, :3]) - U[N:, 3:] + self.t_j * (U[N:, 3:] + U[N:, :3])
+        return r + self.a if with_constant else r
+
+    def _grad_from_residual(self, r: np.ndarray, X: np.ndarray) -> np.ndarray:
+        N = self.N
+        r = (2.0 * self.w) * r
+        R = self._R
+        np.multiply(self.t_i, r, out=R[:N, :3])
+        np.negative(R[:N, :3], out=R[:N, :3])
+        np.add(r, R[:N, :3], out=R[:N, 3:])
+        np.multiply(self.t_j, r, out=R[N:, :3])
+        np.subtract(R[N:, :3], r, out=R[N:, 3:])
+        g = self.ST @ R
+        g += 2 * self.w_lap * (self.lap @ X) + 2 * self.w_fid * X
+        g[~self.active] = 0.0
+        return g
+
+    def gradient(self, X: np.ndarray) -> np.ndarray:
+        return self._grad_from_residual(self.residual(X), X)
+
+    def hessian_vec(self, X: np.ndarray) -> np.ndarray:
+        return self._grad_from_residual(self.residual(X, with_constant=False), X)
+
+    def objective(self, X: np.ndarray) -> np.ndarray:
+        """(3,) per channel."""
+        r = self.residual(X)
+        data = (self.w * r ** 2).sum(axis=0)
+        lap = (X * (self.lap @ X)).sum(axis=0)
+        fid = (X ** 2).sum(axis=0)
+        reg = self.w_lap * lap + self.w_fid * fid
+        return data + reg[:3] + reg[3:]
+
+
+def _project(Y: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    """Euclidean projection of (y0, y1) = (Y[:, :3], Y[:, 3:]) onto {y >= 0, y0 / s0 + y1 / s1 <= 1}."""
+    y0, y1 = Y[:, :3], Y[:, 3:]
+    a0, a1 = 1.0 / s0, 1.0 / s1
+    z0, z1 = np.maximum(y0, 0.0), np.maximum(y1, 0.0)
+    bad = a0 * z0 + a1 * z1 > 1.0
+    if bad.any():
+        # on the facet a . y = 1: project onto the segment from (s0, 0) to (0, s1)
+        e0, e1 = -s0[bad], s1[bad]
+        lam = ((y0[bad] - s0[bad]) * e0 + y1[bad] * e1) / (e0 * e0 + e1 * e1)
+        lam = np.clip(lam, 0.0, 1.0)
+        z0[bad] = s0[bad] + lam * e0
+        z1[bad] = lam * e1
+    return np.hstack([z0, z1])
+
+
+def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Solve the colour QP of ``prob``.
+
+    Jacobi-preconditioned FISTA with gradient-based adaptive restart; the step is the inverse of
+    1.1 x the largest eigenvalue of the preconditioned Hessian (power iteration, fixed start).
+
+    Returns
+    -------
+    c0, c1 : (n, 3, L, L) float64
+    info : dict with ``iterations``, ``converged``, ``objective_before``, ``objective_after``
+        (summed over channels), ``lipschitz``.
+    """
+    config = _config(config)
+    op = _Operator(prob, config)
+    n = prob.shape[0]
+    L = prob.L
+    nv = n * L * L
+    sq = np.sqrt(op.d)                  # y = sq * x
+    act = op.active
+    # power iteration on D^-1/2 H D^-1/2 (deterministic start)
+    v = np.where(act[:, None], 1.0, 0.0) * np.linspace(1.0, 2.0, 6)[None, :]
+    lam = 1.0
+    for _ in range(12):
+        w = op.hessian_vec(v / sq) / sq
+        nrm = np.linalg.norm(w)
+        if nrm == 0:
+            break
+        lam = float(np.sum(v * w) / np.sum(v * v))
+        v = w / nrm
+    lip = 1.2 * max(lam, 1e-12)  # 12 power steps reach within ~5 % of the top eigenvalue here
+    s0, s1 = sq[:, :3], sq[:, 3:]
+    X = np.zeros((nv, 6)) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(nv, 6).copy()
+    X[~act] = 0.0
+    Y = _project(X * sq, s0, s1)
+    Z = Y.copy()
+    theta = 1.0
+    converged = False
+    it = 0
+    for it in range(1, config.max_iter + 1):
+        g = op.gradient(Z / sq) / sq
+        Y_new = _project(Z - g / lip, s0, s1)
+        Y_new[~act] = 0.0
+        step = Y_new - Y
+        delta = float(np.abs(step / sq).max())
+        if float(np.sum((Z - Y_new) * step)) > 0:   # restart the momentum (O'Donoghue & Candes)
+            theta = 1.0
+            Z = Y_new
+        else:
+            theta_new = 0.5 * (1 + np.sqrt(1 + 4 * theta * theta))
+            Z = Y_new + ((theta - 1) / theta_new) * step
+            theta = theta_new
+        Y = Y_new
+        if delta < config.tol:
+            converged = True
+            break
+    X = Y / sq
+    X[~act] = 0.0
+    X = _feasible(X)
+    obj0 = float(op.objective(np.zeros((nv, 6))).sum())
+    obj1 = float(op.objective(X).sum())
+    if not np.isfinite(obj1) or obj1 > obj0 * (1 + 1e-9):
+        raise SolverError(f"colour QP solver diverged: objective {obj1} at the solution, {obj0} at the identity")
+    c = X.reshape(n, L, L, 2, 3).transpose(3, 0, 4, 1, 2)  # (2, n, 3, L, L)
+    return np.ascontiguousarray(c[0]), np.ascontiguousarray(c[1]), {
+        "iterations": it, "converged": converged, "objective_before": obj0, "objective_after": obj1, "lipschitz": lip}
+
+
+def _feasible(X: np.ndarray) -> np.ndarray:
+    """Remove float round-off outside the constraint set (c >= 0, c0 + c1 <= 1)."""
+    X = np.maximum(X, 0.0)
+    s = X[:, :3] + X[:, 3:]
+    over = s > 1.0
+    if over.any():
+        scale = np.where(over, 1.0 / np.where(over, s, 1.0), 1.0)
+        X[:, :3] *= scale
+        X[:, 3:] *= scale
+    return X
+
+
+def color_objective(prob: ColorProblem, c0: np.ndarray, c1: np.ndarray, config: ColorConfig | None = None) -> np.ndarray:
+    """(3,) float64: the QP objective per channel (R, G, B) of controls ``c0, c1 (n, 3, L, L)``."""
+    op = _Operator(prob, _config(config))
+    n, L = prob.shape[0], prob.L
+    X = np.stack([np.asarray(c0, np.float64), np.asarray(c1, np.float64)]).transpose(1, 3, 4, 0, 2).reshape(n * L * L, 6)
+    return op.objective(X)
+
+
+# --------------------------------------------------------------------------------------------
+# applying controls
+
+
+def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray,
+                         config: ColorConfig | None = None) -> np.ndarray:
+    """Apply colour controls: ``Î = B c1 + I B (1 - c0 - c1)`` on the foreground of every view.
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8 sRGB
+    masks : (n, H, W) bool, the pixels to adjust (the others are returned unchanged)
+    c0, c1 : (n, 3, L, L) float, control weights, ``L = config.L``
+    config : ColorConfig or None; uses ``L`` and ``color_space``
+
+    Returns
+    -------
+    (n, H, W, 3) uint8 sRGB
+    """
+    config = _config(config)
+    images = np.asarray(images)
+    masks = np.asarray(masks)
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise InputError(f"images must be (n, H, W, 3) uint8 sRGB, got {images.shape} {images.dtype}")
+    n, H, W, _ = images.shape
+    if masks.dtype != np.bool_ or masks.shape != (n, H, W):
+        raise InputError(f"masks must be ({n}, {H}, {W}) bool, got {masks.shape} {masks.dtype}")
+    L = config.L
+    out = images.copy()
+    cs = []
+    for name, c in (("c0", c0), ("c1", c1)):
+        c = np.asarray(c)
+        if c.shape != (n, 3, L, L) or not np.issubdtype(c.dtype, np.floating):
+            raise InputError(f"{name} must be ({n}, 3, {L}, {L}) float, got {c.shape} {c.dtype}")
+        if not np.isfinite(c).all():
+            raise InputError(f"{name} holds NaN or infinite values; expected finite control weights")
+        cs.append(c.astype(np.float64))
+    by, bx = ffd_matrix(H, L), ffd_matrix(W, L)
+    for v in range(n):
+        if not masks[v].any():
+            continue
+        f0 = np.stack([by @ cs[0][v, c] @ bx.T for c in range(3)], axis=-1)
+        f1 = np.stack([by @ cs[1][v, c] @ bx.T for c in range(3)], axis=-1)
+        I = _to_work(images[v], config.color_space)
+        adj = f1 + I * (1.0 - f0 - f1)
+        out[v][masks[v]] = _to_u8(adj[masks[v]], config.color_space)
+    return out
+
+
+def _mean_residual(images_u8: np.ndarray, prob: ColorProblem) -> float:
+    f = images_u8.astype(np.float64)
+    a = f[prob.view_i, prob.p[:, 1].astype(np.int64), prob.p[:, 0].astype(np.int64)]
+    b = np.empty_like(a)
+    for j in np.unique(prob.view_j):
+        m = prob.view_j == j
+        b[m] = _bilinear(f[j], prob.q[m, 0], prob.q[m, 1])
+    return float(np.linalg.norm(a - b, axis=1).mean())
+
+
+def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray, masks: np.ndarray | None = None,
+                  config: ColorConfig | None = None, focus: dict | None = None) -> ColorResult:
+    """Adjust the colours of overlapping views jointly (paper Sec. 3.3; see the module doc).
+
+    Parameters
+    ----------
+    mesh : the mesh the G-buffers were rendered from.
+    gb : GBuffers of the ``n`` views; cameras : their ``n`` cameras.
+    images : (n, H, W, 3) uint8 sRGB, the views.
+    masks : (n, H, W) bool or None
+        Pixels that belong to the object; None: ``gb.mask``; otherwise intersected with it.
+    config : ColorConfig, a dict of its fields, or None (the defaults).
+    focus : dict {(i, j): (H, W) bool} or None
+        Focused overlap O_ij in view i's frame: ordered pair (i, j)'s terms use only its overlap
+        pixels inside ``focus[(i, j)]``; pairs not in the dict use their whole overlap.
+
+    Returns
+    -------
+    ColorResult
+
+    Raises
+    ------
+    InputError
+        Shapes that disagree, wrong dtypes, fewer than 2 views, no overlapping pair.
+    """
+    t0 = time.perf_counter()
+    config = _config(config)
+    prob = color_problem(mesh, gb, cameras, images, masks, config, focus)
+    t1 = time.perf_counter()
+    c0, c1, info = solve_color_problem(prob, config)
+    t2 = time.perf_counter()
+    images = np.asarray(images)
+    fg = gb.mask if masks is None else (gb.mask & np.asarray(masks))
+    out = apply_color_controls(images, fg, c0, c1, config)
+    t3 = time.perf_counter()
+    return ColorResult(
+        images=out, c0=c0, c1=c1, active=prob.active,
+        residual_before=_mean_residual(images, prob), residual_after=_mean_residual(out, prob),
+        objective_before=info["objective_before"], objective_after=info["objective_after"],
+        pairs=list(prob.pairs), samples=prob.n_samples, stride=prob.stride,
+        iterations=info["iterations"], converged=info["converged"],
+        seconds={"setup": t1 - t0, "solve": t2 - t1, "apply": t3 - t2, "total": time.perf_counter() - t0})
