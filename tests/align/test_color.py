@@ -1,0 +1,323 @@
+"""Stage III a, colour adjustment: the B-spline lattice against scipy, the solver against
+cvxpy/Clarabel, identity on consistent views, known illumination fields, constraints, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.interpolate import BSpline
+
+from consistentex.align.color import (ColorConfig, active_controls, adjust_colors, apply_color_controls, color_objective,
+                                      color_problem, ffd_basis, ffd_matrix, solve_color_problem)
+from consistentex.align.pairs import pair_mask, subset_gbuffers
+from consistentex.correspond import correspondence
+from consistentex.errors import ConfigError, InputError
+from consistentex.perturb import PerturbConfig, perturb_views
+
+RING = list(range(8))  # the default rig's first ring (elevation -25 degrees), 45 degrees apart
+
+
+@pytest.fixture(scope="module")
+def ring(spot_render):
+    """8 overlapping views of spot at 96 x 96: (mesh, cams, gb, clean images)."""
+    mesh, cams, gb = spot_render
+    return mesh, [cams[k] for k in RING], subset_gbuffers(gb, RING), gb.albedo[RING]
+
+
+@pytest.fixture(scope="module")
+def relit(ring):
+    """The ring's clean views under known smooth illumination fields (no drift, no content change)."""
+    mesh, cams, gb, clean = ring
+    cfg = PerturbConfig(seed=3, content_severity=0.0, drift_px=0.0, illumination_severity=0.3)
+    return perturb_views(clean, gb.mask, cfg).images
+
+
+def _fit_rmse(images, clean, masks):
+    """RMSE (0-255) to clean after one best global per-channel gain/offset over all views."""
+    errs = []
+    for c in range(3):
+        a = images[..., c][masks].astype(float)
+        b = clean[..., c][masks].astype(float)
+        A = np.stack([a, np.ones_like(a)], 1)
+        coef = np.linalg.lstsq(A, b, rcond=None)[0]
+        errs.append(np.mean((A @ coef - b) ** 2))
+    return float(np.sqrt(np.mean(errs)))
+
+
+def _contrast(images, ref, masks):
+    return np.array([images[v][masks[v]].astype(float).std() / ref[v][masks[v]].astype(float).std() for v in range(len(images))])
+
+
+# --------------------------------------------------------------------------------------------
+# the lattice
+
+
+@pytest.mark.parametrize("size,L", [(96, 20), (37, 6), (512, 20)])
+def test_basis_partition_of_unity_and_linear_reproduction(size, L):
+    x = np.concatenate([np.linspace(0, size - 1, 997), np.arange(size, dtype=float)])
+    idx, w = ffd_basis(x, size, L)
+    assert (w >= 0).all() and idx.min() >= 0 and idx.max() < L
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
+    ctrl_pos = (np.arange(L) - 1) * (size - 1) / (L - 3)  # control m at pixel (m - 1) (size - 1) / (L - 3)
+    np.testing.assert_allclose((w * ctrl_pos[idx]).sum(1), x, atol=1e-9)
+
+
+@pytest.mark.parametrize("size,L", [(96, 20), (50, 7)])
+def test_basis_matches_scipy_bspline(size, L):
+    """Each control's weight is scipy's uniform cubic basis element on knots m-3 .. m+1 (lattice units)."""
+    u = np.arange(size) * (L - 3) / (size - 1)
+    ref = np.zeros((size, L))
+    for m in range(L):
+        b = BSpline.basis_element(np.arange(m - 3, m + 2, dtype=float), extrapolate=False)(u)
+        ref[:, m] = np.nan_to_num(b)
+    np.testing.assert_allclose(ffd_matrix(size, L), ref, atol=1e-12)
+
+
+def test_active_controls_brute_force():
+    rng = np.random.default_rng(0)
+    H, W, L = 40, 53, 8
+    masks = np.zeros((2, H, W), bool)
+    masks[0, 5:12, 30:41] = True
+    masks[1] = rng.random((H, W)) > 0.995
+    got = active_controls(masks, L)
+    hy, hx = (H - 1) / (L - 3), (W - 1) / (L - 3)
+    for v in range(2):
+        ys, xs = np.nonzero(masks[v])
+        for r in range(L):
+            for c in range(L):
+                # control (r, c)'s support: the open box ((m - 3) h, (m + 1) h) on both axes
+                inside = ((ys > (r - 3) * hy) & (ys < (r + 1) * hy) & (xs > (c - 3) * hx) & (xs < (c + 1) * hx)).any()
+                assert got[v, r, c] == inside, (v, r, c)
+
+
+# --------------------------------------------------------------------------------------------
+# the QP against an independent solver
+
+
+def _scipy_weights(pts, size, L):
+    """(P, L) B-spline weights of positions from scipy's basis elements (independent of ffd_basis)."""
+    u = np.clip(pts, 0, size - 1) * (L - 3) / (size - 1)
+    out = np.zeros((len(pts), L))
+    for m in range(L):
+        out[:, m] = np.nan_to_num(BSpline.basis_element(np.arange(m - 3, m + 2, dtype=float), extrapolate=False)(u))
+    return out
+
+
+def test_solver_matches_cvxpy_clarabel(ring, relit):
+    """The documented objective, rebuilt here from the samples with scipy's B-splines and solved by
+    Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA."""
+    cp = pytest.importorskip("cvxpy")
+    mesh, cams, gb, _ = ring
+    views = [0, 1, 2]
+    cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000)
+    gbs = subset_gbuffers(gb, views)
+    prob = color_problem(mesh, gbs, [cams[v] for v in views], relit[views], config=cfg)
+    c0, c1, info = solve_color_problem(prob, cfg)
+    assert info["converged"]
+
+    n, H, W = prob.shape
+    L = cfg.L
+    nc = n * L * L
+
+    def rows(view, pts):  # (P, n L^2) sparse weights of points in their view's lattice
+        wy, wx = _scipy_weights(pts[:, 1], H, L), _scipy_weights(pts[:, 0], W, L)
+        dense = np.zeros((len(pts), nc))
+        for k in range(len(pts)):
+            dense[k, view[k] * L * L:(view[k] + 1) * L * L] = np.outer(wy[k], wx[k]).ravel()
+        return sp.csr_matrix(dense)
+
+    Bi, Bj = rows(prob.view_i, prob.p), rows(prob.view_j, prob.q)
+    act = prob.active.reshape(-1)
+    n_a = act.sum()
+    wn = prob.weight / prob.weight.sum()
+    # lattice Laplacian of the active controls as an incidence matrix: c^T L c = |D c|^2
+    edges = []
+    for v in range(n):
+        for r in range(L):
+            for c in range(L):
+                a = v * L * L + r * L + c
+                if c + 1 < L and act[a] and act[a + 1]:
+                    edges.append((a, a + 1))
+                if r + 1 < L and act[a] and act[a + L]:
+                    edges.append((a, a + L))
+    D = sp.csr_matrix((np.r_[np.ones(len(edges)), -np.ones(len(edges))],
+                       (np.r_[np.arange(len(edges)), np.arange(len(edges))], np.r_[[e[0] for e in edges], [e[1] for e in edges]])),
+                      shape=(len(edges), nc))
+    total_ref, total_ours_at_ref = 0.0, 0.0
+    ref_c = np.zeros((2, n, 3, L, L))
+    for x in range(3):
+        ti, tj = prob.t_i[:, x], prob.t_j[:, x]
+        v0, v1 = cp.Variable(nc), cp.Variable(nc)
+        # Î_i(p) - Î_j(q) with Î = t + (1 - t) B c1 - t B c0
+        res = (ti - tj) + sp.diags(1 - ti) @ Bi @ v1 - sp.diags(ti) @ Bi @ v0 - sp.diags(1 - tj) @ Bj @ v1 + sp.diags(tj) @ Bj @ v0
+        obj = (cp.sum(cp.multiply(wn, cp.square(res)))
+               + cfg.mu / n_a * (cp.sum_squares(D @ v0) + cp.sum_squares(D @ v1))
+               + cfg.mu1 / n_a * (cp.sum_squares(v0) + cp.sum_squares(v1)))
+        cons = [v0 >= 0, v1 >= 0, v0 + v1 <= 1, v0[~act] == 0, v1[~act] == 0]
+        P = cp.Problem(cp.Minimize(obj), cons)
+        P.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        assert P.status == "optimal"
+        total_ref += P.value
+        ref_c[0, :, x] = v0.value.reshape(n, L, L)
+        ref_c[1, :, x] = v1.value.reshape(n, L, L)
+        # the same expression at our solution
+        v0.value, v1.value = c0[:, x].reshape(-1), c1[:, x].reshape(-1)
+        total_ours_at_ref += obj.value
+    ours = color_objective(prob, c0, c1, cfg).sum()
+    np.testing.assert_allclose(ours, total_ours_at_ref, rtol=1e-9)  # both implement the same objective
+    np.testing.assert_allclose(ours, total_ref, rtol=1e-6)
+    np.testing.assert_allclose(info["objective_after"], ours, rtol=1e-12)
+    assert np.abs(c0 - ref_c[0]).max() < 1e-3 and np.abs(c1 - ref_c[1]).max() < 1e-3
+    assert max(c0.max(), c1.max()) > 0.02  # a non-trivial solution was compared
+
+
+# --------------------------------------------------------------------------------------------
+# behaviour
+
+
+def test_consistent_views_stay_unchanged(ring):
+    mesh, cams, gb, clean = ring
+    res = adjust_colors(mesh, gb, cams, clean, config=ColorConfig(stride=2))
+    diff = np.abs(res.images.astype(int) - clean.astype(int))
+    assert diff.max() <= 2 and diff.mean() < 0.05
+    assert res.residual_after <= res.residual_before + 0.02
+    np.testing.assert_allclose(_contrast(res.images, clean, gb.mask), 1.0, atol=0.005)
+
+
+@pytest.mark.parametrize("space", ["srgb", "linear"])
+def test_known_illumination_fields_are_reduced(ring, relit, space):
+    mesh, cams, gb, clean = ring
+    res = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=2, color_space=space))
+    m = gb.mask
+    before, after = _fit_rmse(relit, clean, m), _fit_rmse(res.images, clean, m)
+    assert after < 0.85 * before, (before, after)
+    assert res.residual_after < 0.5 * res.residual_before
+    assert res.converged
+    # contrast kept. The paper's model can only compress contrast (it maps [0, 1] onto
+    # [B c1, 1 - B c0]), so agreement costs some; measured on this case: srgb 0.84-0.88 of the
+    # clean views' std, linear 0.72-0.83 (the fields are gains in sRGB)
+    floor = {"srgb": 0.8, "linear": 0.68}[space]
+    ratio = _contrast(res.images, clean, m)
+    assert ratio.min() > floor and ratio.max() < 1.05, ratio
+    assert _contrast(res.images, relit, m).min() > floor - 0.05
+
+
+def test_background_untouched_and_constraints(ring, relit):
+    mesh, cams, gb, _ = ring
+    user = np.ones_like(gb.mask)
+    user[:, :, :40] = False  # only the right part of every view is "object"
+    res = adjust_colors(mesh, gb, cams, relit, masks=user, config=ColorConfig(stride=2))
+    fg = gb.mask & user
+    assert np.array_equal(res.images[~fg], relit[~fg])
+    assert (res.images[fg] != relit[fg]).any()
+    L = ColorConfig().L
+    assert res.c0.shape == res.c1.shape == (len(RING), 3, L, L)
+    assert res.c0.min() >= 0 and res.c1.min() >= 0 and (res.c0 + res.c1).max() <= 1 + 1e-12
+    inactive = ~np.broadcast_to(res.active[:, None], res.c0.shape)
+    assert inactive.any() and (res.c0[inactive] == 0).all() and (res.c1[inactive] == 0).all()
+    np.testing.assert_array_equal(res.active, active_controls(fg, L))
+    # reapplying the stored controls gives the same images
+    np.testing.assert_array_equal(apply_color_controls(relit, fg, res.c0, res.c1, ColorConfig()), res.images)
+    assert res.residual_after < res.residual_before
+    assert all(isinstance(p, tuple) and p[0] != p[1] for p in res.pairs) and set(res.seconds) >= {"setup", "solve", "total"}
+
+
+def test_apply_known_controls():
+    """Constant controls on a partition-of-unity lattice: a global affine map, exactly."""
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (2, 30, 40, 3), dtype=np.uint8)
+    masks = np.ones((2, 30, 40), bool)
+    masks[1, :5] = False
+    cfg = ColorConfig(L=7)
+    c0 = np.full((2, 3, 7, 7), 0.25)
+    c1 = np.full((2, 3, 7, 7), 0.1)
+    out = apply_color_controls(img, masks, c0, c1, cfg)
+    expect = np.rint((0.1 + img / 255.0 * 0.65) * 255).astype(np.uint8)
+    diff = np.abs(out[masks].astype(int) - expect[masks])
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01  # only ties at .5 round differently
+    np.testing.assert_array_equal(out[~masks], img[~masks])
+    zero = np.zeros_like(c0)
+    for space in ("srgb", "linear"):
+        np.testing.assert_array_equal(apply_color_controls(img, masks, zero, zero, ColorConfig(L=7, color_space=space)), img)
+
+
+def test_samples_are_the_pair_masks_of_the_correspondence(ring, relit):
+    """At stride 1 the samples of (i, j) are exactly pair_mask(correspondence(i, j)) and g(p)."""
+    mesh, cams, gb, _ = ring
+    cfg = ColorConfig(stride=1)
+    prob = color_problem(mesh, gb, cams, relit, config=cfg)
+    i, j = prob.pairs[0]
+    coords, ov = correspondence(mesh, gb, cams, i, j)
+    m = pair_mask(ov, coords, gb.mask[i], gb.mask[j], None, cfg.erode_px)
+    sel = (prob.view_i == i) & (prob.view_j == j)
+    got = np.zeros_like(m)
+    got[prob.p[sel, 1].astype(int), prob.p[sel, 0].astype(int)] = True
+    np.testing.assert_array_equal(got, m)
+    np.testing.assert_allclose(prob.q[sel], coords[prob.p[sel, 1].astype(int), prob.p[sel, 0].astype(int)], atol=1e-4)
+
+
+def test_focus_restricts_pair_terms(ring, relit):
+    mesh, cams, gb, _ = ring
+    cfg = ColorConfig(stride=2)
+    full = color_problem(mesh, gb, cams, relit, config=cfg)
+    (i, j), (k, l) = full.pairs[0], full.pairs[1]
+    H, W = gb.mask.shape[1:]
+    half = np.zeros((H, W), bool)
+    half[:, : W // 2] = True
+    prob = color_problem(mesh, gb, cams, relit, config=cfg, focus={(i, j): half, (k, l): np.zeros((H, W), bool)})
+    assert (k, l) not in prob.pairs and (i, j) in prob.pairs
+    sel = (prob.view_i == i) & (prob.view_j == j)
+    assert (prob.p[sel, 0] < W // 2).all()
+    full_sel = (full.view_i == i) & (full.view_j == j)
+    assert 0 < sel.sum() < full_sel.sum()
+    assert sel.sum() == (full.p[full_sel, 0] < W // 2).sum()
+    # the other pairs keep their whole overlap
+    other = (full.view_i == full.pairs[2][0]) & (full.view_j == full.pairs[2][1])
+    assert ((prob.view_i == full.pairs[2][0]) & (prob.view_j == full.pairs[2][1])).sum() == other.sum()
+
+
+def test_deterministic(ring, relit):
+    mesh, cams, gb, _ = ring
+    a = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=3))
+    b = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=3))
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.c0, b.c0) and np.array_equal(a.c1, b.c1)
+
+
+# --------------------------------------------------------------------------------------------
+# errors
+
+
+def test_bad_input(ring, relit):
+    mesh, cams, gb, _ = ring
+    with pytest.raises(InputError, match="at least 2 views"):
+        adjust_colors(mesh, subset_gbuffers(gb, [0]), cams[:1], relit[:1])
+    with pytest.raises(InputError, match="uint8"):
+        adjust_colors(mesh, gb, cams, np.full(relit.shape, np.nan, np.float32))
+    with pytest.raises(InputError, match="images must be"):
+        adjust_colors(mesh, gb, cams, relit[:, :50])
+    with pytest.raises(InputError, match="one camera per view"):
+        adjust_colors(mesh, gb, cams[:-1], relit)
+    with pytest.raises(InputError, match="masks"):
+        adjust_colors(mesh, gb, cams, relit, masks=gb.mask[:, :10])
+    with pytest.raises(InputError, match="no pair"):
+        adjust_colors(mesh, gb, cams, relit, config=ColorConfig(min_overlap=1.0))
+    with pytest.raises(InputError, match="focus keys"):
+        adjust_colors(mesh, gb, cams, relit, focus={(0, 0): gb.mask[0]})
+    with pytest.raises(InputError, match="focus"):
+        adjust_colors(mesh, gb, cams, relit, focus={(0, 1): gb.mask[0, :10]})
+    with pytest.raises(InputError, match="config"):
+        adjust_colors(mesh, gb, cams, relit, config="fast")
+    with pytest.raises(ConfigError, match="mu1"):
+        ColorConfig(mu1=0.0)
+    c = np.zeros((len(RING), 3, 20, 20))
+    with pytest.raises(InputError, match="NaN"):
+        apply_color_controls(relit, gb.mask, c + np.nan, c)
+    with pytest.raises(InputError, match="c1 must be"):
+        apply_color_controls(relit, gb.mask, c, c[:, :2])
+
+
+def test_config_fields_documented():
+    for name, f in ColorConfig.model_fields.items():
+        assert f.description, name
+    assert ColorConfig().L == 20
