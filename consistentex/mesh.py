@@ -49,6 +49,9 @@ class Mesh:
         Similarity from input coordinates to the unit frame used for rendering.
     source : str
         Where the mesh came from (path or a procedural name).
+    missing_textures : tuple of str
+        Texture images the file's materials name but that could not be found (loaded with
+        ``missing_texture="warn"``; those parts carry their material's base colour instead).
     """
 
     vertices: np.ndarray
@@ -58,6 +61,7 @@ class Mesh:
     face_material: np.ndarray | None = None
     to_unit: np.ndarray = field(default_factory=lambda: np.eye(4))
     source: str = ""
+    missing_textures: tuple = ()
 
     @property
     def n_faces(self) -> int:
@@ -110,6 +114,7 @@ def load_mesh(
     path: str | os.PathLike,
     texture: str | os.PathLike | np.ndarray | None = None,
     max_faces: int = DEFAULT_MAX_FACES,
+    missing_texture: str = "error",
 ) -> Mesh:
     """Load, validate and normalize a mesh file.
 
@@ -122,31 +127,45 @@ def load_mesh(
         any texture of the file (spot's OBJ names no MTL: pass ``spot_texture.png`` here).
     max_faces
         Refuse meshes with more faces than this.
+    missing_texture
+        What to do when an OBJ's MTL file, or a texture image it names, is missing:
+        ``"error"`` (raise :class:`MeshError`) or ``"warn"`` (log a warning, record the names in
+        :attr:`Mesh.missing_textures`, and give those parts their material's base colour).
+        Ignored when ``texture`` is given (it replaces the file's textures).
 
     Raises
     ------
     MeshError
-        Missing or unreadable file, unsupported format, no faces, non-finite vertices, indices
-        out of range, all faces degenerate, more faces than ``max_faces``.
+        Missing, empty or unreadable file, a directory, unsupported format, no faces, non-finite
+        vertices, indices out of range, all faces degenerate, more faces than ``max_faces``, a
+        missing MTL texture (unless ``missing_texture="warn"``).
     """
     import trimesh
 
     p = Path(path)
     if not p.exists():
         raise MeshError(f"mesh file not found: {p}")
-    if not p.is_file():
-        raise MeshError(f"mesh path is not a file: {p}")
+    check_mesh_file(p)
     ext = p.suffix.lower()
-    if ext not in SUPPORTED_FORMATS:
-        raise MeshError(f"unsupported mesh format {ext or '(none)'!r} for {p}; expected one of {', '.join(SUPPORTED_FORMATS)}")
+    if missing_texture not in ("error", "warn"):
+        raise MeshError(f"missing_texture must be 'error' or 'warn', got {missing_texture!r}")
+    missing: list[str] = []
+    if ext == ".obj" and texture is None:
+        missing = missing_obj_textures(p)
+        if missing and missing_texture == "error":
+            raise MeshError(f"mesh {p}: {missing[0]}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
+                            + "; put the file there, give --texture IMAGE, or allow it (--allow-missing-texture)")
+        for m in missing:
+            log.warning("mesh %s: %s; those faces get the material's base colour", p, m)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             scene = trimesh.load(str(p), force="scene", process=False)
-    except IndexError as exc:
-        raise MeshError(f"cannot read mesh {p}: face indices out of range ({exc})") from None
+    except IndexError as exc:  # trimesh indexing past its arrays: bad indices or a truncated file
+        raise MeshError(f"cannot read mesh {p}: indices out of range or a truncated {ext[1:].upper()} file ({exc})") from None
     except Exception as exc:  # trimesh raises many types; all mean "unreadable"
-        raise MeshError(f"cannot read mesh {p}: {type(exc).__name__}: {exc}") from None
+        raise MeshError(f"cannot read mesh {p}: it is not a valid {ext[1:].upper()} file "
+                        f"({type(exc).__name__}: {exc})") from None
 
     names_mtl = True
     if ext == ".obj":
@@ -195,7 +214,96 @@ def load_mesh(
         face_material = np.concatenate(fmat)
     else:
         textures, face_material = [], None
-    return validate_mesh(V, F, uv=uv, textures=tuple(textures), face_material=face_material, max_faces=max_faces, source=str(p))
+    m = validate_mesh(V, F, uv=uv, textures=tuple(textures), face_material=face_material, max_faces=max_faces, source=str(p))
+    return replace(m, missing_textures=tuple(missing)) if missing else m
+
+
+def describe_up_axis(path: str | os.PathLike, up: str) -> str:
+    """One line saying which axis of the mesh file is taken as up (``rig.up``) and why: glTF
+    is Y-up by its specification; other formats carry no up axis, so ``--up`` decides."""
+    ext = Path(path).suffix.lower()
+    if ext in (".glb", ".gltf"):
+        return f"up axis: {up} (glTF is Y-up by its specification)" if up == "+y" else f"up axis: {up} (set in the config; glTF is Y-up by its specification)"
+    if up == "+y":
+        return f"up axis: +y (the default; {ext[1:].upper() or 'this'} files carry none: pass --up z for a Z-up file)"
+    return f"up axis: {up}"
+
+
+def check_mesh_file(path: str | os.PathLike) -> Path:
+    """Cheap checks of a mesh path before anything is read: it exists, is a file (not a
+    directory), is not empty and has a supported extension. Raises :class:`MeshError`."""
+    p = Path(path)
+    if not p.exists():
+        raise MeshError(f"mesh file not found: {p}")
+    if p.is_dir():
+        raise MeshError(f"mesh path {p} is a directory; expected a mesh file ({', '.join(SUPPORTED_FORMATS)})")
+    if not p.is_file():
+        raise MeshError(f"mesh path is not a regular file: {p}")
+    ext = p.suffix.lower()
+    if ext not in SUPPORTED_FORMATS:
+        raise MeshError(f"unsupported mesh format {ext or '(none)'!r} for {p}; expected one of {', '.join(SUPPORTED_FORMATS)}")
+    if p.stat().st_size == 0:
+        raise MeshError(f"mesh file {p} is empty (0 bytes)")
+    return p
+
+
+def _obj_statement(line: str, key: str) -> str | None:
+    """The argument of an OBJ/MTL statement ``key ARG...`` (spaces in ARG kept), or None."""
+    parts = line.strip().split(None, 1)
+    if len(parts) == 2 and parts[0] == key:
+        return parts[1].strip()
+    return None
+
+
+def _map_file(arg: str) -> str:
+    """The file name of an MTL ``map_Kd [-options] FILE`` argument."""
+    toks = arg.split()
+    if not toks or not toks[0].startswith("-"):
+        return arg  # a plain name, maybe with spaces ("fuze uv.jpg")
+    # options take 1-3 numeric values, or 'on'/'off'; the file is what follows them
+    i = 0
+    while i < len(toks) and toks[i].startswith("-"):
+        i += 1
+        while i < len(toks) - 1 and (toks[i] in ("on", "off") or _is_number(toks[i])):
+            i += 1
+    return " ".join(toks[i:])
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def missing_obj_textures(path: str | os.PathLike) -> list[str]:
+    """What an OBJ names but lacks: one line per ``mtllib`` file that does not exist and per
+    ``map_Kd`` image (relative to its MTL file) that does not exist. Empty when all is there.
+
+    trimesh drops a missing texture without a word (the part becomes its material's base
+    colour, white for most exporters), which would silently change a synthetic ground truth.
+    """
+    p = Path(path)
+    out: list[str] = []
+    with open(p, "r", errors="replace") as fh:
+        libs = [a for a in (_obj_statement(line, "mtllib") for line in fh if line.startswith("mtllib")) if a]
+    for lib in libs:
+        mtl = p.parent / lib
+        if not mtl.is_file():
+            out.append(f"its material file {lib!r} is missing")
+            continue
+        with open(mtl, "r", errors="replace") as fh:
+            for line in fh:
+                arg = _obj_statement(line, "map_Kd")
+                if arg is None:
+                    continue
+                name = _map_file(arg).replace("\\", "/")
+                # trimesh also finds an image by its bare name beside the MTL or the OBJ
+                here = (mtl.parent / name, p.parent / name, mtl.parent / Path(name).name, p.parent / Path(name).name)
+                if name and not any(c.is_file() for c in here):
+                    out.append(f"texture {name!r} named in {mtl.name} is missing")
+    return out
 
 
 def _part_texture(geom, names_mtl: bool) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -203,3 +203,31 @@ def save_transforms(path: str | os.PathLike, mesh: Mesh, cameras: list[Camera], 
     tmp.write_text(json.dumps(meta, indent=2))
     os.replace(tmp, p)
     return p
+
+
+def views_seeing_mesh(mesh: Mesh, cameras: list[Camera]) -> np.ndarray:
+    """(n,) bool: whether camera k sees any of the mesh's vertices or face centroids (in front
+    of it, inside its image). Cheap (a projection, no rendering) and conservative for the
+    question "does any view see the mesh at all"; occlusion is not considered."""
+    V = mesh.unit_vertices
+    P = np.concatenate([V, V[mesh.faces].mean(axis=1)])
+    seen = np.zeros(len(cameras), bool)
+    for k, cam in enumerate(cameras):
+        Xc = P @ np.asarray(cam.R).T + np.asarray(cam.t).reshape(1, 3)
+        front = Xc[:, 2] > 1e-9
+        if not front.any():
+            continue
+        uvw = Xc[front] @ np.asarray(cam.K).T
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        seen[k] = bool(((u >= -0.5) & (u <= cam.width - 0.5) & (v >= -0.5) & (v <= cam.height - 0.5)).any())
+    return seen
+
+
+def check_views_see_mesh(mesh: Mesh, cameras: list[Camera], where: str = "the views") -> np.ndarray:
+    """:func:`views_seeing_mesh`, raising :class:`ViewsError` when no camera sees the mesh
+    (a run would texture nothing). Returns the (n,) bool mask."""
+    seen = views_seeing_mesh(mesh, cameras)
+    if not seen.any():
+        raise ViewsError(f"none of the {len(cameras)} views of {where} sees the mesh (every camera looks away "
+                         "from it or frames it out); check that the poses are in the mesh's own coordinates")
+    return seen

@@ -1,11 +1,15 @@
-"""The ``consistentex`` command line: ``texture``, ``flows`` and ``demo``.
+"""The ``consistentex`` command line: ``texture``, ``flows``, ``demo`` and ``config``.
 
-Bad input is reported as one line on stderr with exit code 2, never a traceback.
+Composition only (the ``flows/`` layer). Bad input is reported as one line on stderr with exit
+code 2, never a traceback, and is found before Prefect starts: the mesh, the views, the texture
+image, the config and the output folder are checked first (under 3 s), then the run folder is
+locked (one run per folder: :func:`consistentex.tasks.store.run_lock`), then the flow runs.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -14,7 +18,24 @@ import typer
 
 from consistentex.errors import ConsistentexError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Consistent textures for 3D meshes from inconsistent views.")
+CONTEXT = {"help_option_names": ["-h", "--help"]}
+app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings=CONTEXT, rich_markup_mode=None,
+                  help="Consistent textures for 3D meshes from inconsistent views.")
+
+#: Faces textured below this fraction: a warning in the terminal (the report says the same).
+LOW_COVERAGE = 0.9
+#: Prefect's sqlite history in the default PREFECT_HOME is pruned above this size (MB).
+PREFECT_DB_LIMIT_MB = 64
+
+TEXTURE_EXAMPLES = """\b
+Examples:
+  consistentex texture spot.obj --synthetic --texture spot_texture.png --out runs/spot
+  consistentex texture spot.obj --synthetic --texture spot_texture.png --out runs/spot --method mvs
+  consistentex texture fuze.obj --synthetic --up z --out runs/fuze
+  consistentex texture mesh.glb --views views/transforms.json --out runs/mine
+  consistentex texture mesh.obj --synthetic --out runs/x --set rig.width=256 --set bake.size=2048
+Rerunning into the same --out reuses every stage the change does not affect.
+`consistentex config` lists every --set key with its type, default and meaning."""
 
 
 def _fail(msg: str) -> None:
@@ -22,61 +43,198 @@ def _fail(msg: str) -> None:
     raise typer.Exit(code=2)
 
 
-def _quiet_prefect() -> None:
+def _say(msg: str) -> None:
+    typer.echo(f"consistentex: {msg}", err=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from consistentex import __version__
+
+        typer.echo(f"consistentex {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """Consistent textures for 3D meshes from inconsistent views."""
+
+
+# --- Prefect's own files and environment ----------------------------------------------------
+
+def prefect_home() -> Path:
+    """Where Prefect keeps its files for consistentex runs: ``$PREFECT_HOME`` when set, else
+    ``$XDG_CACHE_HOME/consistentex/prefect`` (``~/.cache/consistentex/prefect``)."""
+    if os.environ.get("PREFECT_HOME"):
+        return Path(os.environ["PREFECT_HOME"]).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "consistentex" / "prefect"
+
+
+def _prune_prefect_home(home: Path, limit_mb: float = PREFECT_DB_LIMIT_MB) -> None:
+    """Keep consistentex's own PREFECT_HOME bounded: no persisted results are ever read (tasks
+    return store fingerprints), so ``storage/`` is emptied; the run history (``prefect.db``) is
+    dropped when over ``limit_mb`` (the next run recreates it)."""
+    storage = home / "storage"
+    if storage.is_dir():
+        shutil.rmtree(storage, ignore_errors=True)
+    db = home / "prefect.db"
+    size = sum((home / f"prefect.db{s}").stat().st_size for s in ("", "-wal", "-shm") if (home / f"prefect.db{s}").exists())
+    if db.exists() and size > limit_mb * 2**20:
+        for s in ("", "-wal", "-shm"):
+            (home / f"prefect.db{s}").unlink(missing_ok=True)
+        _say(f"Prefect's run history in {home} was {size / 2**20:.0f} MB (limit {limit_mb} MB): cleared")
+
+
+def _prefect_env() -> None:
+    """Environment for an in-process Prefect run: files under :func:`prefect_home`, no result
+    persistence, analytics off, errors left to the CLI's one line, one BLAS thread."""
+    own = not os.environ.get("PREFECT_HOME")
+    home = prefect_home()
+    if own:
+        home.mkdir(parents=True, exist_ok=True)
+        os.environ["PREFECT_HOME"] = str(home)
+        if not os.environ.get("PREFECT_API_URL"):
+            _prune_prefect_home(home)
+    os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "false")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     # Errors reach the user as one line from the CLI; Prefect would also log their tracebacks.
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(v, "1")
+    import logging
+
+    # distributed's INFO lines (cluster start-up) and its CancelledError warnings at shutdown
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+
+
+_quiet_prefect = _prefect_env  # the name benchmarks and older scripts use
 
 
 def run_texture(mesh: str, out: str, views: str | None, texture: str | None, config, progress: bool = True) -> dict:
-    _quiet_prefect()
-    from consistentex.flows.texture import texture_mesh
+    """The texture flow in this process (after the checks; inside the run folder's lock)."""
+    _prefect_env()
+    from consistentex.flows.texture import run_texture_mesh
 
-    return texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"), progress=progress)
+    return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
+                            progress=progress)
+
+
+# --- checks before Prefect starts -----------------------------------------------------------
+
+def _fmt(v, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
 
 
 def _summary(metrics: dict, out: str) -> None:
     parts = [f"method={metrics.get('method')}"]
     if "psnr" in metrics:
-        parts.append(f"PSNR={metrics['psnr']:.2f} dB SSIM={metrics['ssim']:.3f}")
-    if "seam_error" in metrics:
-        parts.append(f"seam={metrics['seam_error']['seam']:.1f}")
-    parts.append(f"coverage={metrics.get('coverage', 0):.3f}")
+        parts.append(f"PSNR={_fmt(metrics['psnr'], '.2f')} dB SSIM={_fmt(metrics.get('ssim'), '.3f')}")
+    if isinstance(metrics.get("seam_error"), dict):
+        parts.append(f"seam={_fmt(metrics['seam_error'].get('seam'), '.1f')}")
+    cov = metrics.get("coverage")
+    parts.append(f"coverage={_fmt(cov, '.3f')}")
     typer.echo("  ".join(parts))
+    warned = False
+    for w in metrics.get("warnings") or []:
+        _say(f"warning: {w}")
+        warned = True
+    if not warned and cov is not None and cov < LOW_COVERAGE:
+        _say(f"warning: low coverage: only {cov:.1%} of the faces are textured (seen by a view); "
+             "add views of the missing sides")
     typer.echo(f"wrote {Path(out) / 'textured.glb'}, {Path(out) / 'report.html'}")
 
 
-def _check_mesh_path(mesh: str) -> None:
-    """Cheap checks before the flow (and Prefect's start-up) begins; the loader checks the rest."""
-    from consistentex.mesh import SUPPORTED_FORMATS
+def _check_out(out: str) -> None:
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        _fail(f"--out {out} exists and is not a folder; give a folder (new or from an earlier run)")
+    q = p
+    while not q.exists():
+        q = q.parent
+    if not q.is_dir():
+        _fail(f"--out {out}: {q} is not a folder")
+    if not os.access(q, os.W_OK | os.X_OK):
+        _fail(f"--out {out}: cannot write in {q} (permission denied)")
 
-    p = Path(mesh)
-    if not p.is_file():
-        _fail(f"mesh file not found: {mesh}")
-    if p.suffix.lower() not in SUPPORTED_FORMATS:
-        _fail(f"unsupported mesh format {p.suffix or '(none)'!r} for {mesh}; expected one of {', '.join(SUPPORTED_FORMATS)}")
+
+def _normalize_up(up: str | None) -> str | None:
+    if up is None:
+        return None
+    u = up.strip().lower()
+    u = u if u[:1] in "+-" else f"+{u}"
+    if u not in ("+x", "-x", "+y", "-y", "+z", "-z"):
+        _fail(f"--up {up!r} is not an axis; expected x, y, z, -x, -y or -z")
+    return u
 
 
-@app.command()
+def _preflight_files(mesh_file: str, texture_image: str | None):
+    """The checks that need no config (fast: no config models imported): the mesh file, loaded
+    and validated, and the texture image. Returns the mesh. Raises ConsistentexError."""
+    from consistentex.mesh import check_mesh_file, load_image_rgb, load_mesh
+
+    check_mesh_file(mesh_file)
+    if texture_image is not None:
+        if not Path(texture_image).is_file():
+            _fail(f"--texture image not found: {texture_image}")
+        load_image_rgb(texture_image)
+    import logging
+
+    mlog = logging.getLogger("consistentex.mesh")
+    level = mlog.level
+    mlog.setLevel(logging.ERROR)  # missing textures: said below, once, in the CLI's words
+    try:
+        # "warn" whatever the flag: a --config file may allow it too (checked in _preflight)
+        return load_mesh(mesh_file, missing_texture="warn")
+    finally:
+        mlog.setLevel(level)
+
+
+def _preflight(m, mesh_file: str, views: str | None, cfg):
+    """The checks that need the config: face limit, the views (imported: every file and pose;
+    synthetic: the rig) see the mesh. Raises ConsistentexError (one line)."""
+    if m.n_faces > cfg.max_faces:
+        _fail(f"{mesh_file}: {m.n_faces} faces exceeds the limit of {cfg.max_faces} (raise it with --set max_faces=N)")
+    if m.missing_textures:
+        more = f" (and {len(m.missing_textures) - 1} more)" if len(m.missing_textures) > 1 else ""
+        if not getattr(cfg, "allow_missing_texture", False):
+            _fail(f"mesh {mesh_file}: {m.missing_textures[0]}{more}; put the file there, give --texture IMAGE, "
+                  "or pass --allow-missing-texture to use the material's base colour")
+        _say(f"warning: mesh {mesh_file}: {m.missing_textures[0]}{more}; those faces get the material's base colour")
+    if views is not None:
+        from consistentex.views_io import check_views_see_mesh, load_transforms
+
+        imported = load_transforms(views, m)
+        check_views_see_mesh(m, imported.cameras, where=views)
+    else:
+        from consistentex.rig import default_rig
+        from consistentex.views_io import check_views_see_mesh
+
+        check_views_see_mesh(m, default_rig(cfg.rig), where="the rig (config rig.*)")
+    return m
+
+
+@app.command(epilog=TEXTURE_EXAMPLES)
 def texture(
-    mesh: str = typer.Argument(..., help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF."),
-    out: str = typer.Option(..., "--out", help="Output folder."),
-    views: Optional[str] = typer.Option(None, "--views", help="nerfstudio transforms.json of views made elsewhere."),
+    mesh: str = typer.Argument(..., metavar="MESH", help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF."),
+    out: str = typer.Option(..., "--out", metavar="DIR", help="Output folder (created; an earlier run's folder is reused)."),
+    views: Optional[str] = typer.Option(None, "--views", metavar="TRANSFORMS_JSON", help="nerfstudio transforms.json of views made elsewhere (poses in the mesh's own coordinates)."),
     synthetic: bool = typer.Option(False, "--synthetic", help="Use the embedded synthetic generator (views with ground truth)."),
-    texture_image: Optional[str] = typer.Option(None, "--texture", help="With --synthetic: ground-truth image applied through the mesh's UVs."),
-    prompt: Optional[str] = typer.Option(None, "--prompt", help="Text prompt for a diffusion generator (not available yet)."),
-    method: Optional[str] = typer.Option(None, "--method", help="average | best-view | mvs (default mvs)."),
-    select: Optional[bool] = typer.Option(None, "--select/--no-select", help="Run Stage II view selection first."),
-    config: Optional[str] = typer.Option(None, "--config", help="YAML file of RunConfig fields."),
-    overrides: List[str] = typer.Option([], "--set", help="Override a config field, e.g. --set rig.width=256 (repeatable)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of everything random."),
+    texture_image: Optional[str] = typer.Option(None, "--texture", metavar="IMAGE", help="With --synthetic: ground-truth image, applied through the mesh's UVs (through new xatlas UVs when it has none)."),
+    prompt: Optional[str] = typer.Option(None, "--prompt", metavar="TEXT", help="Text prompt for a diffusion generator (not available yet)."),
+    method: Optional[str] = typer.Option(None, "--method", metavar="full|average|best-view|mvs", show_default="full", help="full (the paper: selection, alignment, TRW-S stitching) | average | best-view | mvs."),
+    select: Optional[bool] = typer.Option(None, "--select/--no-select", show_default="on for full, off for the baselines", help="Stage II view selection first; --no-select is the 'no selection' ablation."),
+    no_align: bool = typer.Option(False, "--no-align", help="Method full: no Stage III alignment (alternation.align=false)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", metavar="N", min=1, show_default="3", help="Method full: at most N alternations of alignment and stitching (alternation.iterations)."),
+    up: Optional[str] = typer.Option(None, "--up", metavar="AXIS", show_default="y; glTF is always y", help="The mesh file's up axis (x, y, z, -x, -y, -z), e.g. z for Z-up OBJ/PLY/STL files (rig.up)."),
+    allow_missing_texture: bool = typer.Option(False, "--allow-missing-texture", help="A texture named in the OBJ's MTL but missing: use the material's base colour instead of refusing."),
+    config: Optional[str] = typer.Option(None, "--config", metavar="YAML", help="YAML file of RunConfig fields (`consistentex config --yaml` prints one)."),
+    overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Override a config field, e.g. --set rig.width=256 (repeatable; `consistentex config` lists them)."),
+    seed: Optional[int] = typer.Option(None, "--seed", metavar="N", show_default="0", help="Seed of everything random (config seed)."),
+    wait: bool = typer.Option(False, "--wait", help="When another run holds --out, wait for it instead of exiting."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Texture MESH from views (imported or synthetic) into --out."""
-    from consistentex.config import load_config
-
     try:
         if prompt is not None:
             _fail("--prompt needs a diffusion generator, which is not part of this build yet; use --views or --synthetic")
@@ -88,9 +246,37 @@ def texture(
             _fail("--texture goes with --synthetic")
         if views is not None and not Path(views).is_file():
             _fail(f"views file not found: {views}")
-        _check_mesh_path(mesh)
-        cfg = load_config(config, overrides, method=method, select=select, seed=seed)
-        metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
+        _check_out(out)
+        sets = list(overrides)
+        u = _normalize_up(up)
+        if u is not None:
+            if Path(mesh).suffix.lower() in (".glb", ".gltf") and u != "+y":
+                _fail(f"--up {up}: glTF is Y-up by its specification (the file's axes are converted on load); --up is for other formats")
+            sets.append(f"rig.up={u}")
+        if no_align:
+            sets.append("alternation.align=false")
+        if iterations is not None:
+            sets.append(f"alternation.iterations={iterations}")
+        if allow_missing_texture:
+            sets.append("allow_missing_texture=true")
+        for ov in sets:
+            if "=" not in ov:
+                _fail(f"override {ov!r} must look like key.sub=value")
+        m = _preflight_files(mesh, texture_image)
+        from consistentex.config import load_config
+        from consistentex.mesh import describe_up_axis
+        from consistentex.tasks.store import run_lock
+
+        cfg = load_config(config, sets, method=method, select=select, seed=seed)
+        m = _preflight(m, mesh, views, cfg)
+
+        _say(describe_up_axis(mesh, cfg.rig.up))
+        if synthetic:
+            from consistentex.synthetic import describe_ground_truth
+
+            _say(describe_ground_truth(m, texture_image)[1])
+        with run_lock(out, wait=wait, on_wait=_say):
+            metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
@@ -111,46 +297,52 @@ def _check_scheduler(address: str, timeout: float = 5.0) -> None:
         _fail(f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}")
 
 
+def _runtime(cfg):
+    return getattr(cfg, "runtime", None) or cfg.align
+
+
 @app.command()
 def flows(
-    run_dir: str = typer.Argument(..., help="Output folder of a `consistentex texture` run (holds run.zarr)."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Worker processes of the local Dask cluster (default: the run's align.workers, 2)."),
-    dask_address: Optional[str] = typer.Option(None, "--dask-address", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786 (default: a local cluster)."),
-    iteration: int = typer.Option(0, "--iteration", min=0, help="Alternation whose flows to compute (iter/<t>/flow in the run store)."),
+    run_dir: str = typer.Argument(..., metavar="RUN_DIR", help="Output folder of a `consistentex texture` run (holds run.zarr)."),
+    workers: Optional[int] = typer.Option(None, "--workers", metavar="N", min=1, show_default="the run's runtime.workers, 2", help="Worker processes of the local Dask cluster."),
+    dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),
+    iteration: int = typer.Option(0, "--iteration", metavar="T", min=0, show_default=True, help="Alternation whose flows to compute (iter/<t>/flow in the run store)."),
+    wait: bool = typer.Option(False, "--wait", help="When another run holds RUN_DIR, wait for it instead of exiting."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Stage III b: SIFT Flow f_ij / f_ji of every overlapping pair of the run's selected views,
     one Prefect task per pair on Dask, into RUN_DIR/run.zarr; a picture in RUN_DIR/flows_iter<t>.png."""
+    from consistentex.tasks.store import run_lock
+
     try:
         store = Path(run_dir) / "run.zarr"
         if not store.is_dir():
             _fail(f"no run store at {store}: give the --out folder of a `consistentex texture` run")
         if dask_address is not None and "://" not in dask_address:
             _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
-        _quiet_prefect()
-        import logging
+        with run_lock(run_dir, wait=wait, on_wait=_say):
+            from consistentex.tasks.context import RunContext
 
-        from consistentex.flows.align import run_pairwise_flows
-        from consistentex.tasks.context import RunContext
-        from consistentex.tasks.flows_pairs import flow_stage
+            ctx = RunContext.load(store)
+            for stage in ("render", "views", "select"):
+                if not ctx.store.has(stage) or not ctx.store.attrs(stage).get("marker", {}).get("complete"):
+                    _fail(f"run store {store} has no complete {stage!r} stage: run `consistentex texture` to the end first")
+                if not ctx.store.intact(stage):
+                    _fail(f"run store {store}: the data of stage {stage!r} is missing or incomplete; "
+                          f"rerun `consistentex texture` into {run_dir} to repair it")
+            address = dask_address or _runtime(ctx.config).dask_address
+            if address:
+                _check_scheduler(address)
+            _prefect_env()
+            from consistentex.flows.align import run_pairwise_flows
+            from consistentex.tasks.flows_pairs import flow_stage
 
-        # Prefect's log handler would print distributed's INFO lines (cluster start-up, workers)
-        logging.getLogger("distributed").setLevel(logging.WARNING)
-
-        ctx = RunContext.load(store)
-        for stage in ("render", "views", "select"):
-            if not ctx.store.has(stage) or not ctx.store.attrs(stage).get("marker", {}).get("complete"):
-                _fail(f"run store {store} has no complete {stage!r} stage: run `consistentex texture` to the end first")
-        address = dask_address or ctx.config.align.dask_address
-        if address:
-            _check_scheduler(address)
-        try:
-            run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
-        except OSError as exc:  # the cluster went away, or a store / output write failed
-            _fail(f"flows of {store} failed: {exc}")
-        s = ctx.store
-        st = flow_stage(iteration)
-        secs = s.read(st, "seconds")
+            try:
+                run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
+            except OSError as exc:  # the cluster went away, or a store / output write failed
+                _fail(f"flows of {store} failed: {exc}")
+            st = flow_stage(iteration)
+            secs = ctx.store.read(st, "seconds")
     except ConsistentexError as exc:
         _fail(str(exc))
     typer.echo(f"{len(secs)} pairs, {float(secs.sum()):.1f} s of SIFT Flow in {store}/{st}")
@@ -159,8 +351,9 @@ def flows(
 
 @app.command()
 def demo(
-    out: str = typer.Option("consistentex-demo", "--out", help="Output folder."),
-    method: str = typer.Option("mvs", "--method", help="average | best-view | mvs."),
+    out: str = typer.Option("consistentex-demo", "--out", metavar="DIR", show_default=True, help="Output folder."),
+    method: Optional[str] = typer.Option(None, "--method", metavar="full|average|best-view|mvs", show_default="full", help="full | average | best-view | mvs."),
+    wait: bool = typer.Option(False, "--wait", help="When another run holds --out, wait for it instead of exiting."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """The main job on the embedded default: a procedural mesh with a procedural texture,
@@ -169,20 +362,127 @@ def demo(
 
     from consistentex.config import load_config
     from consistentex.procedural import procedural_mesh
+    from consistentex.tasks.store import run_lock
 
     try:
-        out_dir = Path(out)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        V, F = procedural_mesh("blob", subdivisions=4, seed=0)
-        mesh_path = out_dir / "demo_mesh.obj"
-        tmp = out_dir / "demo_mesh.tmp.obj"
-        trimesh.Trimesh(V, F, process=False).export(tmp)
-        os.replace(tmp, mesh_path)
-        cfg = load_config(None, [], method=method)
-        metrics = run_texture(str(mesh_path), out, None, None, cfg, progress=not quiet)
+        _check_out(out)
+        cfg = load_config(None, [], method=method)  # bad input before anything is written
+        with run_lock(out, wait=wait, on_wait=_say):
+            out_dir = Path(out)
+            V, F = procedural_mesh("blob", subdivisions=4, seed=0)
+            mesh_path = out_dir / "demo_mesh.obj"
+            tmp = out_dir / "demo_mesh.tmp.obj"
+            trimesh.Trimesh(V, F, process=False).export(tmp)
+            os.replace(tmp, mesh_path)
+            metrics = run_texture(str(mesh_path), out, None, None, cfg, progress=not quiet)
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
+
+
+# --- the config, discoverable ---------------------------------------------------------------
+
+def _type_name(ann) -> str:
+    import typing
+
+    origin = typing.get_origin(ann)
+    args = typing.get_args(ann)
+    if origin is typing.Literal:
+        return " | ".join(str(a) for a in args)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        parts = [_type_name(a) for a in args if a is not type(None)]
+        return " | ".join(parts) + (" | null" if type(None) in args else "")
+    if origin in (tuple, list):
+        inner = [a for a in args if a is not Ellipsis]
+        return f"list of {_type_name(inner[0])}" if inner else "list"
+    if origin is dict:
+        return "mapping"
+    return getattr(ann, "__name__", str(ann)).replace("NoneType", "null")
+
+
+def _method_dependent(name: str) -> bool:
+    """Whether a top-level field's default follows ``method`` (``select``: on for full)."""
+    from consistentex.config import RunConfig
+
+    if name == "method":
+        return False
+    try:
+        return (getattr(RunConfig.model_validate({"method": "mvs"}), name)
+                != getattr(RunConfig.model_validate({"method": "full"}), name))
+    except Exception:
+        return False
+
+
+def config_fields(model=None, prefix: str = "", values: dict | None = None) -> list[dict]:
+    """Every leaf field of :class:`RunConfig`: ``{"key", "type", "default", "description"}``
+    (``key`` dotted as ``--set`` takes it; ``default`` JSON-able)."""
+    from pydantic import BaseModel
+
+    from consistentex.config import RunConfig
+
+    model = model or RunConfig
+    values = values if values is not None else RunConfig().model_dump(mode="json")
+    rows = []
+    for name, f in model.model_fields.items():
+        key = prefix + name
+        sub = f.annotation if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel) else None
+        if sub is not None:
+            rows += config_fields(sub, key + ".", values[name])
+            continue
+        default = values[name]
+        if not prefix and _method_dependent(name):
+            default = None
+        rows.append({"key": key, "type": _type_name(f.annotation), "default": default, "description": f.description or ""})
+    return rows
+
+
+def config_yaml() -> str:
+    """A full default config file, every field with its description as a comment."""
+    import yaml
+    from pydantic import BaseModel
+
+    from consistentex.config import RunConfig
+
+    lines = ["# consistentex run config: every field with its default (the paper's values).",
+             "# Use with `consistentex texture ... --config FILE`; delete what you do not change."]
+
+    def emit(model, values, indent):
+        for name, f in model.model_fields.items():
+            pad = "  " * indent
+            if f.description:
+                lines.append(f"{pad}# {f.description}")
+            sub = f.annotation if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel) else None
+            if sub is not None:
+                lines.append(f"{pad}{name}:")
+                emit(sub, values[name], indent + 1)
+                continue
+            v = None if (indent == 0 and _method_dependent(name)) else values[name]
+            dumped = yaml.safe_dump(v, default_flow_style=True, width=10**6).strip()
+            if dumped.endswith("\n..."):
+                dumped = dumped[: -len("\n...")]
+            dumped = dumped.removesuffix("...").strip()
+            lines.append(f"{pad}{name}: {dumped}")
+
+    emit(RunConfig, RunConfig().model_dump(mode="json"), 0)
+    return "\n".join(lines) + "\n"
+
+
+@app.command("config")
+def config_cmd(
+    as_yaml: bool = typer.Option(False, "--yaml", help="Print a full default config file (YAML, commented) instead."),
+) -> None:
+    """Every config key with its type, default and description (for --set KEY=VALUE and --config)."""
+    if as_yaml:
+        typer.echo(config_yaml(), nl=False)
+        return
+    import json
+
+    for r in config_fields():
+        d = json.dumps(r["default"])
+        if r["default"] is None and _method_dependent(r["key"]):
+            d = "null: follows method (on for full, off for the baselines)"
+        typer.echo(f"{r['key']}  ({r['type']}, default {d})")
+        typer.echo(f"    {r['description']}")
 
 
 def main() -> None:

@@ -23,8 +23,8 @@ from .store import RunStore, config_hash
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_mesh(path: str, mtime: float, max_faces: int) -> Mesh:
-    return load_mesh(path, max_faces=max_faces)
+def _cached_mesh(path: str, mtime: float, max_faces: int, missing_texture: str = "error") -> Mesh:
+    return load_mesh(path, max_faces=max_faces, missing_texture=missing_texture)
 
 
 @dataclass
@@ -56,7 +56,8 @@ class RunContext:
     @property
     def mesh(self) -> Mesh:
         p = self.mesh_path
-        return _cached_mesh(p, os.path.getmtime(p), self.config.max_faces)
+        missing = "warn" if getattr(self.config, "allow_missing_texture", False) else "error"
+        return _cached_mesh(p, os.path.getmtime(p), self.config.max_faces, missing)
 
     # cameras are stored as small arrays under cameras/
     def write_cameras(self, cams: list[Camera], stage_hash: str, inputs: str = "", attrs: dict | None = None) -> None:
