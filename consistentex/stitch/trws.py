@@ -94,7 +94,7 @@ def _as_float(a, name: str) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
-def _check_problem(unary, edges, pairwise, edge_weight):
+def _check_problem(unary, edges, pairwise, edge_weight, keep_float32: bool = False):
     """Validated ``(unary (N,K) f8, edges (E,2) i8, pairwise (K,K)|(E,K,K) f8, weight (E,) f8)``."""
     U = _as_float(unary, "unary")
     if U.ndim != 2 or U.shape[1] < 1:
@@ -117,7 +117,8 @@ def _check_problem(unary, edges, pairwise, edge_weight):
     if E and (ed[:, 0] == ed[:, 1]).any():
         i = int(np.flatnonzero(ed[:, 0] == ed[:, 1])[0])
         raise InputError(f"edges must join two different nodes, got edge {i} = ({ed[i, 0]}, {ed[i, 1]})")
-    P = _as_float(pairwise, "pairwise")
+    P = np.asarray(pairwise)
+    P = P if keep_float32 and P.dtype == np.float32 and P.ndim == 3 else _as_float(P, "pairwise")
     if P.shape not in ((K, K), (E, K, K)):
         raise InputError(f"pairwise must have shape (K, K) = ({K}, {K}) or (E, K, K) = ({E}, {K}, {K}), got {P.shape}")
     if not np.isfinite(P).all():
@@ -178,104 +179,66 @@ def mrf_energy(unary, edges, pairwise, labels, edge_weight=None) -> float:
 
 # ---------------------------------------------------------------------------- kernels
 
-@njit(cache=True, inline="always")
-def _pw(kind, P, Pe, w, e, a, b):
-    """Weighted pairwise term of edge ``e`` at ``(x_first, x_second) = (a, b)``."""
-    if kind == 2:
-        return w[e] if a != b else 0.0
-    if kind == 1:
-        return w[e] * P[a, b]
-    return w[e] * Pe[e, a, b]
-
-
 @njit(cache=True)
-def _send(kind, P, Pe, w, e, side, h, out):
-    """``out[x_t] = min_{x_s} h[x_s] + pairwise_e``; normalize; return the constant removed.
-
-    ``side`` 0: the sender is the edge's first node (term ``[x_s, x_t]``), 1: its second
-    (term ``[x_t, x_s]``).
-    """
-    K = h.shape[0]
-    if kind == 2:
-        hmin = h[0]
-        for k in range(1, K):
-            if h[k] < hmin:
-                hmin = h[k]
-        we = w[e]
-        for k in range(K):
-            v = h[k] - hmin
-            out[k] = v if v < we else we
-        return hmin
-    for k in range(K):
-        out[k] = np.inf
-    if side == 0:  # out[xt] = min_xs h[xs] + W P[xs, xt]: rows contiguous
-        for xs in range(K):
-            hs = h[xs]
-            for xt in range(K):
-                v = hs + _pw(kind, P, Pe, w, e, xs, xt)
-                if v < out[xt]:
-                    out[xt] = v
-    else:  # out[xt] = min_xs h[xs] + W P[xt, xs]
-        for xt in range(K):
-            m = np.inf
-            for xs in range(K):
-                v = h[xs] + _pw(kind, P, Pe, w, e, xt, xs)
-                if v < m:
-                    m = v
-            out[xt] = m
-    c = out[0]
-    for k in range(1, K):
-        if out[k] < c:
-            c = out[k]
-    for k in range(K):
-        out[k] -= c
-    return c
-
-
-@njit(cache=True)
-def _pass(forward, kind, U, feas, ea, eb, P, Pe, w, ptr, adj_e, adj_side, gamma, live, msg, labels):
+def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, live, msg, labels):
     """One TRW-S pass over the live nodes (increasing index order when ``forward``).
 
-    ``msg[e, 0]``: message from ``ea[e]`` to ``eb[e]`` (a function of ``x_eb``); ``msg[e, 1]``:
-    the reverse. The forward pass decodes ``labels`` (Kolmogorov Sec. 4.2); the backward pass
-    returns the lower bound (the forward pass returns 0).
+    The edges are stored per node as slots ``p`` in ``[ptr[s], ptr[s+1])``: neighbour ``nb[p]``,
+    edge ``eid[p]``, ``side[p]`` 0 when ``s`` is the edge's first node, ``twin[p]`` the same
+    edge's slot at the neighbour. ``msg[p]`` is the message into ``s`` from ``nb[p]``, so a node
+    reads its incoming messages contiguously and writes one row per message it sends (the
+    layout is memory-bound: scattered rows cost more than the arithmetic). The forward pass
+    decodes ``labels`` (Kolmogorov Sec. 4.2); the backward pass returns the lower bound (the
+    forward pass returns 0).
     """
     N, K = U.shape
     theta = np.empty(K)
     h = np.empty(K)
+    out = np.empty(K)
     cost = np.empty(K)
     bound = 0.0
     for idx in range(N):
         s = idx if forward else N - 1 - idx
         if not live[s]:
             continue
+        p0, p1 = ptr[s], ptr[s + 1]
         for k in range(K):
             theta[k] = U[s, k]
-        for p in range(ptr[s], ptr[s + 1]):
-            mi = msg[adj_e[p], 1 - adj_side[p]]  # incoming: sent by the other end
+        for p in range(p0, p1):
             for k in range(K):
-                theta[k] += mi[k]
+                theta[k] += msg[p, k]
         if forward:
             # Decode: the actual terms of already labelled (earlier) neighbours, the messages of
             # the later ones.
             for k in range(K):
                 cost[k] = U[s, k]
-            for p in range(ptr[s], ptr[s + 1]):
-                e = adj_e[p]
-                side = adj_side[p]
-                t = eb[e] if side == 0 else ea[e]
+            for p in range(p0, p1):
+                t = nb[p]
                 if t > s:
-                    mi = msg[e, 1 - side]
                     for k in range(K):
-                        cost[k] += mi[k]
-                else:
-                    lt = labels[t]
-                    if side == 0:
+                        cost[k] += msg[p, k]
+                    continue
+                e = eid[p]
+                lt = labels[t]
+                we = w[e]
+                if kind == 2:
+                    for k in range(K):
+                        cost[k] += we
+                    cost[lt] -= we
+                elif kind == 1:
+                    if side[p] == 0:
                         for k in range(K):
-                            cost[k] += _pw(kind, P, Pe, w, e, k, lt)
+                            cost[k] += we * P[k, lt]
                     else:
                         for k in range(K):
-                            cost[k] += _pw(kind, P, Pe, w, e, lt, k)
+                            cost[k] += we * P[lt, k]
+                else:
+                    if side[p] == 0:
+                        for k in range(K):
+                            cost[k] += we * Pe[e, k, lt]
+                    else:
+                        for k in range(K):
+                            cost[k] += we * Pe[e, lt, k]
             best = -1
             for k in range(K):
                 if feas[s, k] and (best < 0 or cost[k] < cost[best]):
@@ -284,37 +247,74 @@ def _pass(forward, kind, U, feas, ea, eb, P, Pe, w, ptr, adj_e, adj_side, gamma,
         else:
             vmin = theta[0]
             for k in range(1, K):
-                if theta[k] < vmin:
-                    vmin = theta[k]
+                vmin = min(vmin, theta[k])
             bound += vmin
             for k in range(K):
                 theta[k] -= vmin
         g = gamma[s]
-        for p in range(ptr[s], ptr[s + 1]):
-            e = adj_e[p]
-            side = adj_side[p]
-            t = eb[e] if side == 0 else ea[e]
-            if (t > s) != forward:
+        for p in range(p0, p1):
+            if (nb[p] > s) != forward:
                 continue
-            mi = msg[e, 1 - side]
+            e = eid[p]
+            q = twin[p]
+            we = w[e]
+            # m_st(x_t) = min_{x_s} h(x_s) + w_e theta_e(x_s, x_t), h = gamma_s belief_s - m_ts
+            hmin = np.inf
             for k in range(K):
-                h[k] = g * theta[k] - mi[k]
-            c = _send(kind, P, Pe, w, e, side, h, msg[e, side])
+                h[k] = g * theta[k] - msg[p, k]
+                hmin = min(hmin, h[k])
+            if kind == 2:  # Potts: min(h(x_t), min h + w_e), normalized by min h
+                for k in range(K):
+                    msg[q, k] = min(h[k] - hmin, we)
+                c = hmin
+            else:
+                if side[p] == 0:  # term [x_s, x_t]: rows contiguous
+                    for k in range(K):
+                        out[k] = np.inf
+                    for xs in range(K):
+                        hs = h[xs]
+                        if kind == 1:
+                            for xt in range(K):
+                                out[xt] = min(out[xt], hs + we * P[xs, xt])
+                        else:
+                            for xt in range(K):
+                                out[xt] = min(out[xt], hs + we * Pe[e, xs, xt])
+                else:  # term [x_t, x_s]
+                    for xt in range(K):
+                        m = np.inf
+                        if kind == 1:
+                            for xs in range(K):
+                                m = min(m, h[xs] + we * P[xt, xs])
+                        else:
+                            for xs in range(K):
+                                m = min(m, h[xs] + we * Pe[e, xt, xs])
+                        out[xt] = m
+                c = out[0]
+                for k in range(1, K):
+                    c = min(c, out[k])
+                for k in range(K):
+                    msg[q, k] = out[k] - c
             if not forward:
                 bound += c
     return bound
 
 
 @njit(cache=True)
-def _energy(kind, U, ea, eb, P, Pe, w, active, labels):
-    """Energy of ``labels`` (all live nodes labelled feasibly) over the active edges."""
+def _energy(kind, U, ea, eb, P, Pe, w, labels):
+    """Energy of ``labels`` (every live node labelled feasibly, every edge between live nodes)."""
     tot = 0.0
     for s in range(U.shape[0]):
         if labels[s] >= 0:
             tot += U[s, labels[s]]
     for e in range(ea.shape[0]):
-        if active[e]:
-            tot += _pw(kind, P, Pe, w, e, labels[ea[e]], labels[eb[e]])
+        a, b = labels[ea[e]], labels[eb[e]]
+        if kind == 2:
+            if a != b:
+                tot += w[e]
+        elif kind == 1:
+            tot += w[e] * P[a, b]
+        else:
+            tot += w[e] * Pe[e, a, b]
     return tot
 
 
@@ -329,8 +329,27 @@ def _is_potts(P: np.ndarray) -> tuple[bool, float]:
     return bool((np.diag(P) == 0).all() and (off == off[0]).all()), float(off[0])
 
 
+def _node_order(order, N: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Processing order of the nodes: ``perm[r]`` is the ``r``-th node."""
+    if isinstance(order, str) and order == "index":
+        return np.arange(N)
+    if isinstance(order, str) and order == "rcm":
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        g = coo_matrix((np.ones(2 * len(a), dtype=np.int8), (np.r_[a, b], np.r_[b, a])), shape=(N, N)).tocsr()
+        return np.asarray(reverse_cuthill_mckee(g, symmetric_mode=True), dtype=np.int64)
+    if isinstance(order, str):
+        raise InputError(f"order must be 'rcm', 'index' or an (N,) permutation, got {order!r}")
+    perm = np.asarray(order)
+    if (perm.shape != (N,) or not np.issubdtype(perm.dtype, np.integer)
+            or not np.array_equal(np.sort(perm), np.arange(N))):
+        raise InputError(f"order must be a permutation of range({N}), got an array of shape {perm.shape} dtype {perm.dtype}")
+    return perm.astype(np.int64)
+
+
 def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, tol: float = 1e-6,
-         init=None) -> TrwsResult:
+         init=None, order="rcm") -> TrwsResult:
     """Minimize a pairwise MRF energy by sequential TRW-S (Kolmogorov 2006).
 
     Parameters
@@ -343,7 +362,8 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     pairwise : (K, K) or (E, K, K) float
         Pairwise term ``theta_e(x_s, x_t)``, shared by all edges or per edge; any finite values
         (no metric or submodularity assumption; negative entries allowed). A shared
-        ``c * (1 - I)`` (Potts) matrix with ``c * edge_weight >= 0`` uses an O(K) message.
+        ``c * (1 - I)`` (Potts) matrix with ``c * edge_weight >= 0`` uses an O(K) message. A
+        float32 per-edge array is used as float32 (half the memory traffic; sums in float64).
     edge_weight : (E,) float, optional
         Multiplies each edge's pairwise term (default 1); any finite values.
     max_iterations : int
@@ -355,6 +375,11 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
         A labelling to start from: the result is never worse than it. Entries that are ``-1`` or
         infeasible at a node with a feasible label are replaced by that node's cheapest feasible
         label. (Messages start at zero regardless.)
+    order : "rcm", "index" or (N,) int
+        The node ordering of the monotonic chains: reverse Cuthill-McKee of the graph (default;
+        neighbours close in the order, so the messages stay in cache and long chains carry
+        information far), the node indices, or an explicit permutation (``order[r]`` is the
+        ``r``-th node).
 
     Returns
     -------
@@ -364,93 +389,114 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     Notes
     -----
     Deterministic: same inputs, same result bit for bit (one thread, fixed order, ties to the
-    lowest label).
+    lowest label). Memory: the messages (``2 E K`` float64) and, for per-edge terms, one copy of
+    ``pairwise`` in the processing order.
     """
     t0 = time.perf_counter()
-    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight)
+    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight, keep_float32=True)
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
         raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
-    if not np.isfinite(tol) or tol < 0:
+    if not isinstance(tol, (int, float, np.floating, np.integer)) or not np.isfinite(tol) or tol < 0:
         raise InputError(f"tol must be a finite number >= 0, got {tol!r}")
     N, K = U.shape
     E = len(ed)
     feas = np.isfinite(U)
     live = feas.any(axis=1)
-    active = live[ed[:, 0]] & live[ed[:, 1]] if E else np.zeros(0, dtype=bool)
+    active = live[ed[:, 0]] & live[ed[:, 1]]
+    ae = np.flatnonzero(active)
+    A = len(ae)
+    init_lab = None if init is None else _check_labels(init, N, K, "init")
 
     # Pairwise kind: Potts O(K) messages when the shared matrix is c (1 - I) and c w >= 0.
     if P.ndim == 3:
-        kind, Pk, Pe, wk = _PER_EDGE, np.zeros((1, 1)), P, w
-        ranges = np.abs(w) * (P.max(axis=(1, 2)) - P.min(axis=(1, 2))) if E else np.zeros(0)
+        kind, Pk, wk = _PER_EDGE, np.zeros((1, 1)), w
+        ranges = np.abs(w[ae]) * (P[ae].max(axis=(1, 2)) - P[ae].min(axis=(1, 2))) if A else np.zeros(0)
     else:
         potts, c = _is_potts(P)
         if potts and (c * w >= 0).all():
-            kind, Pk, Pe, wk = _POTTS, np.zeros((1, 1)), np.zeros((1, 1, 1)), c * w
+            kind, Pk, wk = _POTTS, np.zeros((1, 1)), c * w
         else:
-            kind, Pk, Pe, wk = _SHARED, P, np.zeros((1, 1, 1)), w
-        ranges = np.abs(w) * (P.max() - P.min())
+            kind, Pk, wk = _SHARED, P, w
+        ranges = np.abs(w[ae]) * (P.max() - P.min())
     # Infeasible cost: above the spread of any feasible energy, so the LP never profits from it.
-    Uf = np.where(feas, U, np.nan)
-    spread = float(np.nansum(np.nanmax(Uf[live], axis=1) - np.nanmin(Uf[live], axis=1))) if live.any() else 0.0
-    spread += float(np.sum(ranges[active])) if E else 0.0
-    big = 1.0 + 2.0 * spread
-    Ub = np.where(feas, U, np.nanmax(np.abs(Uf)) + big if live.any() else big)
-    Ub = np.ascontiguousarray(Ub)
+    if live.any():
+        Uf = np.where(feas, U, np.nan)[live]
+        spread = float(np.sum(np.nanmax(Uf, axis=1) - np.nanmin(Uf, axis=1)) + np.sum(ranges))
+        high = float(np.nanmax(np.abs(Uf)))
+    else:
+        spread = high = 0.0
+    Ub = np.where(feas, U, high + 1.0 + 2.0 * spread)
 
-    # Adjacency over the active edges (CSR by node; side 0 = the node is the edge's first end).
-    ae = np.flatnonzero(active)
-    node = np.concatenate([ed[ae, 0], ed[ae, 1]])
-    adj_e = np.concatenate([ae, ae])
-    adj_side = np.concatenate([np.zeros(len(ae), np.int64), np.ones(len(ae), np.int64)])
-    order = np.argsort(node, kind="stable")
-    adj_e, adj_side = np.ascontiguousarray(adj_e[order]), np.ascontiguousarray(adj_side[order])
+    # The internal problem: nodes in processing order, edges sorted by their ends' ranks.
+    perm = _node_order(order, N, ed[ae, 0], ed[ae, 1])
+    rank = np.empty(N, dtype=np.int64)
+    rank[perm] = np.arange(N)
+    ra, rb = rank[ed[ae, 0]], rank[ed[ae, 1]]
+    eo = np.lexsort((np.maximum(ra, rb), np.minimum(ra, rb)))
+    se = ae[eo]
+    ea, eb = np.ascontiguousarray(ra[eo]), np.ascontiguousarray(rb[eo])
+    Ui = np.ascontiguousarray(Ub[perm])
+    feas_i = np.ascontiguousarray(feas[perm])
+    live_i = np.ascontiguousarray(live[perm])
+    wi = np.ascontiguousarray(wk[se])
+    Pe = np.ascontiguousarray(P[se]) if kind == _PER_EDGE else np.zeros((1, 1, 1))
+
+    # Slots: each edge twice, once at each end, grouped by node (see _pass).
+    owner = np.concatenate([ea, eb])
+    nbr = np.concatenate([eb, ea])
+    so = np.lexsort((nbr, owner))
+    inv = np.empty(2 * A, dtype=np.int64)
+    inv[so] = np.arange(2 * A)
+    twin = np.ascontiguousarray(inv[(so + A) % max(2 * A, 1)])
+    nb = np.ascontiguousarray(nbr[so])
+    eid = np.ascontiguousarray(np.concatenate([np.arange(A), np.arange(A)])[so])
+    side = np.ascontiguousarray((so >= A).astype(np.int64))
+    owner = owner[so]
     ptr = np.zeros(N + 1, dtype=np.int64)
-    np.cumsum(np.bincount(node, minlength=N), out=ptr[1:])
-    other = np.where(adj_side == 0, ed[adj_e, 1], ed[adj_e, 0])
-    owner = np.repeat(np.arange(N), np.diff(ptr))
-    n_out = np.bincount(owner[other > owner], minlength=N)
-    n_in = np.bincount(owner[other < owner], minlength=N)
+    np.cumsum(np.bincount(owner, minlength=N), out=ptr[1:])
+    n_out = np.bincount(owner[nb > owner], minlength=N)
+    n_in = np.bincount(owner[nb < owner], minlength=N)
     gamma = 1.0 / np.maximum(np.maximum(n_in, n_out), 1)
 
     # Starting labelling: init (repaired) or the cheapest feasible unary label.
-    cheapest = np.where(live, np.argmin(Ub, axis=1), -1).astype(np.int64)
-    if init is None:
+    cheapest = np.where(live_i, np.argmin(Ui, axis=1), -1).astype(np.int64)
+    if init_lab is None:
         best_lab = cheapest
     else:
-        best_lab = _check_labels(init, N, K, "init").copy()
-        ok = (best_lab >= 0) & feas[np.arange(N), np.maximum(best_lab, 0)]
-        best_lab = np.where(ok, best_lab, cheapest)
-    best_lab = np.ascontiguousarray(best_lab)
-    ea, eb = np.ascontiguousarray(ed[:, 0]), np.ascontiguousarray(ed[:, 1])
-    best_e = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, best_lab))
+        li = init_lab[perm]
+        ok = (li >= 0) & feas_i[np.arange(N), np.maximum(li, 0)]
+        best_lab = np.ascontiguousarray(np.where(ok, li, cheapest))
+    best_e = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, best_lab))
 
     energies: list[float] = []
     bounds: list[float] = []
-    if len(ae) == 0:
-        # No pairwise terms: the cheapest feasible label is optimal.
-        e0 = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, cheapest))
-        return TrwsResult(cheapest.astype(np.int32), e0, e0, [e0], [e0], 0, True,
-                          time.perf_counter() - t0, "trivial")
-
-    msg = np.zeros((E, 2, K), dtype=np.float64)
-    labels = np.full(N, -1, dtype=np.int64)
     best_b = -np.inf
     reason = "max_iterations"
     it = 0
-    for it in range(1, max_iterations + 1):
-        _pass(True, kind, Ub, feas, ea, eb, Pk, Pe, wk, ptr, adj_e, adj_side, gamma, live, msg, labels)
-        e_it = float(_energy(kind, Ub, ea, eb, Pk, Pe, wk, active, labels))
-        b_it = float(_pass(False, kind, Ub, feas, ea, eb, Pk, Pe, wk, ptr, adj_e, adj_side, gamma, live, msg, labels))
-        energies.append(e_it)
-        bounds.append(b_it)
-        if e_it < best_e:
-            best_e, best_lab = e_it, labels.copy()
-        prev_b, best_b = best_b, max(best_b, b_it)
-        if best_e - best_b <= tol * max(abs(best_e), 1e-300):
-            reason = "gap"
-            break
-        if it > 1 and best_b - prev_b <= tol * max(abs(best_b), 1e-300):
-            reason = "bound"
-            break
-    return TrwsResult(best_lab.astype(np.int32), best_e, best_b, energies, bounds, it,
-                      reason != "max_iterations", time.perf_counter() - t0, reason)
+    if A == 0:
+        # No pairwise terms: the cheapest feasible label is optimal.
+        best_lab = cheapest
+        best_e = best_b = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, cheapest))
+        energies, bounds, reason = [best_e], [best_b], "trivial"
+    else:
+        msg = np.zeros((2 * A, K), dtype=np.float64)
+        labels = np.full(N, -1, dtype=np.int64)
+        for it in range(1, max_iterations + 1):
+            _pass(True, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels)
+            e_it = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, labels))
+            b_it = float(_pass(False, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels))
+            energies.append(e_it)
+            bounds.append(b_it)
+            if e_it < best_e:
+                best_e, best_lab = e_it, labels.copy()
+            prev_b, best_b = best_b, max(best_b, b_it)
+            if best_e - best_b <= tol * max(abs(best_e), 1e-300):
+                reason = "gap"
+                break
+            if it > 1 and best_b - prev_b <= tol * max(abs(best_b), 1e-300):
+                reason = "bound"
+                break
+    out = np.full(N, -1, dtype=np.int32)
+    out[perm] = best_lab
+    return TrwsResult(out, best_e, best_b, energies, bounds, it, reason != "max_iterations",
+                      time.perf_counter() - t0, reason)
