@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable, Literal
 
 import cv2
@@ -103,7 +104,7 @@ class WarpConfig(BaseModel):
         description="Step of the pixel grid sampled for the data term; None: max(1, floor(min(hx, hy) / 4)) with "
                     "h the lattice spacing (~16 samples per lattice cell; 3 at 512 px and L = 40).")
     gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
-    tol: float = Field(1e-4, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
+    tol: float = Field(1e-3, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
     step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
     confidence: Literal["none", "fb", "texture", "both"] = Field(
         "both", description="Per-pixel weight of the flow terms: forward-backward consistency ('fb'), image structure "
@@ -209,10 +210,11 @@ def _cell_ok(coords: np.ndarray, overlap: np.ndarray, max_jump: float) -> np.nda
     """``(H-1, W-1) bool``: the four corners of the cell are in the overlap and within
     ``max_jump`` pixels of one another in both coordinates."""
     c = [coords[:-1, :-1], coords[:-1, 1:], coords[1:, :-1], coords[1:, 1:]]
-    o = overlap[:-1, :-1] & overlap[:-1, 1:] & overlap[1:, :-1] & overlap[1:, 1:]
-    st = np.stack(c)
-    spread = (st.max(0) - st.min(0)).max(-1)
-    return o & (spread <= max_jump)
+    ok = overlap[:-1, :-1] & overlap[:-1, 1:] & overlap[1:, :-1] & overlap[1:, 1:]
+    hi = np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
+    lo = np.minimum(np.minimum(c[0], c[1]), np.minimum(c[2], c[3]))
+    spread = hi - lo
+    return ok & (spread[..., 0] <= max_jump) & (spread[..., 1] <= max_jump)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -249,21 +251,19 @@ def flow_confidence(p: np.ndarray, f_ab: np.ndarray, f_ba: np.ndarray, mask_b: n
     """Confidence ``(N,) float64`` in [0, 1] of the flow of view a at the pixels ``p (N, 2)``.
 
     ``f_ab, f_ba (H, W, 2)``: the pair's flows in view a's / view b's frame; ``mask_b`` f_ba's
-    mask; ``corr_ab = (coords, overlap)`` of ``correspondence(..., a, b)`` and ``corr_ba`` the
-    reverse; ``structure_a (H, W)``: :func:`texture_strength` of view a (for 'texture'/'both').
+    mask; ``corr_ab = (coords, overlap, cell_ok)``: ``correspondence(..., a, b)`` and its
+    :func:`_cell_ok`, ``corr_ba`` the reverse; ``structure_a (H, W)``: :func:`texture_strength` of view a (for 'texture'/'both').
     """
     w = np.ones(len(p))
     mode = config.confidence
     if mode in ("fb", "both"):
         pi = np.rint(p).astype(np.int64)
         x1 = p + f_ab[pi[:, 1], pi[:, 0]].astype(np.float64)
-        ok_ab = _cell_ok(corr_ab[0], corr_ab[1], config.max_cell_jump_px)
-        q1, _, _, ok1 = _bilinear(corr_ab[0], x1, ok_ab)
+        q1, _, _, ok1 = _bilinear(corr_ab[0], x1, corr_ab[2])
         fb_, _, _, ok2 = _bilinear(f_ba, q1)
         qi = np.clip(np.rint(q1).astype(np.int64), 0, [f_ba.shape[1] - 1, f_ba.shape[0] - 1])
         ok2 &= mask_b[qi[:, 1], qi[:, 0]]
-        ok_ba = _cell_ok(corr_ba[0], corr_ba[1], config.max_cell_jump_px)
-        p2, _, _, ok3 = _bilinear(corr_ba[0], q1 + fb_, ok_ba)
+        p2, _, _, ok3 = _bilinear(corr_ba[0], q1 + fb_, corr_ba[2])
         e2 = ((p2 - p) ** 2).sum(1)
         w *= np.where(ok1 & ok2 & ok3, np.exp(-0.5 * e2 / config.fb_sigma_px ** 2), 0.0)
     if mode in ("texture", "both"):
@@ -278,6 +278,28 @@ def flow_confidence(p: np.ndarray, f_ab: np.ndarray, f_ba: np.ndarray, mask_b: n
 
 
 @dataclass(frozen=True, eq=False)
+class BlockPattern:
+    """Fixed sparsity of the (i, j) block an ordered pair's terms fill (p, g_ji(p) never move).
+
+    grp : (N,) int64, each term's (base_p, base_q) group; pos : (U, 256) int64, the pattern entry
+    of each of a group's 16 x 16 support products; nnz : entries of one coordinate block;
+    indptr, indices, perm : CSR structure of the ``(2 L^2, 2 L^2)`` block ``[[xx, xy], [yx, yy]]``
+    and, for each of its entries, the index into the coordinate-block-major value vector
+    (``cd * nnz + e``); indptr_t, indices_t, perm_t : the same for the transposed block.
+    """
+
+    grp: np.ndarray
+    pos: np.ndarray
+    nnz: int
+    indptr: np.ndarray
+    indices: np.ndarray
+    perm: np.ndarray
+    indptr_t: np.ndarray
+    indices_t: np.ndarray
+    perm_t: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class PairTerms:
     """The data terms of one ordered pair (i, j): samples p of view i and everything fixed.
 
@@ -289,8 +311,7 @@ class PairTerms:
     f : (N, 2) float64, ``f_ij(p)``; w : (N,) float64, weight (confidence times the scale s).
     field : (H, W, 2) float32, ``correspondence(..., j, i)`` (the paper's g_ij), looked up
         bilinearly; cell_ok : (H-1, W-1) bool, its usable cells.
-    grp, pos, pat_indptr, pat_cols : the fixed sparsity pattern of the (i, j) block
-        (``_pair_pattern``).
+    pattern : BlockPattern or None (terms that are only evaluated, never assembled).
     """
 
     i: int
@@ -305,10 +326,7 @@ class PairTerms:
     w: np.ndarray
     field: np.ndarray
     cell_ok: np.ndarray
-    grp: np.ndarray
-    pos: np.ndarray
-    pat_indptr: np.ndarray
-    pat_cols: np.ndarray
+    pattern: BlockPattern | None = None
 
     @property
     def n(self) -> int:
@@ -320,17 +338,22 @@ def auto_stride(lattice: Lattice) -> int:
     return max(1, int(np.floor(min(lattice.hx, lattice.hy) / 4.0)))
 
 
+def _with_cells(corr, max_jump):
+    return corr if len(corr) == 3 else (corr[0], corr[1], _cell_ok(corr[0], corr[1], max_jump))
+
+
 def prepare_pair_terms(i: int, j: int, lattice: Lattice, sample_mask: np.ndarray, f_ij: np.ndarray,
-                       corr_ij: tuple[np.ndarray, np.ndarray], corr_ji: tuple[np.ndarray, np.ndarray],
-                       weight: Callable[[np.ndarray], np.ndarray] | None, scale: float, stride: int,
-                       max_jump: float, with_pattern: bool = True) -> PairTerms:
+                       corr_ij: tuple, corr_ji: tuple, weight: Callable[[np.ndarray], np.ndarray] | None,
+                       scale: float, stride: int, max_jump: float, with_pattern: bool = True) -> PairTerms:
     """The terms of the ordered pair (i, j) on the ``stride`` grid of ``sample_mask (H, W) bool``.
 
     ``corr_ij = correspondence(..., i, j)`` and ``corr_ji = correspondence(..., j, i)`` as
-    ``(coords, overlap)``; ``weight(p (N, 2)) -> (N,)`` the confidence (None: 1). Samples whose
-    round trip ``g_ij(g_ji(p))`` misses p by 1 px or more are left out. ``with_pattern=False``
-    skips the sparsity pattern (terms only evaluated, never assembled).
+    ``(coords, overlap)`` (or with their ``_cell_ok`` as a third element); ``weight(p (N, 2)) ->
+    (N,)`` the confidence (None: 1), times ``scale``. Samples whose round trip ``g_ij(g_ji(p))``
+    misses p by 1 px or more, or of weight 0, are left out. ``with_pattern=False`` skips the
+    sparsity pattern (terms only evaluated, never assembled).
     """
+    corr_ji = _with_cells(corr_ji, max_jump)
     H, W = sample_mask.shape
     grid = np.zeros((H, W), bool)
     grid[::stride, ::stride] = True
@@ -338,19 +361,28 @@ def prepare_pair_terms(i: int, j: int, lattice: Lattice, sample_mask: np.ndarray
     ys, xs = np.nonzero(sel)
     p = np.stack([xs, ys], -1).astype(np.float64)
     q = corr_ij[0][ys, xs].astype(np.float64)
-    cell_ok = _cell_ok(corr_ji[0], corr_ji[1], max_jump)
-    back, _, _, ok = _bilinear(corr_ji[0], q, cell_ok)
+    back, _, _, ok = _bilinear(corr_ji[0], q, corr_ji[2])
     ok &= ((back - p) ** 2).sum(1) < 1.0
     p, q = p[ok], q[ok]
     f = f_ij[p[:, 1].astype(np.int64), p[:, 0].astype(np.int64)].astype(np.float64)
     w = (weight(p) if weight is not None else np.ones(len(p))) * float(scale)
     keep = w > 0
-    p, q, f, w = p[keep], q[keep], f[keep], w[keep]
+    return _terms(i, j, lattice, p[keep], q[keep], f[keep], w[keep], corr_ji, with_pattern)
+
+
+def _terms(i, j, lattice, p, q, f, w, corr_ji, with_pattern) -> PairTerms:
     base_p, A = basis(lattice, p)
     base_q, B = basis(lattice, q)
-    pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern else (np.zeros(0, np.int64),) * 4
+    pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern and len(p) else None
     return PairTerms(int(i), int(j), p, base_p, A, q, base_q, B, f, w,
-                     np.ascontiguousarray(corr_ji[0], dtype=np.float32), cell_ok, *pattern)
+                     np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2], pattern)
+
+
+def _subsample(t: PairTerms, lattice: Lattice, stride: int, scale: float) -> PairTerms:
+    """The terms of ``t`` (stride 1, scale 1) on the ``stride`` grid, weights times ``scale``."""
+    pi = t.p.astype(np.int64)
+    k = (pi[:, 0] % stride == 0) & (pi[:, 1] % stride == 0)
+    return _terms(t.i, t.j, lattice, t.p[k], t.q[k], t.f[k], t.w[k] * float(scale), (t.field, None, t.cell_ok), True)
 
 
 def composed_residual(terms: PairTerms, controls: np.ndarray, L: int):
@@ -408,6 +440,7 @@ def _pattern_kernel(grp, pos, X, Y, wts, out):  # pragma: no cover (numba)
                     out[e, k] += xy * wts[n, k]
 
 
+@lru_cache(maxsize=8)
 def _stencil_layout(L: int):
     """Columns ``(L^2, 49) int64`` of a stencil's entries and whether they are in the lattice."""
     ky, kx = np.divmod(np.arange(L * L), L)
@@ -418,20 +451,23 @@ def _stencil_layout(L: int):
     return yy * L + xx, inside
 
 
-def _stencil_to_csr(st: np.ndarray, L: int) -> sparse.csr_matrix:
+def _stencils_to_block(st: np.ndarray, L: int) -> sparse.csr_matrix:
+    """``(2 L^2, 2 L^2)`` CSR of a view's own block from its stencils ``st (L^2 * 49, 3)``
+    (coordinate blocks xx, xy = yx, yy)."""
+    L2 = L * L
     cols, inside = _stencil_layout(L)
-    keep = inside & (st != 0)
+    s = st.reshape(L2, 49, 3)
+    data = np.concatenate([np.concatenate([s[..., 0], s[..., 1]], 1), np.concatenate([s[..., 1], s[..., 2]], 1)], 0)
+    c2 = np.concatenate([cols, cols + L2], 1)
+    c2 = np.concatenate([c2, c2], 0)
+    keep = np.concatenate([inside, inside], 1)
+    keep = np.concatenate([keep, keep], 0) & (data != 0)
     indptr = np.concatenate([[0], np.cumsum(keep.sum(1))])
-    return sparse.csr_matrix((st[keep], cols[keep], indptr), shape=(L * L, L * L))
+    return sparse.csr_matrix((data[keep], c2[keep], indptr), shape=(2 * L2, 2 * L2))
 
 
-def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int):
-    """Fixed sparsity pattern of the (i, j) block of an ordered pair's terms.
-
-    Returns ``grp (N,) int64`` (the term's (base_p, base_q) group), ``pos (U, 256) int64`` (entry
-    of each support product in the pattern), ``indptr, indices`` of the ``(L^2, L^2)`` CSR
-    pattern (rows sorted, columns sorted within a row).
-    """
+def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int) -> BlockPattern:
+    """The fixed sparsity pattern of the (i, j) block of an ordered pair's terms."""
     L2 = L * L
     off = local_offsets(L)
     key, grp = np.unique(base_p * L2 + base_q, return_inverse=True)
@@ -439,20 +475,32 @@ def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int):
     full = ((bp[:, None, None] + off[None, :, None]) * L2 + (bq[:, None, None] + off[None, None, :])).reshape(len(key), 256)
     ent, inv = np.unique(full, return_inverse=True)
     rows, cols = np.divmod(ent, L2)
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=L2))])
-    return grp.reshape(-1).astype(np.int64), inv.reshape(len(key), 256).astype(np.int64), indptr, cols
+    nnz = len(ent)
+    # the 2 x 2 coordinate block as index-valued CSR: its data says where each entry comes from
+    one = [sparse.csr_matrix((np.arange(nnz, dtype=np.float64) + cd * nnz + 1, (rows, cols)), shape=(L2, L2))
+           for cd in range(4)]
+    blk = sparse.bmat([[one[0], one[1]], [one[2], one[3]]], format="csr")
+    blk.sort_indices()
+    bt = blk.T.tocsr()
+    bt.sort_indices()
+    return BlockPattern(grp.reshape(-1).astype(np.int64), inv.reshape(len(key), 256).astype(np.int64), nnz,
+                        blk.indptr, blk.indices, blk.data.astype(np.int64) - 1,
+                        bt.indptr, bt.indices, bt.data.astype(np.int64) - 1)
 
 
 @dataclass(frozen=True, eq=False)
 class ViewBlock:
     """What one view's terms add to the normal equations (see :func:`assemble_view_block`).
 
-    blocks : dict ``(a, b) -> (2 L^2, 2 L^2) CSR``, the rows of view a, columns of view b;
+    blocks : dict ``(a, b) -> (2 L^2, 2 L^2) CSR``, a != b: the rows of view a, columns of view b;
+    stencils : dict ``a -> (L^2 * 49, 3) float64``, the diagonal block (a, a) as 7 x 7 stencils of
+        its coordinate blocks xx, xy (= yx), yy (see ``_stencils_to_block``);
     grad : dict ``a -> (2 L^2,) float64``; data : float, its data objective ``sum w |r|^2``;
     n_valid : int, terms with a valid lookup; seconds : float.
     """
 
     blocks: dict
+    stencils: dict
     grad: dict
     data: float
     n_valid: int
@@ -470,21 +518,15 @@ def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L:
     """
     t0 = time.perf_counter()
     L2 = L * L
+    m = 2 * L2
     blocks: dict = {}
     grad: dict = {}
+    stencils: dict = {}
     data = 0.0
     n_valid = 0
-
-    def add(key, m):
-        blocks[key] = blocks[key] + m if key in blocks else m
-
-    def addg(v, g):
-        grad[v] = grad[v] + g if v in grad else g
-
     off = local_offsets(L)
-    own = {}
     for t in terms:
-        if t.n == 0:
+        if t.n == 0 or t.pattern is None:
             continue
         r, M, ok = composed_residual(t, controls, L)
         if not ok.any():
@@ -495,20 +537,24 @@ def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L:
         n_valid += int(ok.sum())
         data += float((w * (r * r).sum(1)).sum())
         i, j = t.i, t.j
-        if i not in own:
-            own[i] = np.zeros((L2 * 49, 1))
-        _stencil_kernel(t.base_p, t.A, t.A, w[:, None], L, own[i])
+        for v in (i, j):
+            if v not in stencils:
+                stencils[v] = np.zeros((L2 * 49, 3))
+        own = np.zeros((L2 * 49, 1))
+        _stencil_kernel(t.base_p, t.A, t.A, w[:, None], L, own)
+        stencils[i][:, 0] += own[:, 0]
+        stencils[i][:, 2] += own[:, 0]
         mtm = np.einsum("nkc,nkd->ncd", M, M)
-        sj = np.zeros((L2 * 49, 3))
-        _stencil_kernel(t.base_q, t.B, t.B, np.stack([w * mtm[:, 0, 0], w * mtm[:, 0, 1], w * mtm[:, 1, 1]], -1), L, sj)
-        b00, b01, b11 = (_stencil_to_csr(sj[:, k].reshape(L2, 49), L) for k in range(3))
-        add((j, j), sparse.bmat([[b00, b01], [b01.T, b11]], format="csr"))
-        vals = np.zeros((len(t.pat_cols), 4))
-        _pattern_kernel(t.grp, t.pos, t.A, t.B, -w[:, None] * M.reshape(-1, 4), vals)
-        c = [sparse.csr_matrix((vals[:, k], t.pat_cols, t.pat_indptr), shape=(L2, L2)) for k in range(4)]
-        hij = sparse.bmat([[c[0], c[1]], [c[2], c[3]]], format="csr")
-        add((i, j), hij)
-        add((j, i), hij.T.tocsr())
+        _stencil_kernel(t.base_q, t.B, t.B, np.stack([w * mtm[:, 0, 0], w * mtm[:, 0, 1], w * mtm[:, 1, 1]], -1),
+                        L, stencils[j])
+        pt = t.pattern
+        vals = np.zeros((pt.nnz, 4))
+        _pattern_kernel(pt.grp, pt.pos, t.A, t.B, np.ascontiguousarray(-w[:, None] * M.reshape(-1, 4)), vals)
+        flat = vals.T.ravel()
+        for key, d, ind, ptr in (((i, j), flat[pt.perm], pt.indices, pt.indptr),
+                                 ((j, i), flat[pt.perm_t], pt.indices_t, pt.indptr_t)):
+            blk = sparse.csr_matrix((d, ind, ptr), shape=(m, m))
+            blocks[key] = blocks[key] + blk if key in blocks else blk
         ip = (t.base_p[:, None] + off[None]).ravel()
         iq = (t.base_q[:, None] + off[None]).ravel()
         gi = np.concatenate([np.bincount(ip, (t.A * (w * r[:, 0])[:, None]).ravel(), minlength=L2),
@@ -516,12 +562,9 @@ def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L:
         mtr = np.einsum("nkd,nk->nd", M, r)
         gj = -np.concatenate([np.bincount(iq, (t.B * (w * mtr[:, 0])[:, None]).ravel(), minlength=L2),
                               np.bincount(iq, (t.B * (w * mtr[:, 1])[:, None]).ravel(), minlength=L2)])
-        addg(i, gi)
-        addg(j, gj)
-    for i, st in own.items():
-        a = _stencil_to_csr(st[:, 0].reshape(L2, 49), L)
-        add((i, i), sparse.block_diag([a, a], format="csr"))
-    return ViewBlock(blocks, grad, data, n_valid, time.perf_counter() - t0)
+        grad[i] = grad[i] + gi if i in grad else gi
+        grad[j] = grad[j] + gj if j in grad else gj
+    return ViewBlock(blocks, stencils, grad, data, n_valid, time.perf_counter() - t0)
 
 
 def _data_objective(terms: list[PairTerms], controls: np.ndarray, L: int) -> float:
@@ -543,13 +586,20 @@ def _regularizer(L: int, mu1: float, mu2: float) -> sparse.csr_matrix:
     return sparse.block_diag([one, one], format="csr")
 
 
-def _solve(Hm: sparse.csr_matrix, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stats: dict) -> np.ndarray:
+def _solve(Hm: sparse.csr_matrix, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stats: dict,
+           cache: dict) -> np.ndarray:
     if config.solver == "splu":
         lu = splinalg.splu(Hm.tocsc(), permc_spec="MMD_AT_PLUS_A")
         stats.setdefault("factor_nnz", []).append(int(lu.L.nnz + lu.U.nnz))
         return lu.solve(rhs)
-    lus = [splinalg.splu(Hm[v * m:(v + 1) * m, v * m:(v + 1) * m].tocsc(), permc_spec="MMD_AT_PLUS_A") for v in range(n)]
-    stats.setdefault("precond_nnz", []).append(int(sum(lu.L.nnz + lu.U.nnz for lu in lus)))
+    # block-Jacobi: each view's diagonal block, factorized at the first Gauss-Newton iteration and
+    # kept (the blocks change little; a stale preconditioner only costs CG iterations)
+    if "lus" not in cache:
+        cache["lus"] = [splinalg.splu(Hm[v * m:(v + 1) * m, v * m:(v + 1) * m].tocsc(), permc_spec="MMD_AT_PLUS_A")
+                        for v in range(n)]
+        stats["precond_nnz"] = int(sum(lu.L.nnz + lu.U.nnz for lu in cache["lus"]))
+        stats["diag_blocks_nnz"] = int(sum(Hm[v * m:(v + 1) * m, v * m:(v + 1) * m].nnz for v in range(n)))
+    lus = cache["lus"]
 
     def prec(x):
         x = np.asarray(x).reshape(-1)
@@ -564,9 +614,14 @@ def _solve(Hm: sparse.csr_matrix, rhs: np.ndarray, n: int, m: int, config: WarpC
     x, info = splinalg.cg(Hm, rhs, rtol=config.cg_rtol, maxiter=config.cg_maxiter, M=Mop, callback=cb)
     stats.setdefault("cg_iterations", []).append(its[0])
     if info != 0:
-        stats.setdefault("cg_not_converged", 0)
-        stats["cg_not_converged"] += 1
+        stats["cg_not_converged"] = stats.get("cg_not_converged", 0) + 1
     return x
+
+
+def _global_matrix(grid: list, n: int, m: int) -> sparse.csr_matrix:
+    empty = sparse.csr_matrix((m, m))
+    rows = [sparse.hstack([b if b is not None else empty for b in row], format="csr") for row in grid]
+    return sparse.vstack(rows, format="csr")
 
 
 def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, config: WarpConfig,
@@ -594,6 +649,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     R = _regularizer(L, config.mu1, config.mu2)
     Rg = sparse.block_diag([R] * n, format="csr")
     stats: dict = {}
+    pcache: dict = {}
     info = {"objective": [], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
             "block_seconds": [0.0] * len(view_terms), "solver": stats}
 
@@ -611,6 +667,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
         k = len(view_terms)
         vbs = list(map_fn(assemble_view_block, view_terms, [controls] * k, [L] * k))
         grid = [[None] * n for _ in range(n)]
+        stencils: dict = {}
         g = np.zeros(n * m)
         for b, vb in enumerate(vbs):
             info["block_seconds"][b] += vb.seconds
@@ -618,14 +675,16 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
                 grid[a][c] = blk if grid[a][c] is None else grid[a][c] + blk
             for a, gv in vb.grad.items():
                 g[a * m:(a + 1) * m] += gv
+            for a, st in vb.stencils.items():
+                stencils[a] = stencils[a] + st if a in stencils else st
         for a in range(n):
-            grid[a][a] = R if grid[a][a] is None else grid[a][a] + R
-        Hm = sparse.bmat(grid, format="csr")
+            grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
+        Hm = _global_matrix(grid, n, m)
         d = (controls - c0).reshape(-1)
         g += Rg @ d
         t1 = time.perf_counter()
         info["assembly_seconds"] += t1 - t0
-        step = _solve(Hm, -g, n, m, config, stats)
+        step = _solve(Hm, -g, n, m, config, stats, pcache)
         stats["matrix_nnz"] = int(Hm.nnz)
         info["solve_seconds"] += time.perf_counter() - t1
         t2 = time.perf_counter()
@@ -821,7 +880,8 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
 
     def cor(a, b):
         if (a, b) not in corr:
-            corr[(a, b)] = correspondence(mesh, gb, cameras, a, b)
+            co, ov = correspondence(mesh, gb, cameras, a, b)
+            corr[(a, b)] = (co, ov, _cell_ok(co, ov, config.max_cell_jump_px))
         return corr[(a, b)]
 
     structure = {}
@@ -848,11 +908,12 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
                     return np.ones(len(p))
                 return flow_confidence(p, f_ab, f_ba, m_b, c_ab, c_ba, structure.get(a), config)
 
-            t = prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, scale, stride, config.max_cell_jump_px)
+            full = prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, 1.0, 1,
+                                      config.max_cell_jump_px, with_pattern=False)
+            full_terms.append(full)
+            t = _subsample(full, lattice, stride, scale)
             if t.n:
                 terms_by_view.setdefault(a, []).append(t)
-            full_terms.append(prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, 1.0, 1,
-                                                 config.max_cell_jump_px, with_pattern=False))
     view_ids = sorted(terms_by_view)
     view_terms = [terms_by_view[v] for v in view_ids]
     t_prep = time.perf_counter() - t0
