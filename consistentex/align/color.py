@@ -11,16 +11,17 @@ controls whose support holds no foreground pixel (the paper's ``M_i``) fixed at 
 
 Objective, per channel (the channels are independent problems, solved together)::
 
-    E = (1/N) sum_{(i,j)} sum_{p in O_ij} (Î_i(p) - Î_j(g(p)))^2
+    E = sum_{(i,j)} sum_{p in O_ij} w_p (Î_i(p) - Î_j(g(p)))^2 / sum w_p
         + (mu / n_a) sum_i (c0_i^T L c0_i + c1_i^T L c1_i)
         + (mu1 / n_a) sum_i (|c0_i|^2 + |c1_i|^2)
 
 over the ordered overlapping pairs (both directions of every pair of
 :func:`~consistentex.align.pairs.overlapping_pairs`), ``g = correspondence(mesh, gb, cams, i, j)``
 and ``O_ij`` the pixels of :func:`~consistentex.align.pairs.pair_mask` (well inside both
-silhouettes, times the focus mask) on a grid of step ``stride``; ``N`` is the number of those
-samples and ``n_a`` the number of active controls, so the weights do not depend on the
-resolution, the stride or the number of views.
+silhouettes, times the focus mask) on a grid of step ``stride``; ``n_a`` is the number of
+active controls, so the weights do not depend on the resolution, the stride or the number of
+views. ``w_p = 1 / (1 + (|grad I_i(p)|^2 + |grad I_j(g(p))|^2) / edge_gradient^2)`` (fixed
+before solving, so the problem stays a QP): see below.
 
 **The trivial minimiser and the fidelity term.** As printed, the QP is minimised by
 ``c0 + c1 = 1`` with a constant ``c1``: every view becomes one flat colour and both printed
@@ -44,9 +45,19 @@ deviation of the adjusted foreground over that of the input and of the clean vie
 * ``Î_j(g(p))`` is evaluated as the model applied to the bilinear colour of view ``j`` at
   ``g(p)`` with ``B(g(p))`` (the B-spline varies over ``W / (L - 3)`` pixels, so this differs
   from the bilinear lookup of ``Î_j`` by far less than one grey level);
+* sample weights ``w_p`` (``edge_gradient``; None gives the paper's plain sum). On clean,
+  consistent renders the plain sum is dominated by edges, where texture sampling and any
+  misregistration leave large residuals; since the model can shrink those only by compressing
+  contrast, the unweighted solution greyed clean views (spot, 10 views at 128 px: contrast 0.92
+  of the input, overlap residual 5.09 -> 5.70). A heteroscedastic noise model (residual variance
+  grows with the local gradient times a misalignment) down-weights them: the same views then
+  stay unchanged (contrast 1.000, residual 5.09 -> 5.09) and illumination fields are removed as
+  well as before;
 * colour space: ``sRGB`` (default) or ``linear`` (the model and the residuals in linear light,
   sRGB transfer function); the benchmark compares the two;
-* ``mu`` and ``mu1``: not given in the paper; set from the benchmark (spot/duck/mug/pepper).
+* ``mu = 1``, ``mu1 = 0.05``: not given in the paper; chosen on the benchmark (smaller ``mu1``
+  agrees better and compresses contrast more: spot, severity 0.3, 256 px: mu1 0.01 -> RMSE 5.6,
+  contrast 0.85; 0.05 -> 7.3, 0.90; 0.2 -> 8.4, 0.93; RMSE before 12.9).
 
 **Solver.** A Jacobi-preconditioned accelerated projected gradient (FISTA with
 gradient-based adaptive restart). The Hessian is never formed: the data term is applied through
@@ -96,7 +107,8 @@ class ColorConfig(BaseModel):
         "srgb", description="Where the model and the residuals live: 'srgb' (the images' own values) or 'linear' (linear light).")
     stride: int | None = Field(
         None, ge=1, le=64,
-        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 64) (8 at 512 x 512).")
+        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 32) (16 at 512 x 512, "
+                    "about 3.5 samples per lattice cell and pair direction at L = 20; the benchmark finds strides 4-24 equal).")
     erode_px: int = Field(ERODE_PX, ge=1, le=64, description="Band, pixels, along both silhouettes left out of the overlap samples (>= 1: bilinear lookups stay on the object).")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
@@ -107,7 +119,7 @@ class ColorConfig(BaseModel):
                     "working-colour units per pixel (RMS over channels): samples on edges, where any misregistration shows, weigh "
                     "less. None: all samples weigh 1 (the paper's plain sum).")
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
-    tol: float = Field(1e-6, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
+    tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
 
     def __init__(self, **data):
         try:
@@ -118,7 +130,7 @@ class ColorConfig(BaseModel):
 
     def stride_for(self, height: int, width: int) -> int:
         """The effective sample stride at ``height x width``."""
-        return int(self.stride) if self.stride is not None else max(1, min(height, width) // 64)
+        return int(self.stride) if self.stride is not None else max(1, min(height, width) // 32)
 
 
 @dataclass(frozen=True, eq=False)
