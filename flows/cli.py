@@ -97,6 +97,8 @@ def _prefect_env() -> None:
         if not os.environ.get("PREFECT_API_URL"):
             _prune_prefect_home(home)
     os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "false")
+    # Prefect's 20 s default is too short for a first start (database migrations) on a busy laptop
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     # Errors reach the user as one line from the CLI; Prefect would also log their tracebacks.
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
@@ -116,8 +118,15 @@ def run_texture(mesh: str, out: str, views: str | None, texture: str | None, con
     _prefect_env()
     from consistentex.flows.texture import run_texture_mesh
 
-    return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
-                            progress=progress)
+    try:
+        return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
+                                progress=progress)
+    except RuntimeError as exc:
+        if "Prefect" not in str(exc):
+            raise
+        typer.echo(f"consistentex: error: {str(exc).splitlines()[0]} (PREFECT_HOME={os.environ.get('PREFECT_HOME')}; "
+                   "try again, or point PREFECT_API_URL at a running server)", err=True)
+        raise typer.Exit(code=1) from None
 
 
 # --- checks before Prefect starts -----------------------------------------------------------
