@@ -16,16 +16,20 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .align.config import AlignConfig
+from . import __version__
+from .align.color import ColorConfig
+from .align.config import AlignConfig, RuntimeConfig
+from .align.warp import WarpConfig
 from .errors import ConfigError
 from .perturb import PerturbConfig
 from .rig import RigConfig
 from .select.scores import SelectConfig
+from .stitch.labels import StitchConfig
 from .stitch.mvs import MvsConfig
 
-METHODS = ("average", "best-view", "mvs")
+METHODS = ("full", "average", "best-view", "mvs")
 
 
 class BakeConfig(BaseModel):
@@ -36,7 +40,7 @@ class BakeConfig(BaseModel):
     size: int = Field(1024, ge=64, le=8192, description="Texture atlas width and height in texels.")
     gutter: int = Field(4, ge=0, le=64, description="Texels of padding grown around every UV island.")
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
-    seam_leveling: bool = Field(True, description="For 'mvs': MVS-Texturing's global seam leveling (per-vertex colour offsets).")
+    seam_leveling: bool = Field(True, description="For 'mvs' and 'full': MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels.")
 
 
 class EvalConfig(BaseModel):
@@ -47,28 +51,54 @@ class EvalConfig(BaseModel):
     held_out_views: int = Field(8, ge=0, le=64, description="Held-out viewpoints (not among the candidates) rendered for PSNR/SSIM.")
 
 
+class AlternationConfig(BaseModel):
+    """The bounded loop of Stage III (alignment) and Stage IV (stitching), paper Sec. 3.4."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    iterations: int = Field(3, ge=1, le=10, description="At most this many alternations of alignment and stitching (the paper: typically 2-3). 1 = no alternation (an ablation).")
+    tol: float = Field(0.005, ge=0.0, le=1.0, description="Stop early when the labels change on fewer than this fraction of the labelled faces between two alternations.")
+    align: bool = Field(True, description="Run Stage III (colour adjustment, pairwise flows, joint warp) before each stitching; false = labels on the raw selected views (the 'no alignment' ablation).")
+
+
 class RunConfig(BaseModel):
     """Everything one run of ``texture_mesh`` depends on."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    method: Literal["average", "best-view", "mvs"] = Field(
-        "mvs", description="How faces get their colour: 'average' (weighted mean of all views), 'best-view' (per-face best data term), 'mvs' (MVS-Texturing: Potts MRF + seam leveling). The paper's Stage III/IV join as they land.")
-    select: bool = Field(False, description="Run Stage II (sequential-SDP view selection) and texture from the selected views only.")
+    method: Literal["full", "average", "best-view", "mvs"] = Field(
+        "full", description="How faces get their colour: 'full' (the paper: Stage II selection, then alternating Stage III alignment and Stage IV TRW-S stitching), or the baselines 'average' (weighted mean of all views), 'best-view' (per-face best data term), 'mvs' (MVS-Texturing: Potts MRF + seam leveling).")
+    select: bool = Field(False, description="Run Stage II (sequential-SDP view selection) and texture from the selected views only. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
     seed: int = Field(0, ge=0, description="Seed of everything random (synthetic perturbations, procedural texture).")
     max_faces: int = Field(2_000_000, ge=1, description="Refuse meshes with more faces than this.")
+    allow_missing_texture: bool = Field(False, description="A texture image named in an OBJ's MTL but missing: give those faces the material's base colour (with a warning) instead of refusing the mesh.")
     rig: RigConfig = Field(default_factory=RigConfig, description="Candidate cameras (synthetic runs).")
     perturb: PerturbConfig = Field(default_factory=PerturbConfig, description="Synthetic inconsistencies of the candidates.")
     selection: SelectConfig = Field(default_factory=SelectConfig, description="Stage II view selection.")
     mvs: MvsConfig = Field(default_factory=MvsConfig, description="MVS-Texturing labeling (method 'mvs' and 'best-view' data term).")
-    align: AlignConfig = Field(default_factory=AlignConfig, description="Stage III b pairwise SIFT Flow, and the Dask cluster it runs on.")
+    alternation: AlternationConfig = Field(default_factory=AlternationConfig, description="The bounded alternation of Stage III and Stage IV (method 'full').")
+    color: ColorConfig = Field(default_factory=ColorConfig, description="Stage III a colour adjustment (method 'full').")
+    align: AlignConfig = Field(default_factory=AlignConfig, description="Stage III b pairwise SIFT Flow.")
+    warp: WarpConfig = Field(default_factory=WarpConfig, description="Stage III c joint FFD warp (method 'full').")
+    stitch: StitchConfig = Field(default_factory=StitchConfig, description="Stage IV per-face MRF (TRW-S) and focused overlaps (method 'full').")
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig, description="Where distributed work runs (Dask workers or scheduler address); part of no stage's hash.")
     bake: BakeConfig = Field(default_factory=BakeConfig, description="Atlas and baking.")
     eval: EvalConfig = Field(default_factory=EvalConfig, description="Evaluation against ground truth.")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _select_follows_method(cls, data: Any) -> Any:
+        # 'select' unset (or None): on for the paper's method, off for the baselines.
+        if isinstance(data, dict) and data.get("select") is None:
+            data = {**data, "select": data.get("method", "full") == "full"}
+        return data
+
     def stage_hash(self, *parts: str) -> str:
-        """Hash of the named sub-configs (and top-level fields), for a stage's completion marker."""
+        """Hash of the named sub-configs (and top-level fields) and of the package version, for a
+        stage's completion marker: a new version of the code reruns every stage."""
         d = self.model_dump(mode="json")
         sel = {p: d[p] for p in parts}
+        sel["__version__"] = __version__
         return hashlib.sha256(json.dumps(sel, sort_keys=True).encode()).hexdigest()[:16]
 
     def hash(self) -> str:

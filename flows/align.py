@@ -17,10 +17,10 @@ from consistentex.tasks.flows_pairs import (
 from consistentex.tasks.runtime import dask_task_runner, ensure_prefect_server
 
 
-@flow(name="pairwise-flows-on-dask", validate_parameters=False)
-def _on_dask(store_path: str, t: int, progress: bool) -> str:
-    """Prepare in this process (the runner has already started the cluster, whose workers warm
-    up meanwhile), one ``pair_flow_task`` per pair on Dask, then the completion marker."""
+def pairs_on_runner(store_path: str, t: int, progress: bool) -> str:
+    """Inside a flow: prepare in this process (a Dask runner has already started the cluster,
+    whose workers warm up meanwhile), one ``pair_flow_task`` per pair on the flow's task runner,
+    then the completion marker. Returns the stage's fingerprint."""
     from tqdm import tqdm
 
     prep = prepare_pairs_task(store_path, t)
@@ -37,14 +37,41 @@ def _on_dask(store_path: str, t: int, progress: bool) -> str:
     return finish_pairs_task(store_path, t, results)
 
 
+@flow(name="pairwise-flows-on-dask", validate_parameters=False)
+def _on_dask(store_path: str, t: int, progress: bool) -> str:
+    return pairs_on_runner(store_path, t, progress)
+
+
+def pair_task_runner(ctx: RunContext, address: str | None = None, n_workers: int | None = None):
+    """The task runner of the pair tasks: a Dask cluster at ``address``, or a local one of
+    ``n_workers`` one-thread processes (both default to the run's ``runtime`` config); with one
+    worker and no address, a single thread of this process (no cluster to start)."""
+    rt = ctx.config.runtime
+    address = address if address is not None else rt.dask_address
+    n_workers = int(n_workers if n_workers is not None else rt.workers)
+    if address is None and n_workers <= 1:
+        from prefect.task_runners import ThreadPoolTaskRunner
+
+        return ThreadPoolTaskRunner(max_workers=1)
+    return dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
+
+
+def needs_server(ctx_config, address: str | None = None, n_workers: int | None = None) -> bool:
+    """Whether the pair tasks will run in Dask worker processes (which need a shared Prefect API
+    server: :func:`ensure_prefect_server`)."""
+    rt = ctx_config.runtime
+    address = address if address is not None else rt.dask_address
+    return address is not None or int(n_workers if n_workers is not None else rt.workers) > 1
+
+
 @flow(name="pairwise-flows", validate_parameters=False)
 def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
                    progress: bool = False, picture: bool = False) -> str:
     """f_ij / f_ji of every overlapping pair of selected views -> ``iter/<t>/flow/``.
 
     The pairs run on Dask: an existing cluster at ``address``, or a local cluster of
-    ``n_workers`` one-thread processes (both default to the run's ``align`` config:
-    ``dask_address``, ``workers``). A stage already complete returns at once, without a
+    ``n_workers`` one-thread processes (both default to the run's ``runtime`` config:
+    ``dask_address``, ``workers``); with one worker and no address, in this process. A stage already complete returns at once, without a
     cluster; a half-done one computes only its missing pairs. ``picture``: also write
     ``<out>/flows_iter<t>.png`` (``flows_picture_task``, about 1 s in this process). Returns the
     stage's fingerprint.
@@ -55,10 +82,7 @@ def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_wo
     if flow_stage_complete(ctx, t):
         fingerprint = ctx.store.fingerprint(flow_stage(t))
     else:
-        acfg = ctx.config.align
-        address = address if address is not None else acfg.dask_address
-        n_workers = int(n_workers if n_workers is not None else acfg.workers)
-        runner = dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
+        runner = pair_task_runner(ctx, address, n_workers)
         fingerprint = _on_dask.with_options(task_runner=runner)(store_path, t, progress)
     if picture:
         flows_picture_task(store_path, t)

@@ -11,17 +11,66 @@ from consistentex.config import RunConfig
 from consistentex.fileio import atomic_write
 from consistentex.mesh import load_mesh
 from consistentex.tasks.context import RunContext
+from consistentex.tasks.alternate import (
+    color_task,
+    final_labels_task,
+    focus_task,
+    labels_stage,
+    stitch_task,
+    warp_task,
+)
 from consistentex.tasks.finish import bake_task, evaluate_task, report_task
 from consistentex.tasks.stages import cameras_task, label_task, render_task, select_task, views_task
 
-STAGES = (cameras_task, render_task, views_task, select_task, label_task, bake_task, evaluate_task)
+from .align import needs_server, pair_task_runner, pairs_on_runner
+
+BEFORE = (cameras_task, render_task, views_task, select_task)
+AFTER = (bake_task, evaluate_task)
+
+
+@flow(name="alternate", validate_parameters=False)
+def alternate(store_path: str, progress: bool = False) -> str:
+    """The bounded alternation of method 'full' (paper Sec. 3.4): for t = 0 .. T-1, colour
+    adjustment (once) -> pairwise flows (one task per pair on this flow's task runner) -> joint
+    warp -> TRW-S labels -> focused overlaps of t + 1; stops at T = ``alternation.iterations`` or
+    when the labels change on fewer than ``alternation.tol`` of the faces. Returns the
+    fingerprint of the final ``labels/``."""
+    from consistentex.tasks.context import RunContext
+    from tqdm import tqdm
+
+    ctx = RunContext.load(store_path)
+    alt = ctx.config.alternation
+    T = alt.iterations if alt.align else 1
+    if alt.align:
+        color_task(store_path)
+    t = 0
+    bar = tqdm(range(T), desc="alternation", unit="iter", disable=not progress, leave=False)
+    for t in bar:
+        if alt.align:
+            bar.set_postfix_str(f"flows {t}")
+            pairs_on_runner(store_path, t, progress)
+            bar.set_postfix_str(f"warp {t}")
+            warp_task(store_path, t)
+        bar.set_postfix_str(f"labels {t}")
+        stitch_task(store_path, t)
+        changed = ctx.store.attrs(labels_stage(t)).get("changed_fraction")
+        if changed is not None and changed < alt.tol:
+            break
+        if t < T - 1:
+            focus_task(store_path, t)
+    return final_labels_task(store_path, t)
 
 
 @flow(name="texture-mesh", validate_parameters=False)
 def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | None = None,
                  config: dict | None = None, progress: bool = False) -> dict:
     """Texture one mesh: cameras -> render -> views (Stage I) -> selection (Stage II) ->
-    labels -> bake/export -> metrics -> report. Returns the metrics dict.
+    labels (method 'full': the :func:`alternate` subflow of Stages III and IV; a baseline's
+    labels otherwise) -> bake/export -> metrics -> report. Returns the metrics dict.
+
+    With method 'full' and Dask workers (``runtime.workers`` > 1 or ``runtime.dask_address``) the
+    pair tasks run in other processes, which need a shared Prefect API server: call it through
+    :func:`run_texture_mesh`, which starts one on loopback when none is configured.
 
     Parameters
     ----------
@@ -38,7 +87,7 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
 
     t_start = time.perf_counter()
     cfg = RunConfig.model_validate(config or {})
-    m = load_mesh(mesh, max_faces=cfg.max_faces)
+    m = load_mesh(mesh, max_faces=cfg.max_faces, missing_texture="warn" if cfg.allow_missing_texture else "error")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     ctx = RunContext.create(out_dir / "run.zarr", m, str(Path(mesh).resolve()), cfg, out_dir.resolve(),
@@ -47,9 +96,29 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     atomic_write(out_dir / "config.yaml", cfg.to_yaml())
     store = str(ctx.store.path)
     fp = ""
-    bar = tqdm(STAGES, desc="texture", unit="stage", disable=not progress, leave=False)
+    stages = BEFORE + (("alternate",) if cfg.method == "full" else (label_task,)) + AFTER
+    bar = tqdm(stages, desc="texture", unit="stage", disable=not progress, leave=False)
     for stage in bar:
-        bar.set_postfix_str(stage.name)
-        fp = stage(store) if stage is cameras_task else stage(store, fp)
+        bar.set_postfix_str(getattr(stage, "name", stage))
+        if stage == "alternate":
+            runner = pair_task_runner(ctx) if cfg.alternation.align else None
+            sub = alternate.with_options(task_runner=runner) if runner is not None else alternate
+            fp = sub(store, progress)
+        else:
+            fp = stage(store) if stage is cameras_task else stage(store, fp)
     report_task(store, fp, {"total (flow)": round(time.perf_counter() - t_start, 3)})
     return json.loads((out_dir / "metrics.json").read_text())
+
+
+def run_texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | None = None,
+                     config: dict | None = None, progress: bool = False) -> dict:
+    """:func:`texture_mesh`, inside a loopback Prefect server when its pair tasks run on Dask
+    workers and no ``PREFECT_API_URL`` is configured."""
+    from contextlib import nullcontext
+
+    from consistentex.tasks.runtime import ensure_prefect_server
+
+    cfg = RunConfig.model_validate(config or {})
+    dask = cfg.method == "full" and cfg.alternation.align and needs_server(cfg)
+    with ensure_prefect_server() if dask else nullcontext():
+        return texture_mesh(mesh, out, views=views, texture=texture, config=config, progress=progress)

@@ -12,10 +12,15 @@ from prefect import task
 from consistentex.fileio import atomic_write
 from consistentex.mesh import validate_mesh
 
+from .alternate import bake_images
 from .context import RunContext, as_index, thread_limits
 from .stages import TASK_OPTS, _timed, load_gbuffers, open_stage
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
+#: Coverage (fraction of faces textured) below which the terminal and the report warn.
+LOW_COVERAGE = 0.9
+#: Methods whose labels are followed by MVS-Texturing's global seam leveling (bake.seam_leveling).
+LEVELED = ("mvs", "full")
 
 
 def _result_mesh(ctx: RunContext):
@@ -40,7 +45,7 @@ def bake_task(store_path: str, upstream: str) -> str:
     mesh = ctx.mesh.without_texture()
     cams = ctx.cameras()
     gb = load_gbuffers(ctx)
-    images = ctx.store.read("views", "images")
+    images = bake_images(ctx)  # method 'full': the adjusted, warped selected views
     labels = as_index(ctx.store.read("labels", "labels"))
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
     attrs: dict = {"atlas": atlas.source}
@@ -50,7 +55,7 @@ def bake_task(store_path: str, upstream: str) -> str:
                               size=cfg.bake.size, gutter=cfg.bake.gutter)
     else:
         offsets = None
-        if cfg.method == "mvs" and cfg.bake.seam_leveling:
+        if cfg.method in LEVELED and cfg.bake.seam_leveling:
             from consistentex.stitch.leveling import seam_leveling
 
             lev = seam_leveling(mesh, labels, cams, images, gb)
@@ -93,6 +98,9 @@ def evaluate_task(store_path: str, upstream: str) -> str:
     metrics: dict = {"method": cfg.method, "select": cfg.select,
                      "selected_views": as_index(ctx.store.read("select", "indices")).tolist(),
                      "coverage": float(coverage(mesh, labels=labels)), **ctx.store.attrs("bake")}
+    if metrics["coverage"] < LOW_COVERAGE:
+        metrics["warnings"] = [f"low coverage: only {metrics['coverage']:.1%} of the faces are textured (seen by a "
+                               "selected view); add views of the missing sides"]
     metrics.pop("marker", None)
     arrays = {}
     synthetic = ctx.store.attrs("views").get("source") == "synthetic"
@@ -152,6 +160,13 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
     summary = {"mesh": ctx.mesh_path, "faces": ctx.mesh.n_faces, "views": ctx.views_path or "synthetic",
                "method": ctx.config.method, "view selection": ctx.config.select, "seed": ctx.config.seed,
                "config hash": ctx.config.hash()}
+    from consistentex.mesh import describe_up_axis
+
+    summary["up axis"] = describe_up_axis(ctx.mesh_path, ctx.config.rig.up).removeprefix("up axis: ")
+    if views_attrs.get("ground_truth_description"):
+        summary["ground truth"] = views_attrs["ground_truth_description"].removeprefix("ground truth: ")
+    for k, w in enumerate(metrics.get("warnings") or []):
+        summary[f"warning {k + 1}"] = w
     write_report(ctx.out_dir / "report.html", f"consistentex: {Path(ctx.mesh_path).name}", summary=summary,
                  candidates=s.read("views", "images"), corrupted=corrupted,
                  selected=as_index(s.read("select", "indices")).tolist() if ctx.config.select else None,
@@ -159,5 +174,18 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
     return str(ctx.out_dir / "report.html")
 
 
+def _strict(obj):
+    """``obj`` with every non-finite float (NaN, Infinity) as None: strict JSON parsers reject them."""
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _write_json(path: Path, obj: dict) -> None:
-    atomic_write(path, json.dumps(obj, indent=2, default=float))
+    atomic_write(path, json.dumps(_strict(obj), indent=2, default=float, allow_nan=False))

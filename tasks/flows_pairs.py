@@ -51,12 +51,29 @@ def focus_stage(t: int) -> str:
 
 
 def _stage_hash(ctx: RunContext) -> str:
-    return config_hash(ctx.config.align.stage_dict())
+    return ctx.config.stage_hash("align")
+
+
+def source_images(ctx: RunContext, views) -> np.ndarray:
+    """(len(views), H, W, 3) uint8: the images of candidate ``views`` that Stage III b and c align:
+    the colour-adjusted ones of ``iter/0/color`` when the run has them (method 'full'), else the
+    candidates of ``views/``. ``views`` must be selected views in the first case."""
+    s = ctx.store
+    idx = as_index(views)
+    if s.has("iter/0/color", "images"):
+        pos = {int(v): k for k, v in enumerate(as_index(s.read("iter/0/color", "views")))}
+        missing = [int(v) for v in idx if int(v) not in pos]
+        if missing:
+            raise StoreError(f"views {missing} are not among the colour-adjusted views of {s.path}/iter/0/color")
+        return s.read("iter/0/color", "images", np.array([pos[int(v)] for v in idx], dtype=np.int64))
+    return s.read("views", "images", idx)
 
 
 def _inputs(ctx: RunContext, t: int) -> str:
     s = ctx.store
     parts = [s.fingerprint(k) for k in ("render", "views", "select")]
+    if s.has("iter/0/color"):
+        parts.append(s.fingerprint("iter/0/color"))
     if s.has(focus_stage(t)):
         parts.append(s.fingerprint(focus_stage(t)))
     return config_hash(parts)  # short: the fingerprint travels as the flow's return value
@@ -142,7 +159,7 @@ def _largest_first(area: np.ndarray) -> list[int]:
 def _read_pair_inputs(ctx: RunContext, i: int, j: int):
     """G-buffers, cameras and images of views i and j only (two chunks of each array)."""
     cams = ctx.cameras()
-    return load_gbuffers(ctx, [i, j]), [cams[i], cams[j]], ctx.store.read("views", "images", np.array([i, j]))
+    return load_gbuffers(ctx, [i, j]), [cams[i], cams[j]], source_images(ctx, [i, j])
 
 
 def _focus(ctx: RunContext, t: int, i: int, j: int):
@@ -230,7 +247,7 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     views = sorted({v for k in show for v in pairs[k]})
     gb = load_gbuffers(ctx, views)
     cams = [ctx.cameras()[v] for v in views]
-    images = s.read("views", "images", np.asarray(views))
+    images = source_images(ctx, views)
     rows, errors = [], {}
     for k in show:
         i, j = pairs[k]

@@ -1,4 +1,4 @@
-"""Configuration of Stage III b (pairwise SIFT Flow) and of where its tasks run."""
+"""Configuration of Stage III b (pairwise SIFT Flow), and of where distributed work runs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,23 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from consistentex.align.pairs import ERODE_PX
 from consistentex.align.sift_flow import SiftFlowConfig
 
-#: Fields that say where the work runs, not what it computes (left out of the stage's hash).
-RUNTIME_FIELDS = ("workers", "dask_address")
+
+class RuntimeConfig(BaseModel):
+    """Where the work runs, not what it computes: part of no stage's hash (nerfstudio keeps machine
+    config apart the same way), so moving a run to another cluster reuses every finished stage."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    workers: int = Field(2, ge=1, le=512, description="Worker processes of the local Dask cluster (one thread each); ignored with dask_address.")
+    dask_address: str | None = Field(
+        None, description="Scheduler address of an existing Dask cluster (tcp://host:8786); None starts a local cluster.")
+
+    @field_validator("dask_address")
+    @classmethod
+    def _address(cls, v: str | None) -> str | None:
+        if v is not None and "://" not in v:
+            raise ValueError("expected a scheduler address such as tcp://host:8786")
+        return v or None
 
 
 class AlignConfig(BaseModel):
@@ -21,17 +36,7 @@ class AlignConfig(BaseModel):
         0.05, ge=0.0, le=1.0,
         description="A pair of selected views is aligned when one of them sees at least this fraction of the other's foreground.")
     erode_px: int = Field(ERODE_PX, ge=0, le=64, description="Band, pixels, along both silhouettes left out of the flow masks.")
-    workers: int = Field(2, ge=1, le=512, description="Worker processes of the local Dask cluster (one thread each); ignored with dask_address.")
-    dask_address: str | None = Field(
-        None, description="Scheduler address of an existing Dask cluster (tcp://host:8786); None starts a local cluster.")
-
-    @field_validator("dask_address")
-    @classmethod
-    def _address(cls, v: str | None) -> str | None:
-        if v is not None and "://" not in v:
-            raise ValueError("expected a scheduler address such as tcp://host:8786")
-        return v or None
 
     def stage_dict(self) -> dict:
-        """What the flows depend on (the runtime fields are not part of it)."""
-        return self.model_dump(mode="json", exclude=set(RUNTIME_FIELDS))
+        """What the flows depend on."""
+        return self.model_dump(mode="json")

@@ -1,0 +1,226 @@
+"""The stages of the alternation loop of method 'full' (paper Sec. 3.3-3.4), as stage specs.
+
+Iteration ``t`` works on the k selected views (``select/indices``, candidate indices) and writes
+(layout in :mod:`consistentex.tasks.store`):
+
+* ``iter/0/color``   Stage III a, once: colour adjustment of the selected views over their whole
+  overlaps (colour is not what the cuts focus; later iterations reuse it);
+* ``iter/<t>/flow``  Stage III b: pairwise SIFT flows of the adjusted views, restricted from t = 1
+  on to ``iter/<t>/focus`` (:mod:`consistentex.tasks.flows_pairs`, one task per pair);
+* ``iter/<t>/warp``  Stage III c: the joint FFD warp of the adjusted views from those flows;
+* ``iter/<t>/labels`` Stage IV: per-face labels of the warped views by TRW-S;
+* ``iter/<t+1>/focus`` the cuts of those labels, dilated: the next iteration's O_ij.
+
+Every iteration aligns the adjusted views afresh (deformations never compound); only the focus,
+and the labels as TRW-S's start, carry over. With ``alternation.align`` off (the 'no alignment'
+ablation) only ``iter/0/labels`` runs, on the raw selected views.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+
+from consistentex.align.pairs import PairFlow
+
+from .context import RunContext, as_index
+from .flows_pairs import flow_stage, focus_stage, source_images
+from .runner import StageOutput, StageSpec, run_stage
+from .stages import TASK_OPTS, load_gbuffers
+
+COLOR, WARP, LABELS = "iter/0/color", "iter/{t}/warp", "iter/{t}/labels"
+
+
+def labels_stage(t: int) -> str:
+    return LABELS.format(t=int(t))
+
+
+def warp_stage(t: int) -> str:
+    return WARP.format(t=int(t))
+
+
+def _selected(ctx: RunContext):
+    sel = as_index(ctx.store.read("select", "indices"))
+    cams = ctx.cameras()
+    return sel, load_gbuffers(ctx, sel), [cams[i] for i in sel]
+
+
+def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
+    return np.asarray(ctx.store.read("views", "masks", sel), dtype=bool)
+
+
+# --- Stage III a ------------------------------------------------------------------------------
+
+def _color(ctx: RunContext, t: int) -> StageOutput:
+    from consistentex.align.color import adjust_colors
+
+    sel, gb, cams = _selected(ctx)
+    images = ctx.store.read("views", "images", sel)
+    res = adjust_colors(ctx.mesh, gb, cams, images, masks=_masks(ctx, sel), config=ctx.config.color)
+    return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel},
+                       {"residual_before": res.residual_before, "residual_after": res.residual_after},
+                       per_view=("images", "c0", "c1"))
+
+
+COLOR_SPEC = StageSpec(COLOR, ("color",), lambda t: ["render", "views", "select"], _color)
+
+
+# --- Stage III c ------------------------------------------------------------------------------
+
+def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
+    """The flows of ``iter/<t>/flow`` and the focus of ``iter/<t>/focus`` keyed by pairs of
+    positions in ``sel`` (what :func:`align_views` takes)."""
+    s = ctx.store
+    pos = {int(v): k for k, v in enumerate(sel)}
+    flows, focus = {}, {}
+    g = flow_stage(t)
+    pairs = as_index(s.read(g, "pairs")).reshape(-1, 2)
+    for p, (i, j) in enumerate(pairs):
+        a, b = pos[int(i)], pos[int(j)]
+        flows[(a, b)] = PairFlow(*(np.asarray(s.read(g, k, p)) for k in ("f_ij", "f_ji", "mask_i", "mask_j")),
+                                 float(s.read(g, "seconds", p)))
+    fg = focus_stage(t)
+    if s.has(fg, "pairs"):
+        for p, (i, j) in enumerate(as_index(s.read(fg, "pairs")).reshape(-1, 2)):
+            a, b = pos[int(i)], pos[int(j)]
+            focus[(a, b)] = np.asarray(s.read(fg, "focus_i", p), dtype=bool)
+            focus[(b, a)] = np.asarray(s.read(fg, "focus_j", p), dtype=bool)
+    return flows, focus
+
+
+def _warp(ctx: RunContext, t: int) -> StageOutput:
+    from consistentex.align.warp import align_views
+
+    sel, gb, cams = _selected(ctx)
+    flows, focus = stored_flows(ctx, t, sel)
+    res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
+                      focus=focus or None, config=ctx.config.warp)
+    attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after}
+    for k in ("objective", "iterations", "seconds"):
+        if hasattr(res, k):
+            attrs[k] = getattr(res, k)
+    return StageOutput({"images": res.images, "masks": res.masks, "displacement": res.displacement},
+                       attrs, per_view=("images", "masks", "displacement"))
+
+
+WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(t), focus_stage(t)], _warp)
+
+
+# --- Stage IV ---------------------------------------------------------------------------------
+
+def stitch_images(ctx: RunContext, t: int, sel: np.ndarray) -> np.ndarray:
+    """The k images Stage IV of iteration ``t`` labels (and the bake uses)."""
+    if ctx.config.alternation.align:
+        return np.asarray(ctx.store.read(warp_stage(t), "images"))
+    return ctx.store.read("views", "images", sel)
+
+
+def _labels_upstream(t: int) -> list:
+    return ["render", "views", "select", COLOR, warp_stage(t)] + ([labels_stage(t - 1)] if t > 0 else [])
+
+
+def _labels(ctx: RunContext, t: int) -> StageOutput:
+    from consistentex.stitch.labels import stitch_labels
+
+    sel, gb, cams = _selected(ctx)
+    s = ctx.store
+    prev = None
+    if t > 0:
+        prev_c = as_index(s.read(labels_stage(t - 1), "labels"))
+        lut = {int(v): k for k, v in enumerate(sel)}
+        prev = np.array([lut.get(int(v), -1) for v in prev_c], dtype=np.int64)
+    res = stitch_labels(ctx.mesh, gb, cams, stitch_images(ctx, t, sel), ctx.config.stitch, init=prev)
+    local = np.asarray(res.labels, dtype=np.int64)
+    labels = np.where(local >= 0, sel[np.clip(local, 0, None)], -1)
+    attrs = {"energy": res.energy, "lower_bound": res.lower_bound, "energies": res.energies,
+             "lower_bounds": res.lower_bounds, "trws_iterations": res.iterations, "converged": res.converged,
+             "solve_seconds": res.seconds}
+    if prev is not None:
+        lab = local >= 0
+        attrs["changed_fraction"] = float((local[lab] != prev[lab]).mean()) if lab.any() else 0.0
+    return StageOutput({"labels": labels}, attrs)
+
+
+LABELS_SPEC = StageSpec(LABELS, ("stitch",), _labels_upstream, _labels)
+
+
+def _focus(ctx: RunContext, t: int) -> StageOutput:
+    from consistentex.stitch.labels import focus_masks
+
+    sel, gb, _ = _selected(ctx)
+    pos = {int(v): k for k, v in enumerate(sel)}
+    pairs = as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2)
+    labels_c = as_index(ctx.store.read(labels_stage(t), "labels"))
+    local = np.array([pos.get(int(v), -1) for v in labels_c], dtype=np.int64)
+    lp = np.array([[pos[int(i)], pos[int(j)]] for i, j in pairs], dtype=np.int64).reshape(-1, 2)
+    fi, fj = focus_masks(gb, ctx.mesh.faces, local, lp, ctx.config.stitch.cut_dilation_px)
+    return StageOutput({"pairs": pairs, "focus_i": fi, "focus_j": fj},
+                       {"focus_px": [int(a.sum() + b.sum()) for a, b in zip(fi, fj)]}, per_view=("focus_i", "focus_j"))
+
+
+FOCUS_SPEC = StageSpec("iter/{t1}/focus", ("stitch",), lambda t: [labels_stage(t), flow_stage(t)], _focus)
+
+
+# --- Prefect tasks ----------------------------------------------------------------------------
+
+@task(name="color-adjust", task_run_name="color", **TASK_OPTS)
+def color_task(store_path: str) -> str:
+    """Stage III a -> ``iter/0/color``."""
+    return run_stage(store_path, COLOR_SPEC, 0)
+
+
+@task(name="joint-warp", task_run_name="warp-{t}", **TASK_OPTS)
+def warp_task(store_path: str, t: int) -> str:
+    """Stage III c -> ``iter/<t>/warp``."""
+    return run_stage(store_path, WARP_SPEC, t)
+
+
+@task(name="stitch-labels", task_run_name="labels-{t}", **TASK_OPTS)
+def stitch_task(store_path: str, t: int) -> str:
+    """Stage IV -> ``iter/<t>/labels``."""
+    return run_stage(store_path, LABELS_SPEC, t)
+
+
+@task(name="focus", task_run_name="focus-{t}", **TASK_OPTS)
+def focus_task(store_path: str, t: int) -> str:
+    """The cuts of ``iter/<t>/labels`` dilated -> ``iter/<t+1>/focus``."""
+    return run_stage(store_path, FOCUS_SPEC, t)
+
+
+# --- after the loop ---------------------------------------------------------------------------
+
+def bake_images(ctx: RunContext) -> np.ndarray:
+    """(n, H, W, 3) uint8: the candidates, with the selected views replaced by the images the
+    final labels were chosen on (the adjusted, warped views of method 'full')."""
+    images = ctx.store.read("views", "images")
+    src = ctx.store.attrs("labels").get("images_from")
+    if src and src != "views":
+        sel = as_index(ctx.store.read("select", "indices"))
+        images[sel] = np.asarray(ctx.store.read(src, "images"))
+    return images
+
+
+@task(name="final-labels", task_run_name="final-labels-{t}", **TASK_OPTS)
+def final_labels_task(store_path: str, t: int) -> str:
+    """The labels of the last alternation ``t`` -> ``labels/`` (with where their images are)."""
+    ctx = RunContext.load(store_path)
+    s = ctx.store
+    src = labels_stage(t)
+    h = ctx.config.stage_hash("method", "alternation", "stitch")
+    if s.is_complete("labels", h, s.fingerprint(src)):
+        return s.fingerprint("labels")
+    per_iter = []
+    for k in range(t + 1):
+        a = s.attrs(labels_stage(k))
+        row = {"iteration": k, "energy": a.get("energy"), "lower_bound": a.get("lower_bound"),
+               "trws_iterations": a.get("trws_iterations"), "changed_fraction": a.get("changed_fraction")}
+        if ctx.config.alternation.align:
+            w = s.attrs(warp_stage(k))
+            row.update(alignment_residual_before=w.get("residual_before"), alignment_residual_after=w.get("residual_after"))
+        per_iter.append(row)
+    c = s.attrs(COLOR)
+    attrs = {"method": "full", "iterations_run": t + 1, "alternation": per_iter,
+             "images_from": warp_stage(t) if ctx.config.alternation.align else "views",
+             "color_residual_before": c.get("residual_before"), "color_residual_after": c.get("residual_after")}
+    s.write_stage("labels", {"labels": s.read(src, "labels")}, h, s.fingerprint(src), attrs)
+    return s.fingerprint("labels")
