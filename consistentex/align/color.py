@@ -51,7 +51,7 @@ deviation of the adjusted foreground over that of the input and of the clean vie
   contrast, the unweighted solution greyed clean views (spot, 10 views at 128 px: contrast 0.92
   of the input, overlap residual 5.09 -> 5.70). A heteroscedastic noise model (residual variance
   grows with the local gradient times a misalignment) down-weights them: the same views then
-  stay unchanged (contrast 1.000, residual 5.09 -> 5.09) and illumination fields are removed as
+  stay unchanged (contrast 0.998-1.000, residual 5.09 -> 5.09) and illumination fields are removed as
   well as before;
 * colour space: ``sRGB`` (default) or ``linear`` (the model and the residuals in linear light,
   sRGB transfer function); the benchmark compares the two;
