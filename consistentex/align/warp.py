@@ -311,6 +311,7 @@ class PairTerms:
     f : (N, 2) float64, ``f_ij(p)``; w : (N,) float64, weight (confidence times the scale s).
     field : (H, W, 2) float32, ``correspondence(..., j, i)`` (the paper's g_ij), looked up
         bilinearly; cell_ok : (H-1, W-1) bool, its usable cells.
+    gq : (N, 2) float64, ``g_ij(q)`` (within 1 px of p).
     pattern : BlockPattern or None (terms that are only evaluated, never assembled).
     """
 
@@ -326,6 +327,7 @@ class PairTerms:
     w: np.ndarray
     field: np.ndarray
     cell_ok: np.ndarray
+    gq: np.ndarray
     pattern: BlockPattern | None = None
 
     @property
@@ -363,44 +365,49 @@ def prepare_pair_terms(i: int, j: int, lattice: Lattice, sample_mask: np.ndarray
     q = corr_ij[0][ys, xs].astype(np.float64)
     back, _, _, ok = _bilinear(corr_ji[0], q, corr_ji[2])
     ok &= ((back - p) ** 2).sum(1) < 1.0
-    p, q = p[ok], q[ok]
+    p, q, back = p[ok], q[ok], back[ok]
     f = f_ij[p[:, 1].astype(np.int64), p[:, 0].astype(np.int64)].astype(np.float64)
     w = (weight(p) if weight is not None else np.ones(len(p))) * float(scale)
     keep = w > 0
-    return _terms(i, j, lattice, p[keep], q[keep], f[keep], w[keep], corr_ji, with_pattern)
+    return _terms(i, j, lattice, p[keep], q[keep], f[keep], w[keep], back[keep], corr_ji, with_pattern)
 
 
-def _terms(i, j, lattice, p, q, f, w, corr_ji, with_pattern) -> PairTerms:
+def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern) -> PairTerms:
     base_p, A = basis(lattice, p)
     base_q, B = basis(lattice, q)
     pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern and len(p) else None
     return PairTerms(int(i), int(j), p, base_p, A, q, base_q, B, f, w,
-                     np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2], pattern)
+                     np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2], gq, pattern)
 
 
 def _subsample(t: PairTerms, lattice: Lattice, stride: int, scale: float) -> PairTerms:
     """The terms of ``t`` (stride 1, scale 1) on the ``stride`` grid, weights times ``scale``."""
     pi = t.p.astype(np.int64)
     k = (pi[:, 0] % stride == 0) & (pi[:, 1] % stride == 0)
-    return _terms(t.i, t.j, lattice, t.p[k], t.q[k], t.f[k], t.w[k] * float(scale), (t.field, None, t.cell_ok), True)
+    return _terms(t.i, t.j, lattice, t.p[k], t.q[k], t.f[k], t.w[k] * float(scale), t.gq[k], (t.field, None, t.cell_ok), True)
 
 
-def composed_residual(terms: PairTerms, controls: np.ndarray, L: int):
-    """``r = D_i(p) + f - g_ij(D_j(q))`` of the terms at ``controls (n, 2, L, L)`` (absolute).
+def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
+    """``r = u_i(p) + f - (g_ij(q + u_j(q)) - g_ij(q))`` of the terms (module doc), with
+    ``u = D - id`` given by the control displacements ``deltas (n, 2, L, L)`` (``c - c^(0)``, px).
+
+    This is ``D_i(p) + f - g_ij(D_j(q))`` with the lookup's round-trip error at the identity,
+    ``g_ij(g_ji(p)) - p`` (bilinear interpolation of the correspondence field, under 1 px), taken
+    out: at the identity ``r = f`` exactly.
 
     Returns ``r (N, 2)``, ``M (N, 2, 2)`` = ``d g_ij / d y`` at ``y = D_j(q)`` (``M[:, :, 0]`` the
     x-derivative), ``ok (N,) bool`` (valid lookup), all float64 but ok.
     """
     off = local_offsets(L)
-    ci = controls[terms.i].reshape(2, -1)
-    cj = controls[terms.j].reshape(2, -1)
+    ci = deltas[terms.i].reshape(2, -1)
+    cj = deltas[terms.j].reshape(2, -1)
     ip = terms.base_p[:, None] + off[None]
     iq = terms.base_q[:, None] + off[None]
-    dp = np.stack([(terms.A * ci[0][ip]).sum(1), (terms.A * ci[1][ip]).sum(1)], -1)
-    y = np.stack([(terms.B * cj[0][iq]).sum(1), (terms.B * cj[1][iq]).sum(1)], -1)
-    g, gx, gy, ok = _bilinear(terms.field, y, terms.cell_ok)
+    ui = np.stack([(terms.A * ci[0][ip]).sum(1), (terms.A * ci[1][ip]).sum(1)], -1)
+    uj = np.stack([(terms.B * cj[0][iq]).sum(1), (terms.B * cj[1][iq]).sum(1)], -1)
+    g, gx, gy, ok = _bilinear(terms.field, terms.q + uj, terms.cell_ok)
     M = np.stack([gx, gy], -1)
-    return dp + terms.f - g, M, ok
+    return ui + terms.f - (g - terms.gq), M, ok
 
 
 # ---------------------------------------------------------------------------------------------
@@ -507,14 +514,14 @@ class ViewBlock:
     seconds: float
 
 
-def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L: int) -> ViewBlock:
+def assemble_view_block(terms: list[PairTerms] | tuple, deltas: np.ndarray, L: int) -> ViewBlock:
     """The Gauss-Newton normal-equation rows that one view's terms (i, j), j any, contribute.
 
-    Pure: ``terms`` (one view's :class:`PairTerms`), ``controls (n, 2, L, L)`` absolute
-    positions, the lattice size. Unknowns of view v are ordered ``[x controls | y controls]``,
+    Pure: ``terms`` (one view's :class:`PairTerms`), ``deltas (n, 2, L, L)`` control
+    displacements ``c - c^(0)`` (px), the lattice size. Unknowns of view v are ordered ``[x controls | y controls]``,
     flat index ``coord * L^2 + ky * L + kx``. Returns the blocks of ``J^T W J`` (J the Jacobian
     of the residuals w.r.t. the control displacements, W the weights) and of ``J^T W r``; terms
-    whose lookup is invalid at ``controls`` count with weight 0.
+    whose lookup is invalid at ``deltas`` count with weight 0.
     """
     t0 = time.perf_counter()
     L2 = L * L
@@ -528,7 +535,7 @@ def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L:
     for t in terms:
         if t.n == 0 or t.pattern is None:
             continue
-        r, M, ok = composed_residual(t, controls, L)
+        r, M, ok = composed_residual(t, deltas, L)
         if not ok.any():
             continue
         w = np.where(ok, t.w, 0.0)
@@ -567,11 +574,11 @@ def assemble_view_block(terms: list[PairTerms] | tuple, controls: np.ndarray, L:
     return ViewBlock(blocks, stencils, grad, data, n_valid, time.perf_counter() - t0)
 
 
-def _data_objective(terms: list[PairTerms], controls: np.ndarray, L: int) -> float:
+def _data_objective(terms: list[PairTerms], deltas: np.ndarray, L: int) -> float:
     s = 0.0
     for t in terms:
         if t.n:
-            r, _, ok = composed_residual(t, controls, L)
+            r, _, ok = composed_residual(t, deltas, L)
             s += float((t.w[ok] * (r[ok] ** 2).sum(1)).sum())
     return s
 
@@ -633,7 +640,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     view_terms : one list of :class:`PairTerms` per view that has terms (any grouping works; the
         pipeline groups by the first view of each ordered pair).
     n : number of views; lattice : the FFD lattice; config : WarpConfig.
-    map_fn : ``map_fn(assemble_view_block, view_terms, [controls]*k, [L]*k)``, builtin ``map`` by
+    map_fn : ``map_fn(assemble_view_block, view_terms, [deltas]*k, [L]*k)``, builtin ``map`` by
         default; a process pool's or Dask client's ``map`` runs the views in parallel.
 
     Returns
@@ -645,27 +652,32 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     L = lattice.L
     m = 2 * L * L
     c0 = np.broadcast_to(identity_controls(lattice), (n, 2, L, L)).copy()
-    controls = c0.copy()
+    delta = np.zeros((n, 2, L, L))  # c - c^(0): exactly 0 at the identity
     R = _regularizer(L, config.mu1, config.mu2)
     Rg = sparse.block_diag([R] * n, format="csr")
     stats: dict = {}
     pcache: dict = {}
     info = {"objective": [], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
+            "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0,
             "block_seconds": [0.0] * len(view_terms), "solver": stats}
 
-    def reg(c):
-        d = (c - c0).reshape(-1)
-        return float(d @ (Rg @ d))
+    def objective(d):
+        dv = d.reshape(-1)
+        return sum(_data_objective(t, d, L) for t in view_terms) + float(dv @ (Rg @ dv))
 
-    def objective(c):
-        return sum(_data_objective(t, c, L) for t in view_terms) + reg(c)
+    def clock():
+        return time.perf_counter(), time.process_time()
 
-    obj = objective(controls)
+    def spent(key, since):
+        info[key + "_seconds"] += time.perf_counter() - since[0]
+        info[key + "_cpu_seconds"] += time.process_time() - since[1]
+
+    obj = objective(delta)
     info["objective"].append(obj)
     for it in range(config.gn_iterations):
-        t0 = time.perf_counter()
+        t0 = clock()
         k = len(view_terms)
-        vbs = list(map_fn(assemble_view_block, view_terms, [controls] * k, [L] * k))
+        vbs = list(map_fn(assemble_view_block, view_terms, [delta] * k, [L] * k))
         grid = [[None] * n for _ in range(n)]
         stencils: dict = {}
         g = np.zeros(n * m)
@@ -680,33 +692,34 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
         for a in range(n):
             grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
         Hm = _global_matrix(grid, n, m)
-        d = (controls - c0).reshape(-1)
-        g += Rg @ d
-        t1 = time.perf_counter()
-        info["assembly_seconds"] += t1 - t0
-        step = _solve(Hm, -g, n, m, config, stats, pcache)
+        g += Rg @ delta.reshape(-1)
+        spent("assembly", t0)
+        info["iterations"] = it + 1
+        if not g.any():  # nothing pulls: the identity (or the current controls) is the optimum
+            break
+        t1 = clock()
+        step = _solve(Hm, -g, n, m, config, stats, pcache).reshape(delta.shape)
         stats["matrix_nnz"] = int(Hm.nnz)
-        info["solve_seconds"] += time.perf_counter() - t1
-        t2 = time.perf_counter()
+        spent("solve", t1)
+        t2 = clock()
         # backtracking: the lookup validity and the non-linear g_ij can make a full step worse
         new_obj, alpha = None, 1.0
         for _ in range(4):
-            trial = controls + alpha * step.reshape(controls.shape)
+            trial = delta + alpha * step
             new_obj = objective(trial)
             if new_obj <= obj:
                 break
             alpha *= 0.5
-        info["assembly_seconds"] += time.perf_counter() - t2
-        info["iterations"] = it + 1
+        spent("assembly", t2)
         if new_obj > obj:
             break
-        controls = trial
+        delta = trial
         rel = (obj - new_obj) / max(obj, 1e-300)
         obj = new_obj
         info["objective"].append(obj)
         if rel < config.tol or alpha * np.abs(step).max() < config.step_tol_px:
             break
-    return controls, info
+    return c0 + delta, info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -782,12 +795,12 @@ def _config(config) -> WarpConfig:
     raise InputError(f"config must be a WarpConfig, a dict or None, got {type(config).__name__}")
 
 
-def warp_residual(terms: list[PairTerms], controls: np.ndarray, L: int, ok_also: list | None = None):
-    """Per ordered pair: ``|r|`` (N,) and the valid flags at ``controls``; helper of the
-    residual statistics (``ok_also`` intersects the flags, e.g. with the identity's)."""
+def warp_residual(terms: list[PairTerms], deltas: np.ndarray, L: int, ok_also: list | None = None):
+    """Per ordered pair: ``|r|`` (N,) and the valid flags at control displacements ``deltas``;
+    helper of the residual statistics (``ok_also`` intersects the flags, e.g. the identity's)."""
     out = []
     for k, t in enumerate(terms):
-        r, _, ok = composed_residual(t, controls, L)
+        r, _, ok = composed_residual(t, deltas, L)
         if ok_also is not None:
             ok = ok & ok_also[k]
         out.append((np.hypot(r[:, 0], r[:, 1]), ok))
@@ -922,11 +935,12 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
         controls, info = solve_controls(view_terms, n, lattice, config, map_fn=map_fn)
     else:
         controls = np.broadcast_to(identity_controls(lattice), (n, 2, config.L, config.L)).copy()
-        info = {"objective": [0.0], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0, "solver": {}}
+        info = {"objective": [0.0], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
+                "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0, "solver": {}}
 
     c0 = np.broadcast_to(identity_controls(lattice), controls.shape).copy()
-    before = warp_residual(full_terms, c0, config.L)
-    after = warp_residual(full_terms, controls, config.L, [ok for _, ok in before])
+    before = warp_residual(full_terms, np.zeros_like(c0), config.L)
+    after = warp_residual(full_terms, controls - c0, config.L, [ok for _, ok in before])
     before = [(r, ok_a) for (r, _), (_, ok_a) in zip(before, after)]
     ws = [t.w for t in full_terms]
     rb, rwb = _mean_stats(before, ws)
@@ -941,6 +955,7 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
         residual_before=rb, residual_after=ra, residual_weighted_before=rwb, residual_weighted_after=rwa,
         objective=[float(o) for o in info["objective"]], iterations=int(info["iterations"]),
         seconds={"prepare": t_prep, "assembly": info["assembly_seconds"], "solve": info["solve_seconds"],
+                 "assembly_cpu": info["assembly_cpu_seconds"], "solve_cpu": info["solve_cpu_seconds"],
                  "apply": t_apply, "total": time.perf_counter() - t_all},
         pairs=pairs, n_terms=int(sum(t.n for ts in view_terms for t in ts)), stride=int(stride),
         solver=dict(info["solver"]))
