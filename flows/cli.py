@@ -86,6 +86,31 @@ def _prune_prefect_home(home: Path, limit_mb: float = PREFECT_DB_LIMIT_MB) -> No
         _say(f"Prefect's run history in {home} was {size / 2**20:.0f} MB (limit {limit_mb} MB): cleared")
 
 
+_HOME_LOCK: dict = {}
+
+
+def _hold_prefect_home(home: Path, prune) -> None:
+    """Hold a shared flock on ``home/.in-use`` for the life of this process (every CLI run with
+    that home does), and call ``prune(home)`` first when no other process holds it, under the
+    exclusive lock (no other run's server is using the database then). Once per process."""
+    import fcntl
+
+    if str(home) in _HOME_LOCK:
+        return
+    try:
+        fd = os.open(home / ".in-use", os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        return
+    _HOME_LOCK[str(home)] = fd
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        pass  # another run is using this home: no pruning now
+    else:
+        prune(home)
+    fcntl.flock(fd, fcntl.LOCK_SH)  # downgrade (or wait out another process's prune)
+
+
 def _prefect_env() -> None:
     """Environment for an in-process Prefect run: files under :func:`prefect_home`, no result
     persistence, analytics off, errors left to the CLI's one line, one BLAS thread."""
@@ -95,7 +120,7 @@ def _prefect_env() -> None:
         home.mkdir(parents=True, exist_ok=True)
         os.environ["PREFECT_HOME"] = str(home)
         if not os.environ.get("PREFECT_API_URL"):
-            _prune_prefect_home(home)
+            _hold_prefect_home(home, _prune_prefect_home)
     os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "false")
     # Prefect's 20 s default is too short for a first start (database migrations) on a busy laptop
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")

@@ -375,10 +375,32 @@ def test_prefect_files_live_in_a_bounded_home(tmp_path, monkeypatch):
     (home / "storage" / "exc.pickle").write_bytes(b"x")
     with open(home / "prefect.db", "wb") as fh:
         fh.truncate(int((cli.PREFECT_DB_LIMIT_MB + 1) * 2**20))
+    monkeypatch.setattr(cli, "_HOME_LOCK", {})
     cli._prefect_env()
     assert os.environ["PREFECT_HOME"] == str(home)
     assert os.environ["PREFECT_RESULTS_PERSIST_BY_DEFAULT"] == "false"
     assert not (home / "storage").exists() and not (home / "prefect.db").exists()
+    # a second run while another process uses the home: nothing is pruned under it
+    import subprocess as sp
+
+    (home / "storage").mkdir()
+    holder = sp.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
+                       f"fd = os.open({str(home / '.in-use')!r}, os.O_RDWR)\n"
+                       "fcntl.flock(fd, fcntl.LOCK_SH); print('held', flush=True); time.sleep(30)"],
+                      stdout=sp.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for fd in cli._HOME_LOCK.values():  # this process lets go of the home: only the holder holds it
+            os.close(fd)
+        cli._HOME_LOCK.clear()
+        cli._prefect_env()
+        assert (home / "storage").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    for fd in cli._HOME_LOCK.values():
+        os.close(fd)
+    cli._HOME_LOCK.clear()
     # a PREFECT_HOME the user chose is used as it is, never pruned
     mine = tmp_path / "mine"
     (mine / "storage").mkdir(parents=True)
