@@ -42,6 +42,8 @@ from numba import njit
 
 from ..errors import InputError
 
+_NONFINITE_PAIRWISE = "pairwise must be finite (any sign is allowed), got NaN or inf"
+
 # Pairwise kinds of the kernels.
 _PER_EDGE, _SHARED, _POTTS = 0, 1, 2
 
@@ -94,7 +96,8 @@ def _as_float(a, name: str) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
-def _check_problem(unary, edges, pairwise, edge_weight, keep_float32: bool = False):
+def _check_problem(unary, edges, pairwise, edge_weight, keep_float32: bool = False,
+                   check_per_edge: bool = True):
     """Validated ``(unary (N,K) f8, edges (E,2) i8, pairwise (K,K)|(E,K,K) f8, weight (E,) f8)``."""
     U = _as_float(unary, "unary")
     if U.ndim != 2 or U.shape[1] < 1:
@@ -121,8 +124,8 @@ def _check_problem(unary, edges, pairwise, edge_weight, keep_float32: bool = Fal
     P = P if keep_float32 and P.dtype == np.float32 and P.ndim == 3 else _as_float(P, "pairwise")
     if P.shape not in ((K, K), (E, K, K)):
         raise InputError(f"pairwise must have shape (K, K) = ({K}, {K}) or (E, K, K) = ({E}, {K}, {K}), got {P.shape}")
-    if not np.isfinite(P).all():
-        raise InputError("pairwise must be finite (any sign is allowed), got NaN or inf")
+    if (P.ndim == 2 or check_per_edge) and not np.isfinite(P).all():
+        raise InputError(_NONFINITE_PAIRWISE)
     if edge_weight is None:
         w = np.ones(E, dtype=np.float64)
     else:
@@ -300,6 +303,28 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
 
 
 @njit(cache=True)
+def _gather_edges(P, w, se, out):
+    """``out[i] = P[se[i]]``; returns (all finite, sum over i of ``|w[se[i]]|`` times the range of
+    ``P[se[i]]``), in one pass over the (large) per-edge array."""
+    K = P.shape[1]
+    finite = True
+    spread = 0.0
+    for i in range(se.shape[0]):
+        e = se[i]
+        lo, hi = np.inf, -np.inf
+        for a in range(K):
+            for b in range(K):
+                v = P[e, a, b]
+                out[i, a, b] = v
+                if not np.isfinite(v):
+                    finite = False
+                lo = min(lo, v)
+                hi = max(hi, v)
+        spread += abs(w[e]) * (hi - lo)
+    return finite, spread
+
+
+@njit(cache=True)
 def _energy(kind, U, ea, eb, P, Pe, w, labels):
     """Energy of ``labels`` (every live node labelled feasibly, every edge between live nodes)."""
     tot = 0.0
@@ -393,7 +418,8 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     ``pairwise`` in the processing order.
     """
     t0 = time.perf_counter()
-    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight, keep_float32=True)
+    # (A per-edge pairwise array is checked for finiteness while it is copied, below.)
+    U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight, keep_float32=True, check_per_edge=False)
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
         raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
     if not isinstance(tol, (int, float, np.floating, np.integer)) or not np.isfinite(tol) or tol < 0:
@@ -407,44 +433,45 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     A = len(ae)
     init_lab = None if init is None else _check_labels(init, N, K, "init")
 
+    # The internal problem: nodes in processing order, edges sorted by their ends' ranks.
+    perm = _node_order(order, N, ed[ae, 0], ed[ae, 1])
+    rank = np.empty(N, dtype=np.int64)
+    rank[perm] = np.arange(N)
+    ra, rb = rank[ed[ae, 0]], rank[ed[ae, 1]]
+    eo = np.argsort(np.minimum(ra, rb) * N + np.maximum(ra, rb), kind="stable")
+    se = ae[eo]
+    ea, eb = np.ascontiguousarray(ra[eo]), np.ascontiguousarray(rb[eo])
+
     # Pairwise kind: Potts O(K) messages when the shared matrix is c (1 - I) and c w >= 0.
+    Pe = np.zeros((1, 1, 1))
     if P.ndim == 3:
         kind, Pk, wk = _PER_EDGE, np.zeros((1, 1)), w
-        ranges = np.abs(w[ae]) * (P[ae].max(axis=(1, 2)) - P[ae].min(axis=(1, 2))) if A else np.zeros(0)
+        Pe = np.empty((A, K, K), dtype=P.dtype)
+        finite, spread_pw = _gather_edges(P, w, se, Pe)
+        inactive = np.flatnonzero(~active)
+        if not finite or (len(inactive) and not np.isfinite(P[inactive]).all()):
+            raise InputError(_NONFINITE_PAIRWISE)
     else:
         potts, c = _is_potts(P)
         if potts and (c * w >= 0).all():
             kind, Pk, wk = _POTTS, np.zeros((1, 1)), c * w
         else:
             kind, Pk, wk = _SHARED, P, w
-        ranges = np.abs(w[ae]) * (P.max() - P.min())
+        spread_pw = float(np.abs(w[ae]).sum() * (P.max() - P.min()))
     # Infeasible cost: above the spread of any feasible energy, so the LP never profits from it.
-    if live.any():
-        Uf = np.where(feas, U, np.nan)[live]
-        spread = float(np.sum(np.nanmax(Uf, axis=1) - np.nanmin(Uf, axis=1)) + np.sum(ranges))
-        high = float(np.nanmax(np.abs(Uf)))
-    else:
-        spread = high = 0.0
-    Ub = np.where(feas, U, high + 1.0 + 2.0 * spread)
-
-    # The internal problem: nodes in processing order, edges sorted by their ends' ranks.
-    perm = _node_order(order, N, ed[ae, 0], ed[ae, 1])
-    rank = np.empty(N, dtype=np.int64)
-    rank[perm] = np.arange(N)
-    ra, rb = rank[ed[ae, 0]], rank[ed[ae, 1]]
-    eo = np.lexsort((np.maximum(ra, rb), np.minimum(ra, rb)))
-    se = ae[eo]
-    ea, eb = np.ascontiguousarray(ra[eo]), np.ascontiguousarray(rb[eo])
-    Ui = np.ascontiguousarray(Ub[perm])
+    hi_r = np.where(feas, U, -np.inf).max(axis=1)[live]
+    lo_r = np.where(feas, U, np.inf).min(axis=1)[live]
+    spread = float(np.sum(hi_r - lo_r)) + spread_pw
+    high = float(max(np.abs(hi_r).max(initial=0.0), np.abs(lo_r).max(initial=0.0)))
     feas_i = np.ascontiguousarray(feas[perm])
     live_i = np.ascontiguousarray(live[perm])
+    Ui = np.where(feas_i, U[perm], high + 1.0 + 2.0 * spread)
     wi = np.ascontiguousarray(wk[se])
-    Pe = np.ascontiguousarray(P[se]) if kind == _PER_EDGE else np.zeros((1, 1, 1))
 
     # Slots: each edge twice, once at each end, grouped by node (see _pass).
     owner = np.concatenate([ea, eb])
     nbr = np.concatenate([eb, ea])
-    so = np.lexsort((nbr, owner))
+    so = np.argsort(owner * N + nbr, kind="stable")
     inv = np.empty(2 * A, dtype=np.int64)
     inv[so] = np.arange(2 * A)
     twin = np.ascontiguousarray(inv[(so + A) % max(2 * A, 1)])
