@@ -202,6 +202,17 @@ def load_mesh(
 
     V = np.concatenate(verts)
     F = np.concatenate(faces)
+    if ext == ".obj" and texture is None and not missing:
+        named = obj_texture_files(p)
+        if named and not any(_has_image(g) for _, g in parts):
+            # on disk, but the OBJ reader dropped it (trimesh takes no map_Kd options): the same
+            # silent fallback to the base colour as a missing file
+            missing = [f"texture {n!r} named in {m} could not be loaded (map_Kd options such as -s or -bm "
+                       "are not supported; remove them)" for m, n in named]
+            if missing_texture == "error":
+                raise MeshError(f"mesh {p}: {missing[0]}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+            for m in missing:
+                log.warning("mesh %s: %s; those faces get the material's base colour", p, m)
     if texture is not None:
         if not any_uv:
             raise MeshError(f"mesh {p} has no UV coordinates, so a texture image cannot be applied")
@@ -277,22 +288,22 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def missing_obj_textures(path: str | os.PathLike) -> list[str]:
-    """What an OBJ names but lacks: one line per ``mtllib`` file that does not exist and per
-    ``map_Kd`` image (relative to its MTL file) that does not exist. Empty when all is there.
+def _has_image(geom) -> bool:
+    mat = getattr(getattr(geom, "visual", None), "material", None)
+    return mat is not None and (getattr(mat, "image", None) is not None or getattr(mat, "baseColorTexture", None) is not None)
 
-    trimesh drops a missing texture without a word (the part becomes its material's base
-    colour, white for most exporters), which would silently change a synthetic ground truth.
-    """
-    p = Path(path)
-    out: list[str] = []
-    with open(p, "r", errors="replace") as fh:
+
+def _obj_maps(path: Path):
+    """(mtllib name, MTL path or None, [(map_Kd file, found on disk)]) for each mtllib of an OBJ."""
+    with open(path, "r", errors="replace") as fh:
         libs = [a for a in (_obj_statement(line, "mtllib") for line in fh if line.startswith("mtllib")) if a]
+    out = []
     for lib in libs:
-        mtl = p.parent / lib
+        mtl = path.parent / lib
         if not mtl.is_file():
-            out.append(f"its material file {lib!r} is missing")
+            out.append((lib, None, []))
             continue
+        maps = []
         with open(mtl, "r", errors="replace") as fh:
             for line in fh:
                 arg = _obj_statement(line, "map_Kd")
@@ -300,9 +311,31 @@ def missing_obj_textures(path: str | os.PathLike) -> list[str]:
                     continue
                 name = _map_file(arg).replace("\\", "/")
                 # trimesh also finds an image by its bare name beside the MTL or the OBJ
-                here = (mtl.parent / name, p.parent / name, mtl.parent / Path(name).name, p.parent / Path(name).name)
-                if name and not any(c.is_file() for c in here):
-                    out.append(f"texture {name!r} named in {mtl.name} is missing")
+                here = (mtl.parent / name, path.parent / name, mtl.parent / Path(name).name, path.parent / Path(name).name)
+                if name:
+                    maps.append((name, any(c.is_file() for c in here)))
+        out.append((lib, mtl, maps))
+    return out
+
+
+def obj_texture_files(path: str | os.PathLike) -> list[tuple[str, str]]:
+    """``(MTL file name, image name)`` of every ``map_Kd`` image of an OBJ that exists on disk."""
+    return [(mtl.name, n) for _, mtl, maps in _obj_maps(Path(path)) if mtl is not None for n, ok in maps if ok]
+
+
+def missing_obj_textures(path: str | os.PathLike) -> list[str]:
+    """What an OBJ names but lacks: one line per ``mtllib`` file that does not exist and per
+    ``map_Kd`` image (relative to its MTL file) that does not exist. Empty when all is there.
+
+    trimesh drops a missing texture without a word (the part becomes its material's base
+    colour, white for most exporters), which would silently change a synthetic ground truth.
+    """
+    out: list[str] = []
+    for lib, mtl, maps in _obj_maps(Path(path)):
+        if mtl is None:
+            out.append(f"its material file {lib!r} is missing")
+            continue
+        out += [f"texture {n!r} named in {mtl.name} is missing" for n, ok in maps if not ok]
     return out
 
 

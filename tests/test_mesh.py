@@ -79,3 +79,38 @@ def test_fingerprint_changes_with_geometry(spot):
     m2 = replace(spot, vertices=spot.vertices + 1e-3)
     assert spot.fingerprint() != m2.fingerprint()
     assert spot.fingerprint() == replace(spot).fingerprint()
+
+
+def test_missing_obj_textures_are_found_and_refused_unless_warned(tmp_path):
+    from consistentex.mesh import missing_obj_textures
+
+    tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3\n"
+    (tmp_path / "a.obj").write_text("mtllib a.mtl\n" + tri)
+    (tmp_path / "a.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd -s 1 1 1 -bm 0.5 tex dir/my tex.png\n")
+    assert missing_obj_textures(tmp_path / "a.obj") == ["texture 'tex dir/my tex.png' named in a.mtl is missing"]
+    with pytest.raises(MeshError, match="texture 'tex dir/my tex.png' named in a.mtl is missing"):
+        load_mesh(tmp_path / "a.obj")
+    m = load_mesh(tmp_path / "a.obj", missing_texture="warn")
+    assert m.missing_textures == ("texture 'tex dir/my tex.png' named in a.mtl is missing",)
+    (tmp_path / "tex dir").mkdir()
+    from PIL import Image
+
+    Image.fromarray(np.full((4, 4, 3), 90, np.uint8)).save(tmp_path / "tex dir" / "my tex.png")
+    assert missing_obj_textures(tmp_path / "a.obj") == []
+    # on disk, but trimesh's OBJ reader drops images with map_Kd options: refused the same way
+    with pytest.raises(MeshError, match=r"texture 'tex dir/my tex.png' named in a.mtl could not be loaded \(map_Kd options"):
+        load_mesh(tmp_path / "a.obj")
+    (tmp_path / "a.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd tex dir/my tex.png\n")
+    m = load_mesh(tmp_path / "a.obj")
+    assert m.has_texture and m.textures[0].shape == (4, 4, 3) and not m.missing_textures
+    (tmp_path / "b.obj").write_text("mtllib gone.mtl\n" + tri)
+    assert missing_obj_textures(tmp_path / "b.obj") == ["its material file 'gone.mtl' is missing"]
+
+
+def test_directory_and_empty_files_say_so(tmp_path):
+    (tmp_path / "d.obj").mkdir()
+    with pytest.raises(MeshError, match="is a directory; expected a mesh file"):
+        load_mesh(tmp_path / "d.obj")
+    (tmp_path / "e.glb").write_bytes(b"")
+    with pytest.raises(MeshError, match=r"is empty \(0 bytes\)"):
+        load_mesh(tmp_path / "e.glb")
