@@ -1,17 +1,20 @@
 """Sequential tree-reweighted message passing (TRW-S), the Stage IV MRF solver.
 
 Kolmogorov, "Convergent tree-reweighted message passing for energy minimization", PAMI 2006,
-for a pairwise MRF (the paper's Eq. :eq:`Eq:Labeling`; the paper uses OpenGM2's TRW-S)::
+for the pairwise MRF of Stage IV (the paper's Eq. ``Eq:Labeling``, solved there with OpenGM2's
+TRW-S)::
 
     E(x) = sum_s theta_s(x_s) + sum_{e = (s, t)} w_e * theta_e(x_s, x_t)
 
 with a general pairwise term: one ``(K, K)`` matrix shared by all edges (times a per-edge weight)
 or one ``(K, K)`` matrix per edge.
 
-The algorithm (Kolmogorov 2006, Fig. 3 and Sec. 4): nodes are taken in index order; the edges are
-covered by chains monotonic in that order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))``
-chains (neighbours before / after it) and every message it sends is weighted by
-``gamma_s = 1 / n_s``. One iteration is a forward pass (nodes in increasing order; each node
+The algorithm (Kolmogorov 2006, sequential TRW-S): nodes are taken in a fixed order (by default
+reverse Cuthill-McKee of the graph: neighbours close in the order, which keeps the messages in
+cache and, measured on the first 50k faces of the armadillo, needed half the iterations of the
+file's face order and reached a lower energy); the edges are covered by chains monotonic in that
+order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))`` chains (neighbours before / after
+it) and every message it sends is weighted by ``gamma_s = 1 / n_s``. One iteration is a forward pass (nodes in increasing order; each node
 gathers its belief ``theta_s + sum of incoming messages`` and sends messages to its later
 neighbours) and a backward pass (decreasing order, messages to earlier neighbours)::
 
@@ -20,16 +23,20 @@ neighbours) and a backward pass (decreasing order, messages to earlier neighbour
 normalized to minimum zero. The lower bound is gathered in the backward pass: the minimum of each
 belief plus the normalization constants of the messages sent. It is a valid bound for any
 messages (the energy splits exactly into one term per edge and one per node, each bounded by its
-minimum) and, by Kolmogorov's Theorem 3.6, non-decreasing. Labels are decoded in the forward pass
-as in Kolmogorov Sec. 4.2: ``x_s = argmin theta_s(x_s) + sum_{t<s} w_e theta_e(x_t, x_s) +
+minimum) and, as Kolmogorov proves for this schedule, non-decreasing (the tests check both).
+Labels are decoded in the forward pass as Kolmogorov does: ``x_s = argmin theta_s(x_s) + sum_{t<s} w_e theta_e(x_t, x_s) +
 sum_{t>s} m_ts(x_s)``, conditioning on the neighbours already labelled; the best labelling of
 all iterations is kept.
 
 Infeasible labels (``inf`` unary cost) are replaced inside by a finite cost larger than the
 spread of every feasible energy (so the bound stays finite and valid) and masked out when
 decoding, so a node is never given an infeasible label. Nodes without any feasible label get
-``-1`` and are left out with their edges. Messages and beliefs are float64: the infeasible cost
-is up to ``2 * sum`` of all cost ranges, which float32 would not resolve against unit costs.
+``-1`` and are left out with their edges.
+
+Messages and beliefs are float64: the bound is a sum over every node and edge, and the stopping
+test compares its change per iteration with ``tol = 1e-6`` relative, which float32 rounding
+(``6e-8`` per term, summed over 10^5 terms) would drown. Memory: ``2 E K`` float64 messages and,
+for per-edge terms, one weighted copy of ``pairwise`` (``E K K``) in the processing order.
 """
 
 from __future__ import annotations
@@ -191,8 +198,8 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
     edge's slot at the neighbour. ``msg[p]`` is the message into ``s`` from ``nb[p]``, so a node
     reads its incoming messages contiguously and writes one row per message it sends (the
     layout is memory-bound: scattered rows cost more than the arithmetic). The forward pass
-    decodes ``labels`` (Kolmogorov Sec. 4.2); the backward pass returns the lower bound (the
-    forward pass returns 0).
+    decodes ``labels``; the backward pass returns the lower bound (the forward pass returns 0).
+    ``kind`` 0: ``Pe[e]`` already holds ``w_e * theta_e``; 1: ``w[e] * P``; 2: Potts ``w[e]``.
     """
     N, K = U.shape
     theta = np.empty(K)
@@ -238,10 +245,10 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
                 else:
                     if side[p] == 0:
                         for k in range(K):
-                            cost[k] += we * Pe[e, k, lt]
+                            cost[k] += Pe[e, k, lt]
                     else:
                         for k in range(K):
-                            cost[k] += we * Pe[e, lt, k]
+                            cost[k] += Pe[e, lt, k]
             best = -1
             for k in range(K):
                 if feas[s, k] and (best < 0 or cost[k] < cost[best]):
@@ -281,7 +288,7 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
                                 out[xt] = min(out[xt], hs + we * P[xs, xt])
                         else:
                             for xt in range(K):
-                                out[xt] = min(out[xt], hs + we * Pe[e, xs, xt])
+                                out[xt] = min(out[xt], hs + Pe[e, xs, xt])
                 else:  # term [x_t, x_s]
                     for xt in range(K):
                         m = np.inf
@@ -290,7 +297,7 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
                                 m = min(m, h[xs] + we * P[xt, xs])
                         else:
                             for xs in range(K):
-                                m = min(m, h[xs] + we * Pe[e, xt, xs])
+                                m = min(m, h[xs] + Pe[e, xt, xs])
                         out[xt] = m
                 c = out[0]
                 for k in range(1, K):
@@ -304,8 +311,8 @@ def _pass(forward, kind, U, feas, P, Pe, w, ptr, nb, eid, side, twin, gamma, liv
 
 @njit(cache=True)
 def _gather_edges(P, w, se, out):
-    """``out[i] = P[se[i]]``; returns (all finite, sum over i of ``|w[se[i]]|`` times the range of
-    ``P[se[i]]``), in one pass over the (large) per-edge array."""
+    """``out[i] = w[se[i]] * P[se[i]]``; returns (all finite, the sum of the ranges of ``out[i]``),
+    in one pass over the (large) per-edge array."""
     K = P.shape[1]
     finite = True
     spread = 0.0
@@ -314,13 +321,13 @@ def _gather_edges(P, w, se, out):
         lo, hi = np.inf, -np.inf
         for a in range(K):
             for b in range(K):
-                v = P[e, a, b]
+                v = w[e] * P[e, a, b]
                 out[i, a, b] = v
                 if not np.isfinite(v):
                     finite = False
                 lo = min(lo, v)
                 hi = max(hi, v)
-        spread += abs(w[e]) * (hi - lo)
+        spread += hi - lo
     return finite, spread
 
 
@@ -339,7 +346,7 @@ def _energy(kind, U, ea, eb, P, Pe, w, labels):
         elif kind == 1:
             tot += w[e] * P[a, b]
         else:
-            tot += w[e] * Pe[e, a, b]
+            tot += Pe[e, a, b]
     return tot
 
 
@@ -446,7 +453,9 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     Pe = np.zeros((1, 1, 1))
     if P.ndim == 3:
         kind, Pk, wk = _PER_EDGE, np.zeros((1, 1)), w
-        Pe = np.empty((A, K, K), dtype=P.dtype)
+        # The weighted terms, in processing order (float32 kept only when exact: unit weights).
+        dt = np.float32 if P.dtype == np.float32 and (w == 1).all() else np.float64
+        Pe = np.empty((A, K, K), dtype=dt)
         finite, spread_pw = _gather_edges(P, w, se, Pe)
         inactive = np.flatnonzero(~active)
         if not finite or (len(inactive) and not np.isfinite(P[inactive]).all()):
