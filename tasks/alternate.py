@@ -77,8 +77,11 @@ def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
     pairs = as_index(s.read(g, "pairs")).reshape(-1, 2)
     for p, (i, j) in enumerate(pairs):
         a, b = pos[int(i)], pos[int(j)]
-        flows[(a, b)] = PairFlow(*(np.asarray(s.read(g, k, p)) for k in ("f_ij", "f_ji", "mask_i", "mask_j")),
-                                 float(s.read(g, "seconds", p)))
+        f_ij, f_ji, m_i, m_j = (np.asarray(s.read(g, k, p)) for k in ("f_ij", "f_ji", "mask_i", "mask_j"))
+        secs = float(s.read(g, "seconds", p))
+        # keys are (a, b) with a < b in selection order: swap the two directions when needed
+        flows[(a, b) if a < b else (b, a)] = (PairFlow(f_ij, f_ji, m_i, m_j, secs) if a < b
+                                              else PairFlow(f_ji, f_ij, m_j, m_i, secs))
     fg = focus_stage(t)
     if s.has(fg, "pairs"):
         for p, (i, j) in enumerate(as_index(s.read(fg, "pairs")).reshape(-1, 2)):

@@ -118,7 +118,7 @@ def views_task(store_path: str, upstream: str) -> str:
         gt = ground_truth(ctx.mesh, ctx.texture, seed=cfg.seed)
         sv = synthesize_views(gt, ctx.cameras(), gb, perturb)
         arrays = {"images": sv.images, "masks": sv.masks, "clean": sv.clean}
-        attrs.update(source="synthetic", ground_truth=gt.kind, perturbation=json.loads(json.dumps(sv.record(), default=str)))
+        attrs.update(source="synthetic", ground_truth=gt.kind, ground_truth_description=gt.description, perturbation=json.loads(json.dumps(sv.record(), default=str)))
     ctx.store.write_stage("views", arrays, h, upstream, attrs, per_view=True)
     # The candidates in nerfstudio's format, to edit in other tools and bring back with --views.
     from consistentex.views_io import save_transforms
