@@ -118,6 +118,13 @@ class ColorConfig(BaseModel):
         description="Weight of each overlap sample: 1 / (1 + (|grad I_i(p)|^2 + |grad I_j(g(p))|^2) / edge_gradient^2), gradients in "
                     "working-colour units per pixel (RMS over channels): samples on edges, where any misregistration shows, weigh "
                     "less. None: all samples weigh 1 (the paper's plain sum).")
+    restore_global: bool = Field(
+        True,
+        description="After the QP, apply one per-channel gain and offset, shared by all views, that maps the adjusted "
+                    "foregrounds back onto the input ones in the least-squares sense. Consistency fixes the colours only "
+                    "up to such a shared map, and the paper's model can only compress (gain 1 - c0 - c1 <= 1), so the QP's "
+                    "consensus drifts darker and flatter than the views; a shared map keeps the views' mutual agreement "
+                    "(measured on spot, all perturbations: per-view PSNR to the clean views 19.9 -> 20.9 dB).")
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
     tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
 
@@ -162,6 +169,9 @@ class ColorResult:
         Whether the solver met ``tol`` before ``max_iter``.
     seconds : dict
         Wall time of ``setup`` (pairs, correspondences, samples), ``solve`` and ``apply``, and ``total``.
+    global_affine : (3, 2) float64
+        The shared per-channel ``(gain, offset)`` (offset in working-colour units) applied after the
+        controls (``ColorConfig.restore_global``; ``(1, 0)`` when off).
     """
 
     images: np.ndarray
@@ -178,6 +188,7 @@ class ColorResult:
     iterations: int
     converged: bool
     seconds: dict = field(default_factory=dict)
+    global_affine: np.ndarray = field(default_factory=lambda: np.array([[1.0, 0.0]] * 3))
 
 
 # --------------------------------------------------------------------------------------------
@@ -641,7 +652,7 @@ def color_objective(prob: ColorProblem, c0: np.ndarray, c1: np.ndarray, config: 
 
 
 def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray,
-                         config: ColorConfig | None = None) -> np.ndarray:
+                         config: ColorConfig | None = None, global_affine: np.ndarray | None = None) -> np.ndarray:
     """Apply colour controls: ``Î = B c1 + I B (1 - c0 - c1)`` on the foreground of every view.
 
     Parameters
@@ -650,6 +661,9 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
     masks : (n, H, W) bool, the pixels to adjust (the others are returned unchanged)
     c0, c1 : (n, 3, L, L) float, control weights, ``L = config.L``
     config : ColorConfig or None; uses ``L`` and ``color_space``
+    global_affine : (3, 2) float or None
+        Per-channel ``(gain, offset)`` applied after the controls, in working-colour units
+        (``ColorResult.global_affine``); None: none.
 
     Returns
     -------
@@ -681,7 +695,25 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
         f1 = np.stack([by @ cs[1][v, c] @ bx.T for c in range(3)], axis=-1)
         I = _to_work(images[v], config.color_space)
         adj = f1 + I * (1.0 - f0 - f1)
+        if global_affine is not None:
+            ga = np.asarray(global_affine, dtype=np.float64).reshape(3, 2)
+            adj = np.clip(adj * ga[:, 0] + ga[:, 1], 0.0, 1.0)
         out[v][masks[v]] = _to_u8(adj[masks[v]], config.color_space)
+    return out
+
+
+def shared_affine(adjusted: np.ndarray, original: np.ndarray, masks: np.ndarray, space: str) -> np.ndarray:
+    """(3, 2) per-channel ``(gain, offset)``, one for all views, minimizing
+    ``sum |gain * adjusted + offset - original|^2`` over the foreground pixels of every view
+    (working-colour units)."""
+    a = _to_work(adjusted[masks], space).reshape(-1, 3)
+    o = _to_work(original[masks], space).reshape(-1, 3)
+    out = np.array([[1.0, 0.0]] * 3)
+    for c in range(3):
+        va = a[:, c].var()
+        if a.shape[0] > 1 and va > 1e-12:
+            gain = float(np.mean((a[:, c] - a[:, c].mean()) * (o[:, c] - o[:, c].mean())) / va)
+            out[c] = (gain, float(o[:, c].mean() - gain * a[:, c].mean()))
     return out
 
 
@@ -729,6 +761,10 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     images = np.asarray(images)
     fg = gb.mask if masks is None else (gb.mask & np.asarray(masks))
     out = apply_color_controls(images, fg, c0, c1, config)
+    affine = np.array([[1.0, 0.0]] * 3)
+    if config.restore_global:
+        affine = shared_affine(out, images, fg, config.color_space)
+        out = apply_color_controls(images, fg, c0, c1, config, global_affine=affine)
     t3 = time.perf_counter()
     return ColorResult(
         images=out, c0=c0, c1=c1, active=prob.active,
@@ -736,4 +772,5 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
         objective_before=info["objective_before"], objective_after=info["objective_after"],
         pairs=list(prob.pairs), samples=prob.n_samples, stride=prob.stride,
         iterations=info["iterations"], converged=info["converged"],
-        seconds={"setup": t1 - t0, "solve": t2 - t1, "apply": t3 - t2, "total": time.perf_counter() - t0})
+        seconds={"setup": t1 - t0, "solve": t2 - t1, "apply": t3 - t2, "total": time.perf_counter() - t0},
+        global_affine=affine)

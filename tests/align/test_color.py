@@ -218,7 +218,8 @@ def test_background_untouched_and_constraints(ring, relit):
     assert inactive.any() and (res.c0[inactive] == 0).all() and (res.c1[inactive] == 0).all()
     np.testing.assert_array_equal(res.active, active_controls(fg, L))
     # reapplying the stored controls gives the same images
-    np.testing.assert_array_equal(apply_color_controls(relit, fg, res.c0, res.c1, ColorConfig()), res.images)
+    np.testing.assert_array_equal(apply_color_controls(relit, fg, res.c0, res.c1, ColorConfig(),
+                                                       global_affine=res.global_affine), res.images)
     assert res.residual_after < res.residual_before
     assert all(isinstance(p, tuple) and p[0] != p[1] for p in res.pairs) and set(res.seconds) >= {"setup", "solve", "total"}
 
@@ -321,3 +322,37 @@ def test_config_fields_documented():
     for name, f in ColorConfig.model_fields.items():
         assert f.description, name
     assert ColorConfig().L == 20
+
+
+def test_shared_affine_is_the_least_squares_map_and_keeps_agreement():
+    """restore_global: one per-channel (gain, offset) for all views, the least-squares fit of the
+    adjusted foregrounds onto the input ones (np.polyfit as the reference)."""
+    from consistentex.align.color import shared_affine
+
+    rng = np.random.default_rng(3)
+    orig = rng.integers(0, 256, size=(3, 20, 20, 3), dtype=np.uint8)
+    masks = rng.random((3, 20, 20)) < 0.6
+    adj = np.clip(orig * 0.8 + 20 + rng.normal(0, 3, orig.shape), 0, 255).astype(np.uint8)
+    ga = shared_affine(adj, orig, masks, "srgb")
+    for c in range(3):
+        want = np.polyfit(adj[masks][:, c] / 255.0, orig[masks][:, c] / 255.0, 1)
+        np.testing.assert_allclose(ga[c], want, atol=1e-9)
+    assert 1.15 < ga[0, 0] < 1.3  # undoes the 0.8 compression
+
+
+def test_restore_global_undoes_the_shared_compression(ring, relit):
+    mesh, cams, gb, clean = ring
+    off = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(restore_global=False))
+    on = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(restore_global=True))
+    fg = gb.mask
+
+    def rmse(x):
+        return float(np.sqrt(((x[fg].astype(float) - clean[fg].astype(float)) ** 2).mean()))
+
+    # without the shared map the consensus is darker and flatter than the clean views: further
+    # from them than the input (measured here: 23.4 against 19.1); with it, closer than both
+    assert rmse(on.images) < min(rmse(off.images), rmse(relit))
+    np.testing.assert_array_equal(on.images[~fg], relit[~fg])
+    assert on.residual_after < 0.6 * on.residual_before
+    assert on.global_affine.shape == (3, 2) and np.all(on.global_affine[:, 0] > 1.0)  # undoes a compression
+    assert np.allclose(off.global_affine, [[1, 0]] * 3)
