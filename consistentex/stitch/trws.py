@@ -14,9 +14,10 @@ reverse Cuthill-McKee of the graph: neighbours close in the order, which keeps t
 cache and, measured on the first 50k faces of the armadillo, needed half the iterations of the
 file's face order and reached a lower energy); the edges are covered by chains monotonic in that
 order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))`` chains (neighbours before / after
-it) and every message it sends is weighted by ``gamma_s = 1 / n_s``. One iteration is a forward pass (nodes in increasing order; each node
-gathers its belief ``theta_s + sum of incoming messages`` and sends messages to its later
-neighbours) and a backward pass (decreasing order, messages to earlier neighbours)::
+it) and every message it sends is weighted by ``gamma_s = 1 / n_s``. One iteration is a forward
+pass (nodes in increasing order; each node gathers its belief ``theta_s + sum of incoming
+messages`` and sends messages to its later neighbours) and a backward pass (decreasing order,
+messages to earlier neighbours)::
 
     m_st(x_t) = min_{x_s} gamma_s * belief_s(x_s) - m_ts(x_s) + w_e * theta_e(x_s, x_t)
 
@@ -24,9 +25,9 @@ normalized to minimum zero. The lower bound is gathered in the backward pass: th
 belief plus the normalization constants of the messages sent. It is a valid bound for any
 messages (the energy splits exactly into one term per edge and one per node, each bounded by its
 minimum) and, as Kolmogorov proves for this schedule, non-decreasing (the tests check both).
-Labels are decoded in the forward pass as Kolmogorov does: ``x_s = argmin theta_s(x_s) + sum_{t<s} w_e theta_e(x_t, x_s) +
-sum_{t>s} m_ts(x_s)``, conditioning on the neighbours already labelled; the best labelling of
-all iterations is kept.
+Labels are decoded in the forward pass as Kolmogorov does,
+``x_s = argmin theta_s(x_s) + sum_{t<s} w_e theta_e(x_t, x_s) + sum_{t>s} m_ts(x_s)``,
+conditioning on the neighbours already labelled; the best labelling of all iterations is kept.
 
 Infeasible labels (``inf`` unary cost) are replaced inside by a finite cost larger than the
 spread of every feasible energy (so the bound stays finite and valid) and masked out when
@@ -363,8 +364,8 @@ def _is_potts(P: np.ndarray) -> tuple[bool, float]:
 
 def _node_order(order, N: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Processing order of the nodes: ``perm[r]`` is the ``r``-th node."""
-    if isinstance(order, str) and order == "index":
-        return np.arange(N)
+    if isinstance(order, str) and (order == "index" or (order == "rcm" and len(a) == 0)):
+        return np.arange(N)  # (without edges the order does not matter)
     if isinstance(order, str) and order == "rcm":
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import reverse_cuthill_mckee
@@ -376,7 +377,8 @@ def _node_order(order, N: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     perm = np.asarray(order)
     if (perm.shape != (N,) or not np.issubdtype(perm.dtype, np.integer)
             or not np.array_equal(np.sort(perm), np.arange(N))):
-        raise InputError(f"order must be a permutation of range({N}), got an array of shape {perm.shape} dtype {perm.dtype}")
+        raise InputError(f"order must be a permutation of range({N}), "
+                         f"got an array of shape {perm.shape} dtype {perm.dtype}")
     return perm.astype(np.int64)
 
 
@@ -520,7 +522,8 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
         for it in range(1, max_iterations + 1):
             _pass(True, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels)
             e_it = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, labels))
-            b_it = float(_pass(False, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels))
+            b_it = float(_pass(False, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i,
+                               msg, labels))
             energies.append(e_it)
             bounds.append(b_it)
             if e_it < best_e:

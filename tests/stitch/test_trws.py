@@ -299,6 +299,14 @@ def test_stopping_and_trivial_cases():
     # A single label.
     r = trws(U[:, :1], grid(3, 3), np.zeros((1, 1)))
     assert (r.labels == 0).all() and r.energy == pytest.approx(U[:, 0].sum())
+    # No nodes.
+    r = trws(np.zeros((0, 3)), np.zeros((0, 2), int), np.zeros((3, 3)))
+    assert r.labels.shape == (0,) and r.energy == 0.0
+    # Repeated and antiparallel edges are separate terms (brute force agrees).
+    ed = np.array([[0, 1], [1, 0], [0, 1], [1, 2]])
+    P = rng.normal(size=(4, 3, 3))
+    r = trws(U[:3], ed, P, max_iterations=200)
+    assert r.energy == pytest.approx(brute_force(U[:3], ed, P)[0], abs=1e-9)
 
 
 def test_orders_and_float32():
@@ -347,6 +355,9 @@ def test_mrf_energy_by_hand():
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.zeros((2, 2, 2))), {}),                   # pairwise E
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.array([[0, np.nan], [1, 0]])), {}),      # NaN pairwise
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.array([[0, np.inf], [1, 0]])), {}),      # inf pairwise
+    ((np.zeros((3, 2)), np.array([[0, 1]]), np.full((1, 2, 2), np.nan)), {}),           # NaN per edge
+    ((np.array([[0.0, 0], [np.inf, np.inf], [0, 0]]), np.array([[0, 2], [0, 1]]),
+      np.stack([np.zeros((2, 2)), np.full((2, 2), np.inf)])), {}),                       # inf, dead edge
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.zeros((2, 2))), {"edge_weight": np.ones(2)}),
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.zeros((2, 2))), {"edge_weight": np.array([np.nan])}),
     ((np.zeros((3, 2)), np.array([[0, 1]]), np.zeros((2, 2))), {"max_iterations": 0}),
