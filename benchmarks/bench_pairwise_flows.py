@@ -180,7 +180,7 @@ def main() -> None:
     from consistentex.flows.align import pairwise_flows
     from consistentex.tasks.context import RunContext
     from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
-    from consistentex.tasks.runtime import ensure_prefect_server, warm_worker, worker_env
+    from consistentex.flows.runtime import ensure_prefect_server, warm_worker, worker_env
     from consistentex.tasks.stages import load_gbuffers
 
     tmp = tempfile.TemporaryDirectory(prefix="bench-pairs-")
@@ -210,7 +210,7 @@ def main() -> None:
 
     rounds, t_next = [], 1
     with ensure_prefect_server() as url:
-        from consistentex.tasks.runtime import ensure_prefect_server as eps
+        from consistentex.flows.runtime import ensure_prefect_server as eps
 
         timings["prefect_server_start_s"] = round(eps.last_start_seconds or 0.0, 3)
         t0 = time.perf_counter()

@@ -14,7 +14,7 @@ from consistentex.tasks.flows_pairs import (
     pair_flow_task,
     prepare_pairs_task,
 )
-from consistentex.tasks.runtime import dask_task_runner, ensure_prefect_server
+from consistentex.flows.runtime import dask_task_runner, ensure_prefect_server
 
 
 def pairs_on_runner(store_path: str, t: int, progress: bool) -> str:

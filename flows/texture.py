@@ -116,7 +116,7 @@ def run_texture_mesh(mesh: str, out: str, views: str | None = None, texture: str
     workers and no ``PREFECT_API_URL`` is configured."""
     from contextlib import nullcontext
 
-    from consistentex.tasks.runtime import ensure_prefect_server
+    from consistentex.flows.runtime import ensure_prefect_server
 
     cfg = RunConfig.model_validate(config or {})
     dask = cfg.method == "full" and cfg.alternation.align and needs_server(cfg)

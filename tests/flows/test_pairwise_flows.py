@@ -139,7 +139,7 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
 
 def test_warm_worker_caches_the_runs_mesh(store):
     from consistentex.tasks.context import RunContext, _cached_mesh
-    from consistentex.tasks.runtime import warm_worker
+    from consistentex.flows.runtime import warm_worker
 
     _cached_mesh.cache_clear()
     done = warm_worker(store)
@@ -151,7 +151,7 @@ def test_warm_worker_caches_the_runs_mesh(store):
 
 @task(cache_policy=NO_CACHE)
 def _probe(k: int) -> dict:
-    from consistentex.tasks.runtime import worker_report
+    from consistentex.flows.runtime import worker_report
 
     return worker_report()
 
@@ -167,7 +167,7 @@ def test_workers_get_one_thread_and_the_harness_api():
     the same env through its nannies."""
     from distributed import LocalCluster
 
-    from consistentex.tasks.runtime import current_api_url, dask_task_runner
+    from consistentex.flows.runtime import current_api_url, dask_task_runner
 
     url = current_api_url()
     assert url and url.startswith("http://")  # the harness's server

@@ -1,4 +1,4 @@
-"""The loopback Prefect server and worker set-up of consistentex.tasks.runtime (no test harness)."""
+"""The loopback Prefect server and worker set-up of consistentex.flows.runtime."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import urllib.request
 
 import pytest
 
-from consistentex.tasks import runtime
+from consistentex.flows import runtime
 
 
 def test_small_ca_file_is_a_valid_trust_store(tmp_path):
