@@ -18,6 +18,9 @@ label is infeasible, +inf; a face seeing none gets its best view feasible), data
   the same terms rounded to float32 (``per_edge_f32``: half the memory traffic; kept as float32
   inside, sums in float64).
 
+The node order (TRW-S's chains) is the default reverse Cuthill-McKee; the file's face order
+(``order="index"``) is run once on the 50k patch for comparison.
+
 Timing: CPU seconds (``time.process_time``, robust to other processes on this shared 2-core
 machine) and wall seconds of ``trws`` per call, best and median of ``--repeats`` (JIT excluded:
 one warm-up call first). The JIT cost is measured in fresh subprocesses: compile with an empty
@@ -144,7 +147,7 @@ def main() -> None:
     print("JIT ...")
     jit = jit_cost()
     print(f"  compile {jit['compile_s']} s, cached load {jit['cached_load_s']} s")
-    rows = []
+    rows, orders = [], []
     for size in sizes:
         V, F = load_patch(size)
         pairs, D, Pe = instance(V, F)
@@ -181,6 +184,15 @@ def main() -> None:
                                           "rel_gap_to_trws_bound": (e_ae - r.lower_bound) / abs(e_ae)}
                 row["trws_energy_over_alpha_expansion"] = r.energy / e_ae
             rows.append(row)
+        if size == sizes[0]:
+            # The node order: the file's face order (BFS-sorted patch: face indices) vs the default RCM.
+            for term in ("potts", "per_edge"):
+                P = potts if term == "potts" else Pe
+                r, t = timed_calls(lambda: trws(D, pairs, P, order="index"), 1)
+                orders.append({"graph": name, "pairwise": term, "order": "index", **t, "iterations": r.iterations,
+                               "stop": r.stop_reason, "energy": r.energy, "lower_bound": r.lower_bound})
+                print(f"  order=index {term}: {r.iterations} it, {t['cpu_s_best']} s cpu, energy {r.energy:.2f}, "
+                      f"bound {r.lower_bound:.2f}")
     import platform
 
     print()
@@ -202,7 +214,7 @@ def main() -> None:
         "note": ("shared 2-core machine with other jobs running: wall and CPU seconds are noisy (CPU "
                  "seconds less so); compare TRW-S with alpha-expansion within one run"),
         "platform": platform.processor() or platform.machine(),
-        "jit": jit, "rows": rows})
+        "jit": jit, "rows": rows, "node_order_index": orders})
 
 
 if __name__ == "__main__":

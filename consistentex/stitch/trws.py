@@ -11,9 +11,9 @@ or one ``(K, K)`` matrix per edge.
 
 The algorithm (Kolmogorov 2006, sequential TRW-S): nodes are taken in a fixed order (by default
 reverse Cuthill-McKee of the graph: neighbours close in the order, which keeps the messages in
-cache and, measured on the first 50k faces of the armadillo, needed half the iterations of the
-file's face order and reached a lower energy); the edges are covered by chains monotonic in that
-order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))`` chains (neighbours before / after
+cache; on a 50k-face armadillo patch, benchmarks/bench_trws.py, it took 59 instead of 73
+iterations (Potts) and 26 instead of 37 (per-edge terms) of the file's face order, at under half
+the CPU time per iteration); the edges are covered by chains monotonic in that order, so node ``s`` lies on ``n_s = max(n_in(s), n_out(s))`` chains (neighbours before / after
 it) and every message it sends is weighted by ``gamma_s = 1 / n_s``. One iteration is a forward
 pass (nodes in increasing order; each node gathers its belief ``theta_s + sum of incoming
 messages`` and sends messages to its later neighbours) and a backward pass (decreasing order,
