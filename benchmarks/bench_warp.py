@@ -1,10 +1,12 @@
 """Benchmark: Stage III c, joint FFD warp. Recovery of known drifts, and speed at 10 views x 512 px.
 
-Usage: ``python benchmarks/bench_warp.py [--size 256] [--views 8] [--quick] [--no-timing]``
+Usage: ``python benchmarks/bench_warp.py [--size 192] [--views 8] [--quick] [--no-timing]``
 
 Recovery. spot (own texture), duck (own texture) and mug (nearly flat texture), ``--views``
 cameras on one ring (elevation 10 degrees) at ``--size`` px, clean renders drifted with
-``perturb.drift_fields`` only (``drift_px`` 2 and 4, seeds 0 and 1, every view drifted). Flows
+``perturb.drift_fields`` only (``drift_px`` 2 and 4, seeds 0 and 1, every view drifted), and one
+case per mesh with the pipeline's illumination fields on top (drift 3 px, severity 0.25: SIFT
+Flow's flat-region failures, where the confidence matters). Flows
 from ``pair_flow`` (SIFT Flow, what the pipeline uses) and, as a control, the exact ones of
 ``drift_residual``; each warped with confidence "none" and "both". Reported:
 
@@ -115,15 +117,20 @@ def rel_epe(res, mesh, gb, cams, true_flows, L: int, corr: dict) -> tuple[float,
     return s0 / max(cnt, 1), s1 / max(cnt, 1)
 
 
-def run_case(name, mesh, cams, gb, drift_px, seed, sift_cache, args) -> list[dict]:
+def run_case(name, mesh, cams, gb, drift_px, seed, illumination=0.0) -> list[dict]:
     from consistentex.align.pairs import overlapping_pairs, pair_flow
     from consistentex.align.warp import WarpConfig, align_views
-    from consistentex.perturb import PerturbConfig, apply_drift, drift_fields
+    from consistentex.perturb import PerturbConfig, apply_drift, apply_illumination, drift_fields, illumination_fields
     from scipy import ndimage
 
-    drift, _ = drift_fields(gb.mask, PerturbConfig(drift_px=drift_px, seed=seed))
+    pc = PerturbConfig(drift_px=drift_px, seed=seed, illumination_severity=illumination)
+    drift, _ = drift_fields(gb.mask, pc)
     clean = gb.albedo
     images = np.stack([apply_drift(clean[k], drift[k], gb.mask[k]) for k in range(gb.n_views)])
+    if illumination > 0:  # the pipeline's smooth light fields: SIFT Flow gets worse on flat regions
+        gain, offset, _ = illumination_fields(gb.mask, pc)
+        lit = [apply_illumination(images[k].astype(np.float32) / 255.0, gain[k], offset[k]) for k in range(gb.n_views)]
+        images = np.stack([np.clip(np.rint(v * 255.0), 0, 255).astype(np.uint8) for v in lit])
     pairs = overlapping_pairs(mesh, gb, cams)
     t0 = time.perf_counter()
     truth = exact_flows(mesh, gb, cams, drift, pairs)
@@ -133,14 +140,15 @@ def run_case(name, mesh, cams, gb, drift_px, seed, sift_cache, args) -> list[dic
     inner = np.stack([ndimage.binary_erosion(m, iterations=2) for m in gb.mask])
     true_disp = np.stack([inverse_drift(d) for d in drift])
     rows, corr = [], {}
-    rmse0 = float(np.sqrt(((images.astype(float) - clean) ** 2)[inner].mean()))
+    rmse0 = float(np.sqrt(((images.astype(float) - clean) ** 2)[inner].mean()))  # with illumination: vs clean lit
     abs0 = float(np.hypot(*true_disp[inner].T).mean())
     for flows_name, flows in (("sift", sift), ("exact", truth)):
         for conf in ("none", "both"):
             cfg = WarpConfig(confidence=conf)
             res = align_views(mesh, gb, cams, images, flows=flows, config=cfg)
             before, after = rel_epe(res, mesh, gb, cams, truth, cfg.L, corr)
-            row = {"mesh": name, "drift_px": drift_px, "seed": seed, "flows": flows_name, "confidence": conf,
+            row = {"mesh": name, "drift_px": drift_px, "seed": seed, "illumination": illumination,
+                   "flows": flows_name, "confidence": conf,
                    "pairs": len(pairs), "rel_epe_before": round(before, 3), "rel_epe_after": round(after, 3),
                    "abs_epe_before": round(abs0, 3),
                    "abs_epe_after": round(float(np.hypot(*(res.displacement - true_disp)[inner].T).mean()), 3),
@@ -151,7 +159,7 @@ def run_case(name, mesh, cams, gb, drift_px, seed, sift_cache, args) -> list[dic
                    "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
                    "flow_seconds": round((t2 - t1) if flows_name == "sift" else (t1 - t0), 1)}
             rows.append(row)
-            print(f"  {name:5s} drift {drift_px:.0f} seed {seed} {flows_name:5s} conf {conf:4s}: rel EPE "
+            print(f"  {name:5s} drift {drift_px:.0f} seed {seed} illum {illumination:.2f} {flows_name:5s} conf {conf:4s}: rel EPE "
                   f"{row['rel_epe_before']:.2f} -> {row['rel_epe_after']:.2f} px, abs EPE {row['abs_epe_before']:.2f} -> "
                   f"{row['abs_epe_after']:.2f} px, RMSE {row['rmse_before']:.2f} -> {row['rmse_after']:.2f}, "
                   f"{res.iterations} GN it, {res.seconds['total']:.1f} s", flush=True)
@@ -213,7 +221,7 @@ def timing(size: int, n_views: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--size", type=int, default=192)
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--quick", action="store_true", help="one seed, one severity")
     ap.add_argument("--no-timing", action="store_true")
@@ -227,22 +235,25 @@ def main() -> None:
         scenes[name] = scene(name, args.size, args.views)
         for sev in severities:
             for seed in seeds:
-                rows.append(run_case(name, *scenes[name], sev, seed, {}, args))
+                rows.append(run_case(name, *scenes[name], sev, seed))
+        rows.append(run_case(name, *scenes[name], 3.0, 0, illumination=0.25))
     rows = [r for rs in rows for r in rs]
     print("mu scan (spot, exact flows, drift 3 px):")
     mus = mu_scan(*scenes["spot"])
     summary = {}
-    for name in CASES:
-        for fl in ("sift", "exact"):
-            for conf in ("none", "both"):
-                sel = [r for r in rows if r["mesh"] == name and r["flows"] == fl and r["confidence"] == conf]
-                summary[f"{name}/{fl}/{conf}"] = {k: round(float(np.mean([r[k] for r in sel])), 3) for k in
-                                                 ("rel_epe_before", "rel_epe_after", "abs_epe_before", "abs_epe_after",
-                                                  "rmse_before", "rmse_after")}
-    print(f"\n{'mesh/flows/confidence':24s} {'rel EPE before':>15s} {'after':>7s} {'abs EPE before':>15s} {'after':>7s} "
+    for cond, illum in (("drift", False), ("drift+illum", True)):
+        for name in CASES:
+            for fl in ("sift", "exact"):
+                for conf in ("none", "both"):
+                    sel = [r for r in rows if r["mesh"] == name and r["flows"] == fl and r["confidence"] == conf
+                           and (r["illumination"] > 0) == illum]
+                    summary[f"{cond}/{name}/{fl}/{conf}"] = {
+                        k: round(float(np.mean([r[k] for r in sel])), 3) for k in
+                        ("rel_epe_before", "rel_epe_after", "abs_epe_before", "abs_epe_after", "rmse_before", "rmse_after")}
+    print(f"\n{'condition/mesh/flows/confidence':36s} {'rel EPE before':>15s} {'after':>7s} {'abs EPE before':>15s} {'after':>7s} "
           f"{'RMSE before':>12s} {'after':>7s}")
     for k, v in summary.items():
-        print(f"{k:24s} {v['rel_epe_before']:15.3f} {v['rel_epe_after']:7.3f} {v['abs_epe_before']:15.3f} "
+        print(f"{k:36s} {v['rel_epe_before']:15.3f} {v['rel_epe_after']:7.3f} {v['abs_epe_before']:15.3f} "
               f"{v['abs_epe_after']:7.3f} {v['rmse_before']:12.2f} {v['rmse_after']:7.2f}")
     payload = {"size": args.size, "views": args.views, "load_average_at_start": round(load0, 2),
                "what": "joint FFD warp: recovery of known drifts (rel EPE is ambiguity-free, see module doc)",

@@ -52,7 +52,10 @@ Jacobian. ``d r / d d_i = b(p) (x) I_2``; ``d r / d d_j = -grad g_ij(y) (x) b(g_
 ``y = D_j(g_ji(p))``, with ``grad g_ij`` the exact derivative of the bilinear lookup of the
 correspondence field (finite differences of its four corners). A term counts only where the
 four corners are in the overlap and within ``max_cell_jump_px`` of one another (no depth edge
-inside the cell), and where ``g_ij(g_ji(p))`` returns to within 1 px of p at the identity.
+inside the cell), and where ``g_ij(g_ji(p))`` returns to within 1 px of p at the identity. That
+round trip's small error (bilinear lookup of a sampled field) is taken out of each term, so at
+the identity ``r_ij = f_ij`` exactly and zero flows leave every view untouched
+(:func:`composed_residual`). The unknowns are the control displacements ``d_i``.
 
 Assembly. The rows of the normal equations that view i's terms (i, j) add are one pure function,
 :func:`assemble_view_block` (blocks (i,i), (j,j), (i,j), (j,i) and the gradient), summed by the
@@ -104,7 +107,7 @@ class WarpConfig(BaseModel):
         description="Step of the pixel grid sampled for the data term; None: max(1, floor(min(hx, hy) / 4)) with "
                     "h the lattice spacing (~16 samples per lattice cell; 3 at 512 px and L = 40).")
     gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
-    tol: float = Field(1e-3, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
+    tol: float = Field(1e-2, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
     step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
     confidence: Literal["none", "fb", "texture", "both"] = Field(
         "both", description="Per-pixel weight of the flow terms: forward-backward consistency ('fb'), image structure "
@@ -120,7 +123,7 @@ class WarpConfig(BaseModel):
                                  "a depth edge: terms looking it up are dropped.")
     solver: Literal["cg", "splu"] = Field(
         "cg", description="Linear solver of the normal equations: block-Jacobi preconditioned CG or SuperLU.")
-    cg_rtol: float = Field(1e-6, gt=0.0, lt=1.0, description="Relative residual at which CG stops.")
+    cg_rtol: float = Field(1e-5, gt=0.0, lt=1.0, description="Relative residual at which CG stops.")
     cg_maxiter: int = Field(1000, ge=1, description="Most CG iterations per Gauss-Newton step.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0, description="With flows=None: overlap fraction above which a pair is aligned "
@@ -423,15 +426,22 @@ def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
 @njit(cache=True)
 def _stencil_kernel(base, X, Y, wts, L, out):  # pragma: no cover (numba)
     N, K = wts.shape
+    offa = np.empty(16, np.int64)
+    sab = np.empty((16, 16), np.int64)
+    for a in range(16):
+        offa[a] = (a // 4) * L + (a % 4)
+        for b in range(16):
+            sab[a, b] = (b // 4 - a // 4 + 3) * 7 + (b % 4 - a % 4 + 3)
     for n in range(N):
         b0 = base[n]
         for a in range(16):
-            ka = b0 + (a // 4) * L + (a % 4)
+            row = (b0 + offa[a]) * 49
+            xa = X[n, a]
             for b in range(16):
-                s = (b // 4 - a // 4 + 3) * 7 + (b % 4 - a % 4 + 3)
-                xy = X[n, a] * Y[n, b]
+                e = row + sab[a, b]
+                xy = xa * Y[n, b]
                 for k in range(K):
-                    out[ka * 49 + s, k] += xy * wts[n, k]
+                    out[e, k] += xy * wts[n, k]
 
 
 @njit(cache=True)
@@ -640,8 +650,11 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     view_terms : one list of :class:`PairTerms` per view that has terms (any grouping works; the
         pipeline groups by the first view of each ordered pair).
     n : number of views; lattice : the FFD lattice; config : WarpConfig.
-    map_fn : ``map_fn(assemble_view_block, view_terms, [deltas]*k, [L]*k)``, builtin ``map`` by
-        default; a process pool's or Dask client's ``map`` runs the views in parallel.
+    map_fn : called as ``map_fn(assemble_view_block, view_terms, [deltas] * k, [L] * k)`` and must
+        return the k :class:`ViewBlock` results in order: builtin ``map`` (default), a
+        ``concurrent.futures`` executor's ``map``, or for Dask
+        ``lambda f, *a: client.gather(client.map(f, *a, pure=False))``. Every call ships each
+        view's terms (with their correspondence fields, ``(H, W, 2) float32`` per ordered pair).
 
     Returns
     -------
