@@ -240,6 +240,48 @@ def _bar_chart_svg(values: Mapping[str, float], unit: str = "s", width: int = 56
     return "".join(parts)
 
 
+def _line_plot_svg(series: Mapping[str, Sequence[float]], x_label: str = "iteration", width: int = 560,
+                   height: int = 180) -> str:
+    """Small multiples as inline SVG: one panel per series (each on its own y scale), x = index."""
+    items = [(str(k), [float(v) if v is not None and math.isfinite(float(v)) else None for v in vals])
+             for k, vals in series.items()]
+    items = [(k, v) for k, v in items if any(x is not None for x in v)]
+    if not items:
+        return ""
+    pw, ph, m = 170, 110, 28
+    cols = max(1, width // (pw + 10))
+    rows = (len(items) + cols - 1) // cols
+    W, H = cols * (pw + 10), rows * (ph + 40)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" role="img" '
+             f'style="font:11px sans-serif;background:#fff;border:1px solid #ddd">']
+    for n, (name, vals) in enumerate(items):
+        ox, oy = (n % cols) * (pw + 10) + m, (n // cols) * (ph + 40) + 20
+        pts = [(i, v) for i, v in enumerate(vals) if v is not None]
+        lo, hi = min(v for _, v in pts), max(v for _, v in pts)
+        span = (hi - lo) or max(abs(hi), 1e-12)
+        xmax = max(len(vals) - 1, 1)
+        w, h = pw - m, ph - 30
+        xy = [(ox + w * i / xmax, oy + h - h * (v - lo) / span) for i, v in pts]
+        parts.append(f'<text x="{ox}" y="{oy - 6}">{_esc(name)}</text>')
+        parts.append(f'<rect x="{ox}" y="{oy}" width="{w}" height="{h}" fill="none" stroke="#ccc"/>')
+        parts.append('<polyline fill="none" stroke="#4e79a7" stroke-width="2" points="'
+                     + " ".join(f"{x:.1f},{y:.1f}" for x, y in xy) + '"/>')
+        for (x, y), (_, v) in zip(xy, pts):
+            parts.append(f'<circle cx="{x:.1f}" cy="{y:.1f}" r="3" fill="#4e79a7"><title>{_esc(_fmt(v))}</title></circle>')
+        parts.append(f'<text x="{ox}" y="{oy + h + 14}">{_esc(_fmt(lo))} .. {_esc(_fmt(hi))}; {x_label} 0..{len(vals) - 1}</text>')
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+def checker_composite(a: np.ndarray, b: np.ndarray, tile: int = 16) -> np.ndarray:
+    """(H, W, 3) uint8: tiles of ``a`` and ``b`` alternating like a checkerboard, so that any
+    misalignment between the two shows as broken edges at the tile borders."""
+    H, W = a.shape[:2]
+    yy, xx = np.mgrid[0:H, 0:W]
+    pick = ((yy // tile + xx // tile) % 2).astype(bool)
+    return np.where(pick[..., None], b, a).astype(np.uint8)
+
+
 class Report:
     """An HTML report built section by section; :meth:`write` saves it atomically.
 
@@ -347,6 +389,13 @@ class Report:
         self._sections.append(self._heading(title) + note + "".join(rows))
         return self
 
+    def add_plot(self, title: str | None, series: Mapping[str, Sequence[float]], note: str | None = None) -> "Report":
+        """One small line plot per named series (e.g. energy per alternation)."""
+        svg = _line_plot_svg(series)
+        if svg:
+            self._sections.append(self._heading(title) + (f"<p>{_esc(note)}</p>" if note else "") + svg)
+        return self
+
     def add_timings(self, timings: Mapping[str, Mapping], title: str = "Stage timings") -> "Report":
         """A table and an inline-SVG bar chart of :meth:`StageTimer.as_dict` output."""
         rows = []
@@ -421,6 +470,11 @@ def write_report(
     metrics: Mapping | Sequence[Mapping] | None = None,
     timings: Mapping[str, Mapping] | None = None,
     thumb_px: int = 192,
+    inputs_vs_result: tuple[np.ndarray, np.ndarray, Sequence[str]] | None = None,
+    color: tuple[np.ndarray, np.ndarray, Sequence[str]] | None = None,
+    aligned_pairs: Sequence[tuple[np.ndarray, np.ndarray, str]] | None = None,
+    alternation: Sequence[Mapping] | None = None,
+    warnings: Sequence[str] | None = None,
 ) -> Path:
     """Write the standard run report; every section is optional.
 
@@ -439,8 +493,18 @@ def write_report(
         Metrics table (``psnr``/``ssim`` of ``evaluation`` are added when not given).
     timings : dict
         :meth:`consistentex.metrics.StageTimer.as_dict` output.
+    inputs_vs_result : (inputs (m, H, W, 3) uint8, renders (m, H, W, 3) uint8, captions)
+        The textured result rendered from input viewpoints, beside those input views.
+    color : (before (k, H, W, 3), after (k, H, W, 3), captions): Stage III a thumbnails.
+    aligned_pairs : [(before (H, W, 3), after (H, W, 3), caption), ...]: Stage III c, e.g.
+        :func:`checker_composite` of a view and its neighbour brought into it, before and after the warp.
+    alternation : one dict per alternation (energy, lower_bound, changed_fraction, residuals):
+        a table and a plot per quantity.
+    warnings : lines shown in a box at the top.
     """
     rep = Report(title, thumb_px=thumb_px)
+    if warnings:
+        rep.add_text("Warnings", "\n\n".join(str(w) for w in warnings))
     if summary:
         rep.add_table("Run summary", summary)
     if candidates is not None:
@@ -464,6 +528,31 @@ def write_report(
             caps = [f"view {k}: {_fmt(p)} dB" for k, p in enumerate(evaluation["psnr_per_view"])]
         rep.add_comparison("Result and ground truth (held-out views)", evaluation["result"], evaluation["truth"],
                            evaluation.get("mask"), caps)
+    if inputs_vs_result is not None:
+        ins, outs, caps = inputs_vs_result
+        imgs, cc = [], []
+        for k in range(len(ins)):
+            imgs += [ins[k], outs[k]]
+            cc += [f"input {caps[k]}", f"result from {caps[k]}"]
+        rep.add_images("Result rendered from input viewpoints", imgs, cc)
+    if color is not None:
+        before, after, caps = color
+        imgs, cc = [], []
+        for k in range(len(before)):
+            imgs += [before[k], after[k]]
+            cc += [f"{caps[k]} before", f"{caps[k]} adjusted"]
+        rep.add_images("Stage III a: colour adjustment of the selected views", imgs, cc)
+    if aligned_pairs:
+        imgs, cc = [], []
+        for before, after, cap in aligned_pairs:
+            imgs += [before, after]
+            cc += [f"{cap}: before the warp", f"{cap}: after the warp"]
+        rep.add_images("Stage III c: aligned pairs (checkerboard of view i and view j brought into i)", imgs, cc,
+                       note="Tiles alternate between the two views: edges that break at tile borders are misaligned.")
+    if alternation:
+        rep.add_table("Alternation of Stage III and IV", list(alternation))
+        keys = [k for k in alternation[0] if k != "iteration"]
+        rep.add_plot("Alternation, per iteration", {k: [row.get(k) for row in alternation] for k in keys})
     met = metrics
     if met is None and evaluation is not None:
         met = {k: evaluation[k] for k in ("psnr", "ssim") if k in evaluation}

@@ -102,6 +102,14 @@ def evaluate_task(store_path: str, upstream: str) -> str:
         metrics["warnings"] = [f"low coverage: only {metrics['coverage']:.1%} of the faces are textured (seen by a "
                                "selected view); add views of the missing sides"]
     metrics.pop("marker", None)
+    if cfg.method == "full":
+        la = ctx.store.attrs("labels")
+        metrics["ablation"] = {"no_select": not cfg.select, "no_align": not cfg.alternation.align,
+                               "no_alternation": cfg.alternation.iterations == 1}
+        metrics["iterations_run"] = la.get("iterations_run")
+        metrics["alternation"] = la.get("alternation")
+        metrics["color_residual_before"] = la.get("color_residual_before")
+        metrics["color_residual_after"] = la.get("color_residual_after")
     arrays = {}
     synthetic = ctx.store.attrs("views").get("source") == "synthetic"
     if n_eval > 0:
@@ -167,11 +175,67 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
         summary["ground truth"] = views_attrs["ground_truth_description"].removeprefix("ground truth: ")
     for k, w in enumerate(metrics.get("warnings") or []):
         summary[f"warning {k + 1}"] = w
+    if ctx.config.method == "full":
+        for k in ("no_select", "no_align", "no_alternation"):
+            summary[f"ablation {k}"] = metrics.get("ablation", {}).get(k)
     write_report(ctx.out_dir / "report.html", f"consistentex: {Path(ctx.mesh_path).name}", summary=summary,
                  candidates=s.read("views", "images"), corrupted=corrupted,
                  selected=as_index(s.read("select", "indices")).tolist() if ctx.config.select else None,
-                 label_views=label_views, evaluation=evaluation, metrics=table, timings=timings)
+                 label_views=label_views, evaluation=evaluation, metrics=table, timings=timings,
+                 inputs_vs_result=_inputs_vs_result(ctx), **_alignment_pictures(ctx))
     return str(ctx.out_dir / "report.html")
+
+
+def _inputs_vs_result(ctx: RunContext, n: int = 4):
+    """The result rendered from up to ``n`` of the selected input viewpoints, beside those views."""
+    from consistentex.render import render_gbuffers
+
+    sel = as_index(ctx.store.read("select", "indices"))[:n]
+    cams = [ctx.cameras()[i] for i in sel]
+    renders = render_gbuffers(_result_mesh(ctx), cams).albedo
+    return ctx.store.read("views", "images", sel), renders, [f"view {i}" for i in sel]
+
+
+def _alignment_pictures(ctx: RunContext, n_views: int = 6, n_pairs: int = 3) -> dict:
+    """Report material of method 'full': colour before/after, aligned pairs before/after the warp
+    of the last alternation, and the per-iteration table."""
+    from consistentex.align.pairs import warped_into
+    from consistentex.report import checker_composite
+
+    from .alternate import COLOR, warp_stage
+    from .flows_pairs import flow_stage
+
+    s = ctx.store
+    out: dict = {}
+    attrs = s.attrs("labels")
+    if ctx.config.method != "full":
+        return out
+    out["alternation"] = attrs.get("alternation")
+    if not s.has(COLOR, "images"):
+        return out
+    sel = as_index(s.read("select", "indices"))
+    k = min(n_views, len(sel))
+    out["color"] = (s.read("views", "images", sel[:k]), s.read(COLOR, "images", np.arange(k)),
+                    [f"view {i}" for i in sel[:k]])
+    t = int(attrs.get("iterations_run", 1)) - 1
+    if not (s.has(warp_stage(t), "images") and s.has(flow_stage(t), "pairs")):
+        return out
+    pairs = as_index(s.read(flow_stage(t), "pairs")).reshape(-1, 2)
+    area = np.asarray(s.read(flow_stage(t), "overlap_px")) if s.has(flow_stage(t), "overlap_px") else np.zeros(len(pairs))
+    pos = {int(v): q for q, v in enumerate(sel)}
+    show = [pairs[q] for q in np.argsort(-area, kind="stable")[:n_pairs]]
+    views = sorted({pos[int(v)] for p in show for v in p})
+    gb = load_gbuffers(ctx, sel[views])
+    cams = [ctx.cameras()[sel[v]] for v in views]
+    before = s.read(COLOR, "images", np.asarray(views))
+    after = s.read(warp_stage(t), "images", np.asarray(views))
+    rows = []
+    for i, j in show:
+        a, b = views.index(pos[int(i)]), views.index(pos[int(j)])
+        rows.append((checker_composite(before[a], warped_into(ctx.mesh, gb, cams, before, a, b)),
+                     checker_composite(after[a], warped_into(ctx.mesh, gb, cams, after, a, b)), f"views {i}, {j}"))
+    out["aligned_pairs"] = rows
+    return out
 
 
 def _strict(obj):

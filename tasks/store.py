@@ -1,16 +1,35 @@
 """The run store: one zarr v3 store per mesh run, the single source of truth between stages.
 
-Layout (the brackets of DESIGN.md's data flow)::
+Layout (the brackets of DESIGN.md's data flow; n candidates, k selected, F faces, P pairs; the one
+place it is written down)::
 
-    run.zarr/                      attrs: mesh fingerprint, config hash, format version
+    run.zarr/                      attrs: format version, mesh fingerprint, config, run (paths)
+      cameras/                     K (n,3,3), R (n,3,3), t (n,3), size (n,2): the candidate cameras
+      imported/                    imported runs only: images (n,H,W,3) u8, masks (n,H,W) bool as read
       render/                      G-buffers: face_id (n,H,W) int32, bary (n,H,W,3) f32,
-                                   depth (n,H,W) f32, normal (n,H,W,3) f32, mask (n,H,W) bool,
-                                   albedo (n,H,W,3) u8 (when the mesh is textured), cameras
+                                   depth (n,H,W) f32, normal (n,H,W,3) f32, mask (n,H,W) bool
       views/                       Stage I: images (n,H,W,3) u8 sRGB, masks (n,H,W) bool,
-                                   clean (n,H,W,3) u8 ground truth (synthetic runs only)
-      select/                      Stage II: indices (k,), z_rounds, scores, consistency
-      iter/<t>/color|flow|warp|labels   Stage III a-c and IV of alternation t
-      bake/, metrics/              the final texture and measurements
+                                   clean (n,H,W,3) u8 ground truth (synthetic runs only);
+                                   attrs: source, ground truth, perturbation record
+      select/                      Stage II: indices (k,) candidate indices (all n when off),
+                                   scores, consistency, z_rounds
+      iter/0/color/                Stage III a (method 'full', once): images (k,H,W,3) u8, c0, c1
+                                   (k,3,L,L), views (k,) candidate indices; attrs: residuals
+      iter/<t>/flow/               Stage III b: pairs (P,2) candidate indices, f_ij, f_ji
+                                   (P,H,W,2) f32, mask_i, mask_j (P,H,W), seconds, task_span,
+                                   done, overlap_px (layout: tasks/flows_pairs.py)
+      iter/<t>/warp/               Stage III c: images (k,H,W,3) u8, masks (k,H,W), displacement
+                                   (k,H,W,2) f32; attrs: residuals, Gauss-Newton objective
+      iter/<t>/labels/             Stage IV: labels (F,) candidate indices (-1: none); attrs: energy,
+                                   lower bound per TRW-S iteration, changed_fraction
+      iter/<t+1>/focus/            the cuts of iter/<t>/labels dilated by l px: pairs (P,2),
+                                   focus_i, focus_j (P,H,W) bool (read by iter/<t+1>/flow and warp)
+      labels/                      the final per-face labels (F,) candidate indices, of the
+                                   baseline or of the last alternation; attrs: images_from (the
+                                   group whose images the bake uses), per-iteration table
+      bake/                        texture (S,S,3) u8, vertices, faces, uv of the atlas
+      metrics/                     held-out renders: result, truth, mask, face_id; attrs: metrics
+      timings/                     attrs only: seconds and peak RSS (MB) of every stage
 
 Every array is chunked one view (or one pair) per chunk along its first axis, so tasks running
 in different processes write disjoint chunks safely (zarr 3 is safe across processes only for

@@ -1,0 +1,65 @@
+"""End-to-end: method 'full' (Stages II-IV with the alternation) through texture_mesh, small sizes,
+pair tasks in-process (runtime.workers = 1)."""
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+
+from consistentex.config import load_config
+from consistentex.flows.texture import texture_mesh
+
+from ..conftest import mesh_path
+
+pytestmark = [pytest.mark.slow, pytest.mark.gl]
+
+TINY = ["rig.width=96", "rig.height=96", "rig.n_azimuth=6", "rig.elevations_deg=[0, 40]", "bake.size=256",
+        "eval.held_out_views=3", "runtime.workers=1", "alternation.iterations=2", "alternation.tol=0"]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full") / "spot"
+    cfg = load_config(None, TINY)
+    m = texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
+                     texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
+    return out, m
+
+
+def test_full_runs_the_alternation_and_records_it(full_run):
+    out, m = full_run
+    assert m["method"] == "full" and m["select"] is True
+    assert m["ablation"] == {"no_select": False, "no_align": False, "no_alternation": False}
+    assert m["iterations_run"] == 2 and len(m["alternation"]) == 2
+    for row in m["alternation"]:
+        assert row["energy"] >= row["lower_bound"] - 1e-6
+        assert row["alignment_residual_after"] <= row["alignment_residual_before"]
+    assert m["alternation"][1]["changed_fraction"] is not None
+    assert m["color_residual_after"] < m["color_residual_before"]
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    for grp in ("iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "iter/1/focus", "iter/1/flow",
+                "iter/1/warp", "iter/1/labels", "labels"):
+        assert grp in g and g[grp].attrs["marker"]["complete"], grp
+    sel = set(np.asarray(g["select/indices"][:]).tolist())
+    labels = np.asarray(g["labels/labels"][:])
+    assert set(labels[labels >= 0].tolist()) <= sel
+    # the flows of iteration 1 are restricted to the focused overlaps (cuts dilated by l)
+    f1 = np.asarray(g["iter/1/flow/mask_i"][:])
+    focus = np.asarray(g["iter/1/focus/focus_i"][:])
+    assert not (f1 & ~focus).any()
+    assert f1.sum() < np.asarray(g["iter/0/flow/mask_i"][:]).sum()
+    assert json.loads((out / "metrics.json").read_text())["iterations_run"] == 2
+    html = (out / "report.html").read_text()
+    for title in ("colour adjustment", "aligned pairs", "Alternation", "input viewpoints"):
+        assert title in html, title
+
+
+def test_full_is_the_default_and_ablations_are_recorded(tmp_path):
+    cfg = load_config(None, TINY + ["alternation.align=false"])
+    assert cfg.method == "full"
+    m = texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(tmp_path / "noalign"),
+                     texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
+    assert m["ablation"]["no_align"] is True and m["iterations_run"] == 1
+    g = zarr.open_group(str(tmp_path / "noalign" / "run.zarr"), mode="r")
+    assert "iter/0/labels" in g and "iter/0/warp" not in g and m["coverage"] > 0.9
