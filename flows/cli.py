@@ -1,4 +1,4 @@
-"""The ``consistentex`` command line: ``texture``, ``flows``, ``demo`` and ``config``.
+"""The ``consistentex`` command line: ``texture``, ``flows``, ``demo``, ``config`` and ``server``.
 
 Composition only (the ``flows/`` layer). Bad input is reported as one line on stderr with exit
 code 2, never a traceback, and is found before Prefect starts: the mesh, the views, the texture
@@ -113,7 +113,11 @@ def _hold_prefect_home(home: Path, prune) -> None:
 
 def _prefect_env() -> None:
     """Environment for an in-process Prefect run: files under :func:`prefect_home`, no result
-    persistence, analytics off, errors left to the CLI's one line, one BLAS thread."""
+    persistence, analytics off, errors left to the CLI's one line, one BLAS thread; the kept
+    server of ``consistentex server start`` when it answers and no PREFECT_API_URL is set."""
+    from consistentex.flows.server import use_kept_server
+
+    use_kept_server()
     own = not os.environ.get("PREFECT_HOME")
     home = prefect_home()
     if own:
@@ -412,6 +416,53 @@ def demo(
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
+
+
+# --- a kept Prefect server ----------------------------------------------------------------
+
+server_app = typer.Typer(no_args_is_help=True, context_settings=CONTEXT, rich_markup_mode=None,
+                         help="A kept Prefect API server on 127.0.0.1 that later runs use (saves 6-12 s per run).")
+app.add_typer(server_app, name="server")
+
+
+@server_app.command("start")
+def server_start(
+    port: Optional[int] = typer.Option(None, "--port", metavar="PORT", min=1, max=65535, show_default="a free port", help="TCP port on 127.0.0.1."),
+    timeout: float = typer.Option(300.0, "--timeout", metavar="S", min=1.0, show_default=True, help="Seconds to wait for the server to answer (a first start migrates its database)."),
+) -> None:
+    """Start a Prefect server on 127.0.0.1 that outlives this command; `consistentex texture` and
+    `flows` in a shell without PREFECT_API_URL use it while it answers."""
+    from consistentex.flows.server import start_server, state_path
+
+    try:
+        st, started = start_server(port, timeout)
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    verb = "started" if started else "already running"
+    typer.echo(f"Prefect server {verb} at {st.url} (pid {st.pid}; state {state_path()}; log {st.log})")
+
+
+@server_app.command("stop")
+def server_stop() -> None:
+    """Stop the kept server (later runs start a temporary one again)."""
+    from consistentex.flows.server import stop_server
+
+    try:
+        st = stop_server()
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    typer.echo(f"stopped the Prefect server at {st.url} (pid {st.pid})" if st else "no kept server was running")
+
+
+@server_app.command("status")
+def server_status_cmd() -> None:
+    """Say whether the kept server runs and answers; exit code 0 when it does, 1 otherwise."""
+    from consistentex.flows.server import describe, server_status
+
+    status = server_status()
+    typer.echo(describe(status))
+    if not status.healthy:
+        raise typer.Exit(code=1)
 
 
 # --- the config, discoverable ---------------------------------------------------------------
