@@ -23,6 +23,7 @@ from .align.color import ColorConfig
 from .align.config import AlignConfig, RuntimeConfig
 from .align.warp import WarpConfig
 from .errors import ConfigError
+from .generate.config import GenerateConfig
 from .perturb import PerturbConfig
 from .rig import RigConfig
 from .select.scores import SelectConfig
@@ -74,6 +75,7 @@ class RunConfig(BaseModel):
     allow_missing_texture: bool = Field(False, description="A texture image named in an OBJ's MTL but missing: give those faces the material's base colour (with a warning) instead of refusing the mesh.")
     rig: RigConfig = Field(default_factory=RigConfig, description="Candidate cameras (synthetic runs).")
     perturb: PerturbConfig = Field(default_factory=PerturbConfig, description="Synthetic inconsistencies of the candidates.")
+    generate: GenerateConfig = Field(default_factory=GenerateConfig, description="Stage I by depth-conditioned diffusion in three phases (--prompt).")
     selection: SelectConfig = Field(default_factory=SelectConfig, description="Stage II view selection.")
     mvs: MvsConfig = Field(default_factory=MvsConfig, description="MVS-Texturing labeling (method 'mvs' and 'best-view' data term).")
     alternation: AlternationConfig = Field(default_factory=AlternationConfig, description="The bounded alternation of Stage III and Stage IV (method 'full').")
