@@ -64,6 +64,10 @@ def open_stage(store_path: str, stage: str, parts: tuple[str, ...], upstream: st
 def cameras_task(store_path: str) -> str:
     """Candidate cameras: the default rig (synthetic runs) or the imported views' cameras."""
     ctx, h, done = open_stage(store_path, "cameras", ("rig",), sources=True)
+    gen = ctx.config.generate
+    if gen.prompt and not ctx.views_path and gen.candidates_per_pose > 1:
+        h += f"|x{gen.candidates_per_pose}"
+        done = ctx.store.is_complete("cameras", h, "")
     if done:
         return ctx.store.fingerprint("cameras")
     t0 = time.perf_counter()
@@ -77,6 +81,10 @@ def cameras_task(store_path: str) -> str:
                               per_view=True)
     else:
         cams = default_rig(ctx.config.rig)
+        if ctx.config.generate.prompt:  # Stage I by diffusion: the rig once per candidate set
+            from consistentex.generate.stage import repeat_cameras
+
+            cams = repeat_cameras(cams, ctx.config.generate.candidates_per_pose)
     ctx.write_cameras(cams, h)
     _timed(ctx, "cameras", time.perf_counter() - t0)
     return ctx.store.fingerprint("cameras")
@@ -98,8 +106,9 @@ def render_task(store_path: str, upstream: str) -> str:
 
 @task(name="generate-views", **TASK_OPTS)
 def views_task(store_path: str, upstream: str) -> str:
-    """Stage I: the candidate RGB views -> ``views/`` (synthetic with ground truth, or imported)."""
-    ctx, h, done = open_stage(store_path, "views", ("perturb", "seed"), upstream, sources=True)
+    """Stage I: the candidate RGB views -> ``views/`` (imported, generated from the prompt by
+    diffusion, or synthetic with ground truth)."""
+    ctx, h, done = open_stage(store_path, "views", ("perturb", "seed", "generate"), upstream, sources=True)
     cfg = ctx.config
     if done:
         return ctx.store.fingerprint("views")
@@ -111,6 +120,14 @@ def views_task(store_path: str, upstream: str) -> str:
         masks = ctx.store.read("imported", "masks") if ctx.store.has("imported", "masks") else gb.mask
         arrays = {"images": images, "masks": masks & gb.mask}
         attrs["source"] = "imported"
+    elif cfg.generate.prompt:
+        from consistentex.generate.stage import generate_candidates
+
+        gv = generate_candidates(ctx.mesh, ctx.cameras(), gb, cfg.generate, seed=cfg.seed,
+                                 use_existing_uv=cfg.bake.use_existing_uv)
+        arrays = {"images": gv.images, "masks": gv.masks}
+        attrs.update(source="diffusion", prompt=cfg.generate.prompt, negative_prompt=cfg.generate.negative_prompt,
+                     model_dir=cfg.generate.model_dir, generate=gv.record())
     else:
         from consistentex.synthetic import ground_truth, synthesize_views
 

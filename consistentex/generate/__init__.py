@@ -16,6 +16,7 @@ _LAZY = {
     "initial_latents": "latent_uv",
     "GeneratedViews": "diffusion", "generate_views": "diffusion", "phase_of": "diffusion",
     "depth_condition": "diffusion",
+    "generate_candidates": "stage", "candidate_groups": "stage", "repeat_cameras": "stage",
     "random_components": "random_model", "save_random_pipeline": "random_model",
 }
 
