@@ -259,7 +259,9 @@ def texture(
     views: Optional[str] = typer.Option(None, "--views", metavar="TRANSFORMS_JSON", help="nerfstudio transforms.json of views made elsewhere (poses in the mesh's own coordinates)."),
     synthetic: bool = typer.Option(False, "--synthetic", help="Use the embedded synthetic generator (views with ground truth)."),
     texture_image: Optional[str] = typer.Option(None, "--texture", metavar="IMAGE", help="With --synthetic: ground-truth image, applied through the mesh's UVs (through new xatlas UVs when it has none)."),
-    prompt: Optional[str] = typer.Option(None, "--prompt", metavar="TEXT", help="Text prompt for a diffusion generator (not available yet)."),
+    prompt: Optional[str] = typer.Option(None, "--prompt", metavar="TEXT", help="Generate the candidate views from this text by depth-ControlNet diffusion (Stage I, generate.*); needs --model-dir."),
+    negative_prompt: Optional[str] = typer.Option(None, "--negative-prompt", metavar="TEXT", help="With --prompt: negative prompt of classifier-free guidance."),
+    model_dir: Optional[str] = typer.Option(None, "--model-dir", metavar="DIR", help="With --prompt: local diffusers folder of StableDiffusionControlNetPipeline.save_pretrained (unet/, controlnet/, vae/, text_encoder/, tokenizer/, scheduler/); never downloaded."),
     method: Optional[str] = typer.Option(None, "--method", metavar="full|average|best-view|mvs", show_default="full", help="full (the paper: selection, alignment, TRW-S stitching) | average | best-view | mvs."),
     select: Optional[bool] = typer.Option(None, "--select/--no-select", show_default="on for full, off for the baselines", help="Stage II view selection first; --no-select is the 'no selection' ablation."),
     no_align: bool = typer.Option(False, "--no-align", help="Method full: no Stage III alignment (alternation.align=false)."),
@@ -274,10 +276,15 @@ def texture(
 ) -> None:
     """Texture MESH from views (imported or synthetic) into --out."""
     try:
-        if prompt is not None:
-            _fail("--prompt needs a diffusion generator, which is not part of this build yet; use --views or --synthetic")
-        if views is None and not synthetic:
-            _fail("give --views transforms.json (views made elsewhere) or --synthetic (embedded generator)")
+        if prompt is not None and (views is not None or synthetic):
+            _fail("--prompt excludes --views and --synthetic (one source of candidate views)")
+        if prompt is not None and not prompt.strip():
+            _fail("--prompt is empty; give the text to generate the views from")
+        if prompt is None and (negative_prompt is not None or model_dir is not None):
+            _fail("--negative-prompt and --model-dir go with --prompt")
+        if views is None and not synthetic and prompt is None:
+            _fail("give --views transforms.json (views made elsewhere), --prompt TEXT --model-dir DIR (diffusion) "
+                  "or --synthetic (embedded generator)")
         if views is not None and synthetic:
             _fail("--views and --synthetic exclude each other")
         if texture_image is not None and not synthetic:
@@ -305,7 +312,22 @@ def texture(
         from consistentex.mesh import describe_up_axis
         from consistentex.tasks.store import run_lock
 
-        cfg = load_config(config, sets, method=method, select=select, seed=seed)
+        gen_fields = {} if prompt is None else {
+            "generate.prompt": prompt, "generate.negative_prompt": negative_prompt,
+            "generate.model_dir": str(Path(model_dir).expanduser().resolve()) if model_dir else None}
+        cfg = load_config(config, sets, method=method, select=select, seed=seed, **gen_fields)
+        if cfg.generate.prompt and (views is not None or synthetic):
+            _fail("generate.prompt is set in the config; it excludes --views and --synthetic (clear it or drop the flag)")
+        if cfg.generate.prompt:
+            from consistentex.generate import check_model_dir
+
+            if not cfg.generate.model_dir:
+                _fail("--prompt needs a diffusion generator: give --model-dir DIR, a local diffusers folder written by "
+                      "StableDiffusionControlNetPipeline.save_pretrained (nothing is downloaded)")
+            check_model_dir(cfg.generate.model_dir)
+            if cfg.rig.width % 8 or cfg.rig.height % 8:
+                _fail(f"--prompt: view size rig.width x rig.height = {cfg.rig.width}x{cfg.rig.height} must be "
+                      "multiples of 8 (the VAE's latent grid)")
         m = _preflight(m, mesh, views, cfg)
 
         _say(describe_up_axis(mesh, cfg.rig.up))
@@ -385,6 +407,62 @@ def flows(
         _fail(str(exc))
     typer.echo(f"{len(secs)} pairs, {float(secs.sum()):.1f} s of SIFT Flow in {store}/{st}")
     typer.echo(f"wrote {Path(run_dir) / f'flows_iter{iteration}.png'}")
+
+
+SWEEP_EXAMPLES = """\b
+Examples:
+  consistentex sweep cases.csv --out sweeps/a --method average --method mvs
+  consistentex sweep cases.csv --out sweeps/a --method all --workers 2 --set rig.width=128 --set rig.height=128
+  consistentex sweep cases.yaml --out sweeps/a --dask-address tcp://scheduler:8786
+Rerunning the same command skips finished cases and finishes the rest."""
+
+
+@app.command(epilog=SWEEP_EXAMPLES)
+def sweep(
+    manifest: str = typer.Argument(..., metavar="MANIFEST", help="CSV or YAML list of cases: id, mesh, views | synthetic, and optional texture, seed, method, flags (paths relative to the manifest, inside its folder)."),
+    out: str = typer.Option(..., "--out", metavar="DIR", help="Sweep folder: DIR/<id>/<method>/ per case, DIR/summary.csv, DIR/summary.html."),
+    workers: int = typer.Option(2, "--workers", metavar="N", min=1, show_default=True, help="Cases in parallel on a local Dask cluster of N one-thread workers (1: in this process)."),
+    dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),
+    method: List[str] = typer.Option([], "--method", metavar="M", show_default="full", help="Method for rows without a method cell, repeatable: average, best-view, mvs, full, full-no-select, full-no-align, full-1-iter, or all."),
+    overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Config override for every case (repeatable; `consistentex config` lists them)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Texture every case of MANIFEST with every method into DIR (resumable), then summarize."""
+    from consistentex.tasks.store import run_lock
+
+    try:
+        from consistentex.manifest import load_manifest, parse_methods
+
+        _check_out(out)
+        if dask_address is not None and "://" not in dask_address:
+            _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
+        for ov in overrides:
+            if "=" not in ov:
+                _fail(f"override {ov!r} must look like key.sub=value")
+        from consistentex.config import load_config
+
+        load_config(None, list(overrides))
+        cases = load_manifest(manifest)
+        methods = list(parse_methods(method))
+        if dask_address:
+            _check_scheduler(dask_address)
+        _prefect_env()
+        from consistentex.flows.sweep import run_sweep
+
+        with run_lock(out):
+            pass  # busy now: say so before Prefect starts (texture_sweep holds it for the run)
+        _say(f"{len(cases)} cases from {manifest} into {out}")
+        result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address, progress=not quiet)
+    except ConsistentexError as exc:
+        _fail(str(exc))
+    c = result["counts"]
+    typer.echo(f"{c['done']} done, {c['failed']} failed ({result['ran']} run now); "
+               f"wrote {Path(out) / 'summary.csv'}, {Path(out) / 'summary.html'}")
+    for r in result["rows"]:
+        if r["status"] == "failed":
+            _say(f"failed: {r['case']}/{r['method']}: {r['error']}")
+    if c["failed"]:
+        raise typer.Exit(code=1)
 
 
 @app.command()
