@@ -19,16 +19,15 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from . import __version__
-from .align.color import ColorConfig
-from .align.config import AlignConfig, RuntimeConfig
-from .align.warp import WarpConfig
+# Each config model from its light module (pydantic only): importing this module loads no
+# numba, scipy or cv2, so the CLI answers bad input fast.
+from .align.config import AlignConfig, ColorConfig, RuntimeConfig, WarpConfig
 from .errors import ConfigError
 from .generate.config import GenerateConfig
 from .perturb import PerturbConfig
 from .rig import RigConfig
-from .select.scores import SelectConfig
-from .stitch.labels import StitchConfig
-from .stitch.mvs import MvsConfig
+from .select.config import SelectConfig
+from .stitch.config import MvsConfig, StitchConfig
 
 METHODS = ("full", "average", "best-view", "mvs")
 

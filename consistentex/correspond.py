@@ -18,10 +18,7 @@ from .cameras import Camera
 from .errors import InputError
 from .mesh import Mesh
 from .render import GBuffers, surface_points
-
-# A point is visible in a view when its depth there agrees with the view's depth buffer within
-# this fraction of the bounding-sphere radius (1 in the unit frame), and it faces the camera.
-DEPTH_TOLERANCE = 0.01
+from .tolerances import DEPTH_TOLERANCE
 
 
 def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -166,7 +163,7 @@ def vertex_observations(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images:
     visible : (n, V) bool
     """
     V = mesh.unit_vertices
-    vn = _vertex_normals(mesh)
+    vn = mesh.vertex_normals()
     n = len(cameras)
     colors = np.zeros((n, len(V), 3), dtype=np.float32)
     visible = np.zeros((n, len(V)), dtype=bool)
@@ -178,11 +175,3 @@ def vertex_observations(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images:
         colors[k, vis] = _bilinear(images[k].astype(np.float32) / 255.0, x, y)
         visible[k] = vis
     return colors, visible
-
-
-def _vertex_normals(mesh: Mesh) -> np.ndarray:
-    fn = mesh.face_normals() * mesh.face_areas()[:, None]
-    vn = np.zeros((len(mesh.vertices), 3))
-    for c in range(3):
-        np.add.at(vn, mesh.faces[:, c], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_write, png_bytes
+from .mesh import vertex_normals  # noqa: F401  (the one implementation; export_* take raw arrays)
 
 
 def export_glb(
@@ -183,21 +184,6 @@ def export_obj(
     atomic_write(mtl, mtl_text.encode())
     atomic_write(obj, buf.getvalue().encode())
     return obj
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) float64 area-weighted unit vertex normals (a vertex in no face gets +z)."""
-    V = np.asarray(vertices, dtype=np.float64)
-    F = np.asarray(faces, dtype=np.int64)
-    tri = V[F]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-    vn = np.zeros_like(V)
-    for c in range(3):
-        np.add.at(vn, F[:, c], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    out = np.where(norm > 1e-30, vn / np.maximum(norm, 1e-300), 0.0)
-    out[norm[:, 0] <= 1e-30] = (0.0, 0.0, 1.0)
-    return out
 
 
 def _check(vertices, faces, uv, texture, normals):

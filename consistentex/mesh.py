@@ -89,6 +89,11 @@ class Mesh:
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         return n / np.maximum(norm, 1e-30)
 
+    def vertex_normals(self, unit: bool = True) -> np.ndarray:
+        """(V, 3) float64 area-weighted unit vertex normals (in the unit frame by default; a
+        vertex in no face gets +z). See :func:`vertex_normals`."""
+        return vertex_normals(self.unit_vertices if unit else self.vertices, self.faces)
+
     def face_areas(self, unit: bool = True) -> np.ndarray:
         """(F,) float64 triangle areas."""
         V = self.unit_vertices if unit else self.vertices
@@ -108,6 +113,32 @@ class Mesh:
     def without_texture(self) -> "Mesh":
         """The same geometry with UVs kept but textures dropped (what a user would texture)."""
         return replace(self, textures=(), face_material=None)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals: the sum of the (un-normalized, length = twice the
+    area) normals of the faces around each vertex, normalized.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float array
+    faces : (F, 3) integer array, counter-clockwise seen from outside
+
+    Returns
+    -------
+    (V, 3) float64 unit vectors; a vertex in no face (or whose faces cancel) gets +z.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    tri = V[F]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(V)
+    for c in range(3):
+        np.add.at(vn, F[:, c], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    out = vn / np.maximum(norm, 1e-300)
+    out[norm[:, 0] <= 1e-30] = (0.0, 0.0, 1.0)
+    return out
 
 
 def load_mesh(

@@ -86,58 +86,11 @@ from consistentex.correspond import DEPTH_TOLERANCE, visible_in
 from consistentex.errors import ConfigError, InputError, SolverError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers, surface_points
+from consistentex.align.config import ColorConfig  # noqa: F401  (defined in the light config module)
 
 __all__ = ["ColorConfig", "ColorResult", "ColorProblem", "adjust_colors", "apply_color_controls",
            "color_problem", "solve_color_problem", "color_objective", "ffd_basis", "ffd_matrix",
            "active_controls", "srgb_to_linear", "linear_to_srgb"]
-
-
-class ColorConfig(BaseModel):
-    """Stage III a: colour adjustment of the selected views (paper Sec. 3.3, "Color adjustment")."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    L: int = Field(20, ge=4, le=256, description="Control points per side of the FFD lattice spanning each image (the paper: 20).")
-    mu: float = Field(1.0, ge=0.0, description="Weight of the lattice Laplacian smoothness term c^T L c (per active control; the paper's mu, value not given).")
-    mu1: float = Field(
-        0.05, gt=0.0,
-        description="Weight of the fidelity term |c|^2 pulling the controls towards the identity c0 = c1 = 0 (per active "
-                    "control); excludes the QP's trivial flat-image minimiser. Must be > 0.")
-    color_space: Literal["srgb", "linear"] = Field(
-        "srgb", description="Where the model and the residuals live: 'srgb' (the images' own values) or 'linear' (linear light).")
-    stride: int | None = Field(
-        None, ge=1, le=64,
-        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 32) (16 at 512 x 512, "
-                    "about 3.5 samples per lattice cell and pair direction at L = 20; the benchmark finds strides 4-24 equal).")
-    erode_px: int = Field(ERODE_PX, ge=1, le=64, description="Band, pixels, along both silhouettes left out of the overlap samples (>= 1: bilinear lookups stay on the object).")
-    min_overlap: float = Field(
-        0.05, ge=0.0, le=1.0,
-        description="A pair of views counts when one of them sees at least this fraction of the other's foreground (as align.min_overlap).")
-    edge_gradient: float | None = Field(
-        0.05, gt=0.0,
-        description="Weight of each overlap sample: 1 / (1 + (|grad I_i(p)|^2 + |grad I_j(g(p))|^2) / edge_gradient^2), gradients in "
-                    "working-colour units per pixel (RMS over channels): samples on edges, where any misregistration shows, weigh "
-                    "less. None: all samples weigh 1 (the paper's plain sum).")
-    restore_global: bool = Field(
-        True,
-        description="After the QP, apply one per-channel gain and offset, shared by all views, that maps the adjusted "
-                    "foregrounds back onto the input ones in the least-squares sense. Consistency fixes the colours only "
-                    "up to such a shared map, and the paper's model can only compress (gain 1 - c0 - c1 <= 1), so the QP's "
-                    "consensus drifts darker and flatter than the views; a shared map keeps the views' mutual agreement "
-                    "(measured on spot, all perturbations: per-view PSNR to the clean views 19.9 -> 20.9 dB).")
-    max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
-    tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
-
-    def __init__(self, **data):
-        try:
-            super().__init__(**data)
-        except ValidationError as e:
-            parts = [f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}, got {err.get('input')!r}" for err in e.errors()]
-            raise ConfigError("ColorConfig " + "; ".join(parts)) from None
-
-    def stride_for(self, height: int, width: int) -> int:
-        """The effective sample stride at ``height x width``."""
-        return int(self.stride) if self.stride is not None else max(1, min(height, width) // 32)
 
 
 @dataclass(frozen=True, eq=False)

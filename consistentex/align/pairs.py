@@ -42,11 +42,9 @@ from consistentex.correspond import correspondence, overlap_fractions
 from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers
+from consistentex.tolerances import ERODE_PX
 
 __all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers"]
-
-#: Default width, pixels, of the band along each silhouette left out of the masks.
-ERODE_PX = 2
 
 
 @dataclass(frozen=True, eq=False)

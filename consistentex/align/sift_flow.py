@@ -81,85 +81,9 @@ from scipy import ndimage
 
 from consistentex.align.dense_sift import dense_sift
 from consistentex.errors import InputError
+from consistentex.align.config import SiftFlowConfig  # noqa: F401  (defined in the light config module)
 
 __all__ = ["SiftFlowConfig", "sift_flow", "sift_flow_energy"]
-
-
-class SiftFlowConfig(BaseModel):
-    """Parameters of SIFT Flow. The energy's parameters (alpha, d, eta, windows, levels, cells)
-    are the released code's; the descriptor floors, illumination normalization, iteration
-    schedule and final refinement are this module's (see module doc). The released code's
-    behaviour: ``noise_floor=0, illumination_sigma=0, iteration_schedule="original",
-    n_iterations=30, n_top_iterations=60, fill_smoothness=0``."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    cell_size: int = Field(3, ge=1, description="Side of one of the 4x4 SIFT cells, pixels (original: cellsize=3).")
-    presmooth_sigma: float = Field(
-        1.0, ge=0.0, description="Sigma of the 7x7 Gaussian applied to the image before SIFT (original: 1)."
-    )
-    sift_truncation: float = Field(
-        0.2, gt=0.0, le=1.0, description="Clamp of normalized descriptor entries before renormalization (Lowe: 0.2)."
-    )
-    noise_floor: float = Field(
-        1.0, ge=0.0,
-        description="Contrast floor of the descriptor normalization in units of the image's estimated noise (dense_sift.contrast_floor); 0: the original's fixed 0.01.",
-    )
-    relative_floor: float = Field(
-        0.0, ge=0.0, lt=1.0,
-        description="Contrast floor of the descriptor normalization relative to the image's 90th-percentile descriptor norm (dense_sift); 0: off.",
-    )
-    illumination_sigma: float = Field(
-        8.0, ge=0.0,
-        description="Sigma, pixels, of the log-domain high-pass that removes smooth gain fields before SIFT (dense_sift.illumination_normalize); 0: off (original).",
-    )
-    n_levels: int = Field(
-        4, ge=1, le=8, description="Pyramid levels (original: 4); fewer are used when the top would be too small."
-    )
-    min_top_size: int = Field(8, ge=2, description="Smallest side, pixels, the pyramid top may have.")
-    alpha: float = Field(
-        2.0, ge=0.0, description="Weight of the truncated-L1 smoothness per pixel of flow difference (original: 2*255 in 0..255 units)."
-    )
-    d: float = Field(
-        40.0, ge=0.0, description="Truncation of each smoothness term alpha*|du| (original: 40*255 in 0..255 units)."
-    )
-    eta: float = Field(
-        0.005, ge=0.0, description="Weight of the small-displacement term eta*(|u|+|v|) at full resolution (original gamma: 0.005*255)."
-    )
-    data_threshold: float | None = Field(
-        None,
-        gt=0.0,
-        description="Truncation t of the L1 data term, in uint8/255 units; None: the median window cost of each level (as the released code's default score).",
-    )
-    wsize: int = Field(2, ge=1, description="Search radius around the upsampled coarse flow at lower levels, pixels (original: 2).")
-    top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
-    n_top_iterations: int = Field(40, ge=1, description="BP iterations at the top level (original: 60; measured: no change in EPE from 40 to 60).")
-    n_iterations: int = Field(
-        8, ge=1, description="BP iterations at the finest level; coarser levels per iteration_schedule (original: 30)."
-    )
-    iteration_schedule: Literal["coarse_heavy", "original"] = Field(
-        "coarse_heavy",
-        description="BP iterations of the non-top levels: 'coarse_heavy' = min(n_top_iterations, n_iterations * 2**level) (cheap coarse levels converge, the warm-started finest level only polishes); 'original' = linspace(n_iterations, 0.6 n_iterations).",
-    )
-    subpixel: bool = Field(True, description="Refine the integer flow to sub-pixel precision (not in the original).")
-    subpixel_iterations: int = Field(2, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
-    subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
-    fill_smoothness: float = Field(
-        1.0, ge=0.0,
-        description="Weight lam of the quadratic smoothness of the final refinement (_smooth_fill): flat regions get the membrane interpolation of reliable flow; 0: off.",
-    )
-    fill_residual_scale: float = Field(
-        0.15, ge=0.0,
-        description="Scale rho0 of the Cauchy weight 1/(1+(rho/rho0)^2) of the refinement's data model, rho the normalized descriptor residual of the match; 0: unweighted.",
-    )
-    fill_confidence_floor: float = Field(
-        1.0, ge=0.0,
-        description="Soft threshold of the trace of the refinement's data curvature (pooled descriptor-gradient energy, normalized-descriptor units): weaker curvature counts as no data; 0: off.",
-    )
-    fill_iterations: int = Field(10, ge=0, description="Red-black Gauss-Seidel sweeps per level of the refinement's multigrid below the coarsest.")
-    subpixel_max_shift: float = Field(
-        1.0, gt=0.0, description="Largest change, pixels per component, the refinement may make to the integer flow."
-    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -84,58 +84,11 @@ from scipy.sparse import linalg as splinalg
 
 from consistentex.align.ffd import Lattice, basis, dense_displacement, identity_controls, lattice_laplacian, local_offsets
 from consistentex.errors import ConfigError, InputError
+from consistentex.align.config import WarpConfig  # noqa: F401  (defined in the light config module)
 
 __all__ = ["WarpConfig", "WarpResult", "PairTerms", "ViewBlock", "align_views", "apply_deformation",
            "prepare_pair_terms", "assemble_view_block", "composed_residual", "solve_controls",
            "flow_confidence", "warp_residual", "auto_stride"]
-
-
-class WarpConfig(BaseModel):
-    """Joint FFD warp of the selected views (Stage III c)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    L: int = Field(40, ge=4, le=256, description="Control points per side of the FFD lattice (paper: 40).")
-    mu1: float = Field(2.0, ge=0.0, description="Weight of |c_i - c_i^(0)|^2, closeness to the identity (paper: 2).")
-    mu2: float = Field(200.0, ge=0.0, description="Weight of Tr(d_i Lap d_i^T), lattice smoothness (paper: 200).")
-    reference_pixels: int = Field(
-        512 * 512, ge=1,
-        description="The data term is scaled to a sum over this many pixels per view (stride^2 * reference_pixels "
-                    "/ (H W) per sample), so mu1, mu2 mean the same at any resolution and stride.")
-    stride: int | None = Field(
-        None, ge=1, le=64,
-        description="Step of the pixel grid sampled for the data term; None: max(1, floor(min(hx, hy) / 4)) with "
-                    "h the lattice spacing (~16 samples per lattice cell; 3 at 512 px and L = 40).")
-    gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
-    tol: float = Field(1e-2, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
-    step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
-    confidence: Literal["none", "fb", "texture", "both"] = Field(
-        "both", description="Per-pixel weight of the flow terms: forward-backward consistency ('fb'), image structure "
-                            "('texture'), their product ('both') or none.")
-    fb_sigma_px: float = Field(1.0, gt=0.0, description="Forward-backward error, pixels, at which the 'fb' weight is exp(-1/2).")
-    texture_sigma_px: float = Field(3.0, gt=0.0, description="Gaussian window, pixels, of the structure tensor.")
-    texture_tau: float = Field(
-        1e-4, gt=0.0,
-        description="Smallest structure-tensor eigenvalue ((intensity / px)^2, intensity in [0, 1]) at which the "
-                    "'texture' weight is 1/2.")
-    max_cell_jump_px: float = Field(
-        4.0, gt=0.0, description="A correspondence-field cell whose corners differ by more than this (pixels) straddles "
-                                 "a depth edge: terms looking it up are dropped.")
-    solver: Literal["cg", "splu"] = Field(
-        "cg", description="Linear solver of the normal equations: block-Jacobi preconditioned CG or SuperLU.")
-    cg_rtol: float = Field(1e-5, gt=0.0, lt=1.0, description="Relative residual at which CG stops.")
-    cg_maxiter: int = Field(1000, ge=1, description="Most CG iterations per Gauss-Newton step.")
-    min_overlap: float = Field(
-        0.05, ge=0.0, le=1.0, description="With flows=None: overlap fraction above which a pair is aligned "
-                                          "(overlapping_pairs).")
-
-    def __init__(self, **data):
-        try:
-            super().__init__(**data)
-        except ValidationError as e:
-            parts = [f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}, got {err.get('input')!r}"
-                     for err in e.errors()]
-            raise ConfigError("WarpConfig " + "; ".join(parts)) from None
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,11 +29,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..mesh import Mesh
+from ..tolerances import UV_TOLERANCE
 
 log = logging.getLogger(__name__)
-
-# UVs this far outside [0, 1] are clamped instead of refusing the existing UVs.
-_UV_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,7 +142,7 @@ def _existing_uv_problem(mesh: Mesh, max_overlap: float, grid: int) -> tuple[str
     if not np.isfinite(uvu).all():
         return "UVs are not finite", None, 0.0
     lo, hi = uvu.min(0), uvu.max(0)
-    if (lo < -_UV_TOLERANCE).any() or (hi > 1 + _UV_TOLERANCE).any():
+    if (lo < -UV_TOLERANCE).any() or (hi > 1 + UV_TOLERANCE).any():
         return f"UVs span [{lo[0]:.4g}, {hi[0]:.4g}] x [{lo[1]:.4g}, {hi[1]:.4g}], outside [0, 1] (wrapped)", None, 0.0
     uv = np.clip(uv, 0.0, 1.0)
     overlap = uv_overlap(uv, mesh.faces, grid)

@@ -13,12 +13,8 @@ from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers
 from .scores import SelectConfig, selection_inputs
+from ..tolerances import DEPTH_EDGE
 from .sdp import SelectionResult, select_views
-
-# Depth jump (unit frame: bounding-sphere radius 1) between neighbouring pixels that counts as a
-# discontinuity. Neighbours on one smooth surface differ by about the pixel footprint times the
-# slope (< 0.02 at 256 px and 60 degrees); occlusion boundaries jump by far more.
-DEPTH_EDGE = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,15 +28,6 @@ class StageIIResult:
     seconds: dict
     coverage: np.ndarray | None = None
     reliable: np.ndarray | None = None
-
-
-def vertex_normals(mesh: Mesh) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals in the unit frame."""
-    fn = mesh.face_normals() * mesh.face_areas()[:, None]
-    vn = np.zeros((len(mesh.vertices), 3))
-    for c in range(3):
-        np.add.at(vn, mesh.faces[:, c], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
 
 
 def reliable_samples(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], min_cos: float = 0.5,
@@ -59,7 +46,7 @@ def reliable_samples(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], min_
     if gbuffers.n_views != n:
         raise InputError(f"reliable_samples: {gbuffers.n_views} G-buffer views for {n} cameras")
     V = mesh.unit_vertices
-    vn = vertex_normals(mesh)
+    vn = mesh.vertex_normals()
     H, W = gbuffers.mask.shape[1:]
     out = np.zeros((n, len(V)), dtype=bool)
     size = 2 * int(margin_px) + 1

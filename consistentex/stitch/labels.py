@@ -46,24 +46,7 @@ from ..mesh import Mesh
 from ..render import GBuffers
 from .graph import face_adjacency
 from .mvs import face_view_stats, normalize_quality
-
-
-class StitchConfig(BaseModel):
-    """Stage IV: the per-face MRF (Eq. Labeling), its TRW-S solve and the focused overlaps."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    smoothness: float = Field(1.0, ge=0.0, le=100.0, description="mu of Eq. Labeling: weight of the pairwise (seam) terms against the data terms (both in [0, ~1] units per face / per mean-length edge).")
-    consistency_weight: float = Field(1.0, ge=0.0, description="w_c: weight of the colour-consistency part of phi_f (1 - Gaussian of Eq. GMM:Model relative to its peak).")
-    quality_weight: float = Field(0.25, ge=0.0, description="w_q: weight of the resolution/obliqueness part of phi_f (1 - normalized projected area x cosine).")
-    min_cos: float = Field(0.2, ge=-1.0, le=1.0, description="A view is infeasible for a face it sees at a cosine (normal vs ray to the camera) below this; grazing samples mix surfaces.")
-    seam_cost: float = Field(0.02, ge=0.0, description="Constant part of phi_ff' for different labels: even colour-identical seams cost a little, which keeps the labeling from fragmenting.")
-    edge_samples: int = Field(3, ge=1, le=16, description="Points per shared edge (equally spaced, endpoints excluded) where the two labels' colours are compared.")
-    bandwidth: float = Field(0.1, gt=0.0, description="Mean-shift bandwidth (sRGB [0, 1]) of the per-face colour modes (Stage II's value).")
-    sigma_min: float = Field(0.03, gt=0.0, description="Floor of the per-face colour spread sigma_f (sRGB units): views within about 2 sigma_min of the face's mode cost little.")
-    max_iterations: int = Field(60, ge=1, le=10_000, description="TRW-S iteration limit.")
-    tol: float = Field(1e-5, ge=0.0, description="TRW-S stops when (energy - lower bound) / |energy| or the bound's relative gain per iteration is below this.")
-    cut_dilation_px: int = Field(20, ge=0, le=256, description="l of Sec. 3.4: pixels by which the rendered cut between two views is dilated to make the next focused overlaps O_ij.")
+from .config import StitchConfig  # noqa: F401  (defined in the light config module)
 
 
 @dataclass(frozen=True, eq=False)
