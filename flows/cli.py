@@ -307,10 +307,10 @@ def texture(
         for ov in sets:
             if "=" not in ov:
                 _fail(f"override {ov!r} must look like key.sub=value")
-        m = _preflight_files(mesh, texture_image)
+        # The config first: it is light (pydantic only, no numba/scipy); the mesh needs trimesh
+        # and scipy. A bad --set or --config answers before any of them loads.
         from consistentex.config import load_config
         from consistentex.mesh import describe_up_axis
-        from consistentex.tasks.store import run_lock
 
         gen_fields = {} if prompt is None else {
             "generate.prompt": prompt, "generate.negative_prompt": negative_prompt,
@@ -328,7 +328,8 @@ def texture(
             if cfg.rig.width % 8 or cfg.rig.height % 8:
                 _fail(f"--prompt: view size rig.width x rig.height = {cfg.rig.width}x{cfg.rig.height} must be "
                       "multiples of 8 (the VAE's latent grid)")
-        m = _preflight(m, mesh, views, cfg)
+        m = _preflight(_preflight_files(mesh, texture_image), mesh, views, cfg)
+        from consistentex.tasks.store import run_lock
 
         _say(describe_up_axis(mesh, cfg.rig.up))
         if synthetic:
