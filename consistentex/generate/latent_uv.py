@@ -103,7 +103,7 @@ class LatentUVMap:
 
 
 def latent_uv_map(mesh: Mesh, uv: np.ndarray, uv_faces: np.ndarray, gbuffers: GBuffers, cameras: list[Camera],
-                  factor: int = 8, texture_size: int | None = None, texture_scale: float = 3.0,
+                  factor: int = 8, texture_size: int | None = None, texture_scale: float = 1.5,
                   exponent: float = 4.0, groups: np.ndarray | None = None) -> LatentUVMap:
     """Tie the latent pixels of every view to texels of a latent texture through the UVs.
 
