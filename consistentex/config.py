@@ -97,9 +97,11 @@ class RunConfig(BaseModel):
     def stage_hash(self, *parts: str) -> str:
         """Hash of the named sub-configs (and top-level fields) and of the package version, for a
         stage's completion marker: a new version of the code reruns every stage."""
+        from . import __version__ as version  # read now: a new (or patched) package version counts
+
         d = self.model_dump(mode="json")
         sel = {p: d[p] for p in parts}
-        sel["__version__"] = __version__
+        sel["__version__"] = version
         return hashlib.sha256(json.dumps(sel, sort_keys=True).encode()).hexdigest()[:16]
 
     def hash(self) -> str:
