@@ -225,8 +225,15 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--quick", action="store_true", help="one seed, one severity")
     ap.add_argument("--no-timing", action="store_true")
+    ap.add_argument("--timing-only", action="store_true", help="only the 10 x 512 timing (merged into the JSON)")
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
+    if args.timing_only:
+        print("timing (spot, 10 views, 512 px, exact flows):")
+        t = timing(512, 10)
+        t["load_average"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
+        write_results("warp", {**_previous(), "timing_10x512": t})
+        return
     rows = []
     seeds = (0,) if args.quick else (0, 1)
     severities = (3.0,) if args.quick else (2.0, 4.0)
@@ -261,8 +268,24 @@ def main() -> None:
     if not args.no_timing:
         print("timing (spot, 10 views, 512 px, exact flows):")
         payload["timing_10x512"] = timing(512, 10)
-        payload["load_average_at_end"] = round(os.getloadavg()[0], 2)
+        payload["timing_10x512"]["load_average"] = round(os.getloadavg()[0], 2)
+    elif "timing_10x512" in _previous():
+        payload["timing_10x512"] = _previous()["timing_10x512"]
+    payload["load_average_at_end"] = round(os.getloadavg()[0], 2)
     write_results("warp", payload)
+
+
+def _previous() -> dict:
+    import json
+
+    from _common import RESULTS
+
+    path = RESULTS / "warp.json"
+    if not path.exists():
+        return {}
+    d = json.loads(path.read_text())
+    d.pop("machine", None)
+    return d
 
 
 if __name__ == "__main__":

@@ -88,7 +88,7 @@ from consistentex.align.config import WarpConfig  # noqa: F401  (defined in the 
 
 __all__ = ["WarpConfig", "WarpResult", "PairTerms", "ViewBlock", "align_views", "apply_deformation",
            "prepare_pair_terms", "assemble_view_block", "composed_residual", "solve_controls",
-           "flow_confidence", "warp_residual", "auto_stride"]
+           "flow_confidence", "texture_strength", "warp_residual", "auto_stride", "BlockPattern"]
 
 
 @dataclass(frozen=True, eq=False)
