@@ -221,7 +221,13 @@ def test_evaluate_texture_identity_and_degraded(spot):
     assert ev["mask"].any(axis=(1, 2)).all()
     dark = replace(spot, textures=tuple((t // 2).astype(np.uint8) for t in spot.textures))
     ev2 = evaluate_texture(dark, spot, cams)
-    assert 5 < ev2["psnr"] < 40 and ev2["ssim"] < 1
+    # halving the texture halves every rendered colour (texture lookups are linear in the texels,
+    # up to one rounding each): the PSNR is that of truth against truth / 2, known in advance
+    m = ev2["mask"]
+    truth = ev2["truth"][m].astype(np.float64)
+    assert np.abs(ev2["result"][m].astype(np.float64) - truth / 2).max() <= 1.5
+    expect = 10 * np.log10(255.0**2 / np.mean((truth - truth / 2) ** 2))
+    assert ev2["psnr"] == pytest.approx(expect, abs=0.25) and ev2["ssim"] < 1
     assert ev2["psnr"] == pytest.approx(masked_psnr(ev2["result"], ev2["truth"], ev2["mask"]))
 
 

@@ -28,16 +28,16 @@ from consistentex.align.sift_flow import (
 )
 from consistentex.errors import InputError
 from consistentex.align.known_flow import smooth_flow_field, warp_with_flow
+from tests.conftest import mesh_path
 
-DATA = Path("/work/shared/data/meshes")
 N = 128
 
 
 def _photo(name: str, size: int = N) -> np.ndarray:
     if name == "mug":
-        img = cv2.cvtColor(cv2.imread(str(DATA / "mug/mug.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        img = cv2.cvtColor(cv2.imread(str(mesh_path("mug", "mug.png")), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     elif name == "spot":
-        img = cv2.cvtColor(cv2.imread(str(DATA / "spot/spot_texture.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        img = cv2.cvtColor(cv2.imread(str(mesh_path("spot", "spot_texture.png")), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     else:
         img = getattr(skimage.data, name)()
     if img.ndim == 2:

@@ -62,17 +62,22 @@ def test_outputs_exist_and_glb_loads_back(spot_runs, spot_paths):
     assert "data:image/png" in html and "PSNR" in html.upper()
 
 
+def test_every_method_covers_the_mesh(spot_runs):
+    for meth in ("average", "best-view", "mvs"):
+        assert spot_runs[meth][1]["coverage"] > 0.99, meth
+
+
 def test_every_method_gives_a_valid_glb(spot_runs):
     validator = REPO / "node_modules" / "gltf-validator"
     node = shutil.which("node")
+    if not (node and validator.exists()):
+        pytest.skip("the Khronos glTF validator is not installed (scripts/setup.sh installs it: npm, node_modules/gltf-validator)")
     for meth in ("average", "best-view", "mvs"):
-        out, m = spot_runs[meth]
-        assert m["coverage"] > 0.99
-        if node and validator.exists():
-            r = subprocess.run([node, str(REPO / "scripts" / "validate_gltf.js"), str(out / "textured.glb")],
-                               capture_output=True, text=True)
-            assert r.returncode == 0, r.stdout + r.stderr
-            assert json.loads(r.stdout.strip().splitlines()[-1])["numErrors"] == 0
+        out, _ = spot_runs[meth]
+        r = subprocess.run([node, str(REPO / "scripts" / "validate_gltf.js"), str(out / "textured.glb")],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert json.loads(r.stdout.strip().splitlines()[-1])["numErrors"] == 0
 
 
 def test_clean_views_match_ground_truth(spot_runs):
@@ -107,11 +112,16 @@ def test_duck_end_to_end(tmp_path):
 
 
 def test_rerun_skips_completed_stages(spot_runs, spot_paths):
-    import time
-
+    """A rerun with the same config rewrites no stage group: a skipped stage leaves its group's
+    zarr.json (which holds its completion marker) untouched, a rerun stage clears and rewrites it."""
     out, m = spot_runs["mvs"]
+    store = out / "run.zarr"
+    stages = ("cameras", "render", "views", "select", "labels", "bake", "metrics")
+    assert all(json.loads((store / g / "zarr.json").read_text())["attributes"]["marker"]["complete"] for g in stages)
+    stamp = {g: ((store / g / "zarr.json").stat().st_mtime_ns, (store / g / "zarr.json").read_bytes()) for g in stages}
+    png = (out / "textured.png").read_bytes()
     cfg = load_config(None, SMALL, method="mvs")
-    t0 = time.perf_counter()
     m2 = texture_mesh(str(spot_paths[0]), str(out), texture=str(spot_paths[1]), config=cfg.model_dump(mode="json"))
-    assert m2["psnr"] == pytest.approx(m["psnr"])
-    assert time.perf_counter() - t0 < 30
+    again = {g: ((store / g / "zarr.json").stat().st_mtime_ns, (store / g / "zarr.json").read_bytes()) for g in stages}
+    assert [g for g in stages if again[g] != stamp[g]] == []
+    assert m2["psnr"] == m["psnr"] and (out / "textured.png").read_bytes() == png
