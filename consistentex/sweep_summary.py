@@ -1,0 +1,237 @@
+"""The results of a sweep: one row per case and method, the per-method table, ``summary.csv`` and
+``summary.html``.
+
+Pure: rows are plain dicts (strict JSON values); no Prefect, no Dask. ``summary.html`` is one
+self-contained file (inline SVG plots, no scripts) linking to each case's ``report.html``.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+from pathlib import Path
+
+from .fileio import atomic_write
+from .manifest import PAPER_TABLE
+
+#: Columns of ``summary.csv``, in order. ``seam_error`` is the mean colour jump across label
+#: boundaries in held-out renders (:func:`consistentex.metrics.seam_error`, ``seam``), in sRGB
+#: units of 0-255; ``seconds`` the case's wall time in its worker; ``peak_rss_mb`` the worker
+#: process's peak resident memory during the case (Linux: VmHWM, reset at the case's start).
+ROW_FIELDS = ("case", "method", "status", "error", "psnr", "ssim", "seam_error", "coverage", "seconds",
+              "peak_rss_mb", "attempts", "report")
+#: Columns that depend only on the inputs (bit for bit on the CPU): what two sweeps of one manifest
+#: must agree on, however they were interrupted.
+DETERMINISTIC_FIELDS = ("case", "method", "status", "error", "psnr", "ssim", "seam_error", "coverage", "report")
+QUALITY = (("psnr", "PSNR (dB)", "{:.2f}", True), ("ssim", "SSIM", "{:.4f}", True),
+           ("seam_error", "seam error", "{:.2f}", False), ("coverage", "coverage", "{:.3f}", True),
+           ("seconds", "seconds", "{:.1f}", False), ("peak_rss_mb", "peak RSS (MB)", "{:.0f}", False))
+#: How the paper's table names each variant.
+LABELS = {"average": "Average (baseline)", "best-view": "Best view (baseline)", "mvs": "MVS-Texturing (baseline)",
+          "full": "Ours (full)", "full-no-select": "Ours w/o view selection", "full-no-align": "Ours w/o alignment",
+          "full-1-iter": "Ours, 1 iteration (no alternation)"}
+
+
+def case_row(case: str, method: str, status: str, error: str | None = None, metrics: dict | None = None,
+             seconds: float | None = None, peak_rss_mb: float | None = None, attempts: int | None = None,
+             report: str | None = None) -> dict:
+    """One row of ``summary.csv`` from a case's ``metrics.json`` dict (None where undefined)."""
+    m = metrics or {}
+    seam = m.get("seam_error")
+    seam = seam.get("seam") if isinstance(seam, dict) else seam
+    return {"case": case, "method": method, "status": status, "error": error or "",
+            "psnr": _num(m.get("psnr")), "ssim": _num(m.get("ssim")), "seam_error": _num(seam),
+            "coverage": _num(m.get("coverage")), "seconds": _num(seconds, 3), "peak_rss_mb": _num(peak_rss_mb, 1),
+            "attempts": attempts, "report": report or ""}
+
+
+def _num(v, digits: int | None = None):
+    if v is None:
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f):
+        return None
+    return round(f, digits) if digits is not None else f
+
+
+def write_summary_csv(path: str | Path, rows: list[dict]) -> Path:
+    """``summary.csv``: :data:`ROW_FIELDS`, one row per case and method, empty cells where
+    undefined; floats as Python's shortest round-trip repr (so equal values read back equal)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(ROW_FIELDS), lineterminator="\n", extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in ROW_FIELDS})
+    return atomic_write(Path(path), buf.getvalue())
+
+
+def read_summary_csv(path: str | Path) -> list[dict]:
+    """The rows of a ``summary.csv`` (numbers as float, ``attempts`` as int, empty as None)."""
+    out = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            row = {}
+            for k in ROW_FIELDS:
+                v = r.get(k, "")
+                if k in ("psnr", "ssim", "seam_error", "coverage", "seconds", "peak_rss_mb"):
+                    row[k] = float(v) if v != "" else None
+                elif k == "attempts":
+                    row[k] = int(v) if v != "" else None
+                else:
+                    row[k] = v
+            out.append(row)
+    return out
+
+
+def _stats(values: list[float]) -> dict:
+    v = [x for x in values if x is not None]
+    if not v:
+        return {"mean": None, "std": None, "min": None, "max": None}
+    mean = sum(v) / len(v)
+    std = math.sqrt(sum((x - mean) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
+    return {"mean": mean, "std": std, "min": min(v), "max": max(v)}
+
+
+def method_table(rows: list[dict]) -> list[dict]:
+    """Per method (paper-table order, then any other): cases, done, failed, and mean / sample std /
+    min / max of every :data:`QUALITY` column over the done cases. Means over the cases every
+    method finished (``*_common``) make methods comparable when some failed."""
+    methods = [m for m in PAPER_TABLE if any(r["method"] == m for r in rows)]
+    methods += sorted({r["method"] for r in rows} - set(methods))
+    done = [r for r in rows if r["status"] == "done"]
+    common = set.intersection(*[{r["case"] for r in done if r["method"] == m} for m in methods]) if methods else set()
+    out = []
+    for m in methods:
+        mine = [r for r in rows if r["method"] == m]
+        ok = [r for r in mine if r["status"] == "done"]
+        entry = {"method": m, "label": LABELS.get(m, m), "cases": len(mine), "done": len(ok),
+                 "failed": sum(r["status"] == "failed" for r in mine), "common_cases": len(common)}
+        for k, *_ in QUALITY:
+            entry[k] = _stats([r[k] for r in ok])
+            entry[f"{k}_common"] = _stats([r[k] for r in ok if r["case"] in common])["mean"]
+        out.append(entry)
+    return out
+
+
+def table_records(table: list[dict]) -> list[dict]:
+    """:func:`method_table` flattened for a Prefect table artifact (strings, ``mean ± std``)."""
+    recs = []
+    for e in table:
+        rec = {"method": e["label"], "done": f"{e['done']}/{e['cases']}", "failed": e["failed"]}
+        for k, name, fmt, _ in QUALITY:
+            s = e[k]
+            rec[name] = "n/a" if s["mean"] is None else f"{fmt.format(s['mean'])} ± {fmt.format(s['std'])}"
+        recs.append(rec)
+    return recs
+
+
+# --- HTML -------------------------------------------------------------------------------------
+
+_CSS = """body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;margin:1em 0}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}td.l,th.l{text-align:left}
+.best{font-weight:bold}.failed{color:#b00}svg{margin:0.5em 1em 1em 0;border:1px solid #ddd}"""
+_COLORS = ("#4e79a7", "#f28e2b", "#e15759", "#76b7b2", "#59a14f", "#edc948", "#b07aa1", "#ff9da7", "#9c755f")
+
+
+def _fmt(v, fmt):
+    return "n/a" if v is None else fmt.format(v)
+
+
+def _paper_table(table: list[dict]) -> str:
+    cols = [q for q in QUALITY]
+    head = "".join(f"<th>{html.escape(name)}</th>" for _, name, _, _ in cols)
+    best = {}
+    for k, _, _, higher in cols[:3]:
+        vals = [e[k]["mean"] for e in table if e[k]["mean"] is not None]
+        if vals:
+            best[k] = max(vals) if higher else min(vals)
+    body = []
+    for e in table:
+        cells = []
+        for k, _, fmt, _ in cols:
+            s = e[k]
+            cls = ' class="best"' if k in best and s["mean"] == best[k] else ""
+            txt = "n/a" if s["mean"] is None else f"{fmt.format(s['mean'])} ± {fmt.format(s['std'])}"
+            cells.append(f"<td{cls}>{txt}</td>")
+        body.append(f"<tr><td class=l>{html.escape(e['label'])}</td><td>{e['done']}/{e['cases']}</td>"
+                    f"<td>{e['failed']}</td>{''.join(cells)}</tr>")
+    return (f"<table><tr><th class=l>method</th><th>done</th><th>failed</th>{head}</tr>{''.join(body)}</table>"
+            "<p>mean ± sample standard deviation over the cases each method finished; bold: best mean of "
+            "PSNR, SSIM (higher is better) and seam error (lower is better).</p>")
+
+
+def _strip_plot(rows: list[dict], key: str, title: str, methods: list[str], width: int = 560, height: int = 240) -> str:
+    """Every done case's ``key`` per method (one column of dots per method, its mean as a bar)."""
+    pts = [(methods.index(r["method"]), r[key]) for r in rows
+           if r["status"] == "done" and r.get(key) is not None and r["method"] in methods]
+    if not pts:
+        return ""
+    lo, hi = min(v for _, v in pts), max(v for _, v in pts)
+    if hi - lo < 1e-9:
+        lo, hi = lo - 1, hi + 1
+    pad_l, pad_b, pad_t = 55, 60, 25
+    cw = (width - pad_l - 10) / max(1, len(methods))
+
+    def y(v):
+        return pad_t + (height - pad_t - pad_b) * (1 - (v - lo) / (hi - lo))
+
+    out = [f'<svg width="{width}" height="{height}" xmlns="http://www.w3.org/2000/svg" font-size="11">',
+           f'<text x="{width / 2}" y="15" text-anchor="middle" font-weight="bold">{html.escape(title)}</text>']
+    for frac in (0, 0.5, 1):
+        v = lo + frac * (hi - lo)
+        out.append(f'<text x="{pad_l - 5}" y="{y(v) + 4:.1f}" text-anchor="end">{v:.3g}</text>'
+                   f'<line x1="{pad_l}" x2="{width - 10}" y1="{y(v):.1f}" y2="{y(v):.1f}" stroke="#eee"/>')
+    for i, m in enumerate(methods):
+        cx = pad_l + cw * (i + 0.5)
+        vals = [v for j, v in pts if j == i]
+        col = _COLORS[i % len(_COLORS)]
+        for k, v in enumerate(vals):
+            jitter = ((k * 37) % 11 - 5) / 5 * cw * 0.25
+            out.append(f'<circle cx="{cx + jitter:.1f}" cy="{y(v):.1f}" r="2.5" fill="{col}" fill-opacity="0.7"/>')
+        if vals:
+            mv = sum(vals) / len(vals)
+            out.append(f'<line x1="{cx - cw * 0.35:.1f}" x2="{cx + cw * 0.35:.1f}" y1="{y(mv):.1f}" y2="{y(mv):.1f}" '
+                       f'stroke="black" stroke-width="2"/>')
+        out.append(f'<text x="{cx:.1f}" y="{height - pad_b + 14}" text-anchor="end" '
+                   f'transform="rotate(-30 {cx:.1f} {height - pad_b + 14})">{html.escape(m)}</text>')
+    out.append("</svg>")
+    return "".join(out)
+
+
+def summary_html(rows: list[dict], title: str = "consistentex sweep", note: str = "") -> str:
+    """``summary.html``: the paper-style table of methods and ablations (mean and spread), plots of
+    quality and of time per case, and every case with its status, error and a link to its
+    report (``report`` paths relative to the summary's folder)."""
+    table = method_table(rows)
+    methods = [e["method"] for e in table]
+    plots = "".join(_strip_plot(rows, k, f"{name} per case", methods)
+                    for k, name in (("psnr", "held-out PSNR (dB)"), ("ssim", "held-out SSIM"),
+                                    ("seam_error", "seam error"), ("seconds", "seconds")))
+    n_done = sum(r["status"] == "done" for r in rows)
+    n_failed = sum(r["status"] == "failed" for r in rows)
+    cases = []
+    for r in rows:
+        link = (f'<a href="{html.escape(r["report"])}">report</a>' if r["status"] == "done" and r.get("report") else "")
+        cls = ' class="failed"' if r["status"] == "failed" else ""
+        cases.append(f"<tr{cls}><td class=l>{html.escape(r['case'])}</td><td class=l>{html.escape(r['method'])}</td>"
+                     f"<td class=l>{html.escape(r['status'])}</td><td class=l>{html.escape(r.get('error') or '')}</td>"
+                     + "".join(f"<td>{_fmt(r.get(k), fmt)}</td>" for k, _, fmt, _ in QUALITY)
+                     + f"<td>{'' if r.get('attempts') is None else r['attempts']}</td><td class=l>{link}</td></tr>")
+    qhead = "".join(f"<th>{html.escape(name)}</th>" for _, name, _, _ in QUALITY)
+    return (f"<!doctype html><html><head><meta charset=utf-8><title>{html.escape(title)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"
+            f"<p>{len(rows)} runs ({len({r['case'] for r in rows})} cases x {len(methods)} methods): "
+            f"{n_done} done, {n_failed} failed. {html.escape(note)}</p>"
+            f"<h2>Methods and ablations</h2>{_paper_table(table)}<h2>Per case</h2><div>{plots}</div>"
+            f"<h2>Cases</h2><table><tr><th class=l>case</th><th class=l>method</th><th class=l>status</th>"
+            f"<th class=l>error</th>{qhead}<th>attempts</th><th class=l>report</th></tr>{''.join(cases)}</table>"
+            "</body></html>")
+
+
+def write_summary_html(path: str | Path, rows: list[dict], title: str = "consistentex sweep", note: str = "") -> Path:
+    return atomic_write(Path(path), summary_html(rows, title, note))

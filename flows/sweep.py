@@ -1,0 +1,368 @@
+"""The dataset sweep ``texture_sweep``: every case of a manifest, each method, one ``texture_mesh``
+subflow per case and method, cases in parallel on Dask; resumable, retried, summarized.
+
+Layout of a sweep folder ``DIR``::
+
+    DIR/.consistentex.lock          one sweep per folder (run_lock)
+    DIR/sweep.json                  what was asked: manifest, methods, overrides, the plan
+    DIR/<id>/<method>/              the case's run folder (texture_mesh: textured.glb, report.html,
+                                    metrics.json, config.yaml, run.zarr, ...) and
+    DIR/<id>/<method>/case.json     its sweep marker: status done|failed, key, summary row
+    DIR/summary.csv, summary.html   one row per case and method; the per-method table
+
+Resume: a case whose ``case.json`` says done for the same key (resolved config, input files,
+package version) and whose ``metrics.json`` and ``report.html`` are there is not run again; any
+other case runs, and inside it the run store's markers skip every stage already complete, so a
+case killed half-way resumes at its first unfinished stage. Failed cases are tried again on a
+rerun (bad input fails again at once, before any stage).
+
+Per-case fan-out runs serially inside the case's worker (``runtime.workers=1``): with cases in
+parallel every core is already busy, and the stages outside the pairwise flows (render, colour
+adjustment, warp, TRW-S, bake) are serial anyway; ``benchmarks/bench_sweep.py`` measures both.
+
+Composition only: the case logic is :func:`consistentex.flows.texture.texture_mesh`, the table
+:mod:`consistentex.sweep_summary`, the manifest :mod:`consistentex.manifest`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+from prefect.tasks import exponential_backoff
+
+from consistentex import __version__
+from consistentex.errors import ConsistentexError, InputError
+from consistentex.fileio import atomic_write
+from consistentex.manifest import Case, case_overrides, load_manifest, parse_methods
+from consistentex.sweep_summary import case_row, method_table, table_records, write_summary_csv, write_summary_html
+
+CASE_FILE = "case.json"
+#: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
+DEFAULT_METHODS = ("full",)
+#: Retries of a case after a transient failure (a lost worker, a killed process, an OS error);
+#: the delays grow 2 s, 4 s, ... Bad input is never retried (:func:`transient`).
+CASE_RETRIES = 2
+RETRY_BACKOFF_S = 2.0
+
+
+# --- the plan ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Unit:
+    """One case run with one method: where it goes and its resolved config (or why it has none)."""
+
+    case: Case
+    method: str  # variant name (consistentex.manifest.VARIANTS)
+    out: Path
+    config: dict | None
+    key: str
+    error: str | None = None  # a config that does not validate: the case fails without running
+
+    @property
+    def name(self) -> str:
+        return f"{self.case.id}/{self.method}"
+
+
+def unit_key(case: Case, config: dict | None) -> str:
+    """What a finished case's result depends on: its resolved config, its input files' paths and
+    sizes and times, and the package version."""
+    from consistentex.tasks.store import config_hash
+
+    files = {}
+    for name in ("mesh", "views", "texture"):
+        p = getattr(case, name)
+        if p is not None:
+            try:
+                st = os.stat(p)
+                files[name] = [str(p), st.st_size, st.st_mtime_ns]
+            except OSError:
+                files[name] = [str(p), None, None]
+    return config_hash({"config": config, "files": files, "version": __version__})
+
+
+def plan(cases: list[Case], out: str | Path, methods=None, sets=None) -> list[Unit]:
+    """Every (case, method) of the sweep, in manifest order then method order.
+
+    ``methods``: variant names for the rows without a ``method`` cell (default ``full``);
+    ``sets``: ``key=value`` overrides for every case, before the variant's and the row's own.
+    Pair tasks run in the case's own worker (``runtime.workers=1``, no address)."""
+    from consistentex.config import load_config
+
+    methods = parse_methods(methods or ()) or DEFAULT_METHODS
+    units = []
+    for case in cases:
+        for v in case.methods or methods:
+            method, overrides = case_overrides(case, v)
+            out_dir = Path(out) / case.id / v
+            try:
+                cfg = load_config(None, [*(sets or ()), *overrides, "runtime.workers=1", "runtime.dask_address=null"],
+                                  method=method).model_dump(mode="json")
+                err = None
+            except ConsistentexError as exc:
+                cfg, err = None, f"{type(exc).__name__}: {_one_line(exc)}"
+            units.append(Unit(case, v, out_dir, cfg, unit_key(case, cfg), err))
+    return units
+
+
+def _one_line(exc: BaseException) -> str:
+    s = str(exc).strip().splitlines()
+    return s[0] if s else type(exc).__name__
+
+
+def read_marker(unit: Unit) -> dict | None:
+    """The unit's ``case.json`` when it says done for this key and the run's outputs are there."""
+    p = unit.out / CASE_FILE
+    try:
+        m = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    if m.get("status") != "done" or m.get("key") != unit.key:
+        return None
+    if not all((unit.out / f).is_file() for f in ("metrics.json", "report.html")):
+        return None
+    return m
+
+
+def _write_marker(unit: Unit, row: dict) -> None:
+    unit.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(unit.out / CASE_FILE, json.dumps({"status": row["status"], "key": unit.key, "row": row}, indent=2))
+
+
+def _report_link(unit: Unit, sweep_dir: Path) -> str:
+    return str(Path(unit.case.id) / unit.method / "report.html")
+
+
+# --- one case ----------------------------------------------------------------------------------
+
+def transient(task, task_run, state) -> bool:
+    """``retry_condition_fn`` of the case task: retry anything but consistentex's own errors (bad
+    input, a store made for another mesh, a failed solver: the same again on a retry)."""
+    try:
+        exc = state.result(raise_on_failure=False)
+    except Exception as e:  # the result itself could not be read back: treat as transient
+        exc = e
+    return not isinstance(exc, ConsistentexError)
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (Linux ``VmHWM``, via ``/proc/self/clear_refs``)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def preflight(case: Case, config: dict) -> None:
+    """What the CLI checks before a run, for one case (raises :class:`InputError`, one line): the
+    mesh loads and validates, the texture image decodes, the views (imported or the rig) see it."""
+    from consistentex.config import RunConfig
+    from consistentex.mesh import check_mesh_file, load_image_rgb, load_mesh
+    from consistentex.views_io import check_views_see_mesh
+
+    cfg = RunConfig.model_validate(config)
+    check_mesh_file(case.mesh)
+    m = load_mesh(case.mesh, max_faces=cfg.max_faces, missing_texture="warn" if cfg.allow_missing_texture else "error")
+    if case.texture is not None:
+        if not case.texture.is_file():
+            raise InputError(f"texture image not found: {case.texture}")
+        load_image_rgb(case.texture)
+    if case.views is not None:
+        from consistentex.views_io import load_transforms
+
+        if not case.views.is_file():
+            raise InputError(f"views file not found: {case.views}")
+        imported = load_transforms(case.views, m)
+        check_views_see_mesh(m, imported.cameras, where=str(case.views))
+    else:
+        from consistentex.rig import default_rig
+
+        check_views_see_mesh(m, default_rig(cfg.rig), where="the rig (config rig.*)")
+
+
+@task(name="texture-case", cache_policy=NO_CACHE, retries=CASE_RETRIES,
+      retry_delay_seconds=exponential_backoff(backoff_factor=RETRY_BACKOFF_S), retry_jitter_factor=0.2,
+      retry_condition_fn=transient, task_run_name="{name}")
+def case_task(name: str, case: Case, method: str, out: str, config: dict, key: str) -> dict:
+    """Run one case with one method: checks, then the ``texture_mesh`` subflow into ``out``
+    (holding the folder's run lock), then its ``case.json``. Returns the summary row.
+    Raises what the run raised (the sweep records it)."""
+    from prefect.runtime import task_run
+
+    from consistentex.flows.texture import texture_mesh
+    from consistentex.tasks.context import thread_limits
+    from consistentex.tasks.store import run_lock
+
+    thread_limits()
+    _reset_peak_rss()
+    t0 = time.perf_counter()
+    unit = Unit(case, method, Path(out), config, key)
+    preflight(case, config)
+    with run_lock(out, wait=True):  # a copy of this case still running elsewhere (a lost worker's) ends first
+        done = read_marker(unit)
+        if done is not None:
+            return done["row"]
+        metrics = texture_mesh(str(case.mesh), out, views=str(case.views) if case.views else None,
+                               texture=str(case.texture) if case.texture else None, config=config, progress=False)
+        row = case_row(case.id, method, "done", metrics=metrics, seconds=time.perf_counter() - t0,
+                       peak_rss_mb=_peak_rss_mb(), attempts=int(task_run.run_count or 1),
+                       report=_report_link(unit, Path(out).parent.parent))
+        _write_marker(unit, row)
+    return row
+
+
+# --- the sweep ---------------------------------------------------------------------------------
+
+def _runner(workers: int, dask_address: str | None):
+    if dask_address is None and int(workers) <= 1:
+        from prefect.task_runners import ThreadPoolTaskRunner
+
+        return ThreadPoolTaskRunner(max_workers=1)
+    from consistentex.flows.runtime import dask_task_runner
+
+    return dask_task_runner(address=dask_address, n_workers=int(workers))
+
+
+def _progress_artifact(done: int, total: int, artifact_id=None):
+    from prefect.artifacts import create_progress_artifact, update_progress_artifact
+
+    pct = 100.0 * done / max(1, total)
+    try:
+        if artifact_id is None:
+            return create_progress_artifact(progress=pct, key="sweep-progress",
+                                            description=f"texture_sweep: {done} of {total} runs finished")
+        update_progress_artifact(artifact_id, progress=pct, description=f"texture_sweep: {done} of {total} runs finished")
+    except Exception:  # an artifact is a view of the run, never a reason to fail it
+        return artifact_id
+    return artifact_id
+
+
+@flow(name="sweep-cases", validate_parameters=False)
+def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int) -> dict:
+    """Submit every unit to this flow's task runner, largest mesh first is not known up front, so
+    manifest order; collect rows as they finish (failures included, one line each)."""
+    from prefect.futures import as_completed
+    from tqdm import tqdm
+
+    rows: dict[str, dict] = {}
+    futures = {}
+    for u in units:
+        fut = case_task.submit(u.name, u.case, u.method, str(u.out), u.config, u.key)
+        futures[fut] = u
+    art = _progress_artifact(done_before, total)
+    with tqdm(total=total, initial=done_before, desc="sweep", unit="run", disable=not progress) as bar:
+        for n, fut in enumerate(as_completed(list(futures)), 1):
+            u = futures[fut]
+            try:  # the final state travels with the Dask future (the API's copy may lag behind)
+                value = fut.result(raise_on_failure=False)
+            except (Exception, asyncio.CancelledError) as exc:  # a lost future (KilledWorker, cancelled) raises here
+                value = exc
+            if isinstance(value, dict):
+                rows[u.name] = value
+            else:
+                err = (f"{type(value).__name__}: {_one_line(value)}" if isinstance(value, BaseException)
+                       else f"no result ({type(value).__name__})")
+                row = case_row(u.case.id, u.method, "failed", error=err)
+                _write_marker(u, row)
+                rows[u.name] = row
+            bar.update(1)
+            bar.set_postfix_str(f"{u.name} {rows[u.name]['status']}")
+            _progress_artifact(done_before + n, total, art)
+    return rows
+
+
+@flow(name="texture-sweep", validate_parameters=False)
+def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, sets: list[str] | None = None,
+                  workers: int = 2, dask_address: str | None = None, progress: bool = False) -> dict:
+    """Texture every case of ``manifest`` with every method into ``out`` and summarize.
+
+    Parameters
+    ----------
+    manifest : CSV or YAML manifest (:mod:`consistentex.manifest`)
+    out : sweep folder (``<id>/<method>/`` per case and method, ``summary.csv``, ``summary.html``)
+    methods : variant names (``average``, ``best-view``, ``mvs``, ``full``, ``full-no-select``,
+        ``full-no-align``, ``full-1-iter``, or ``all``) for rows without a ``method`` cell;
+        default ``full``
+    sets : ``key=value`` config overrides applied to every case
+    workers : local Dask cluster of this many one-thread workers (1: this process, no cluster)
+    dask_address : an existing cluster's scheduler instead (``tcp://host:8786``)
+
+    Cases run in Dask workers, which need a shared Prefect API server: run it inside
+    :func:`consistentex.flows.runtime.ensure_prefect_server` or with ``PREFECT_API_URL`` set
+    (:func:`run_sweep` does; a deployment's worker does). Returns ``{"rows", "table", "counts"}``.
+    Raises :class:`InputError` for a bad manifest (before anything runs).
+    """
+    from consistentex.tasks.store import run_lock
+
+    cases = load_manifest(manifest)
+    out_dir = Path(out)
+    units = plan(cases, out_dir, methods, sets)
+    with run_lock(out_dir):
+        atomic_write(out_dir / "sweep.json", json.dumps({
+            "manifest": str(Path(manifest).resolve()), "methods": list(parse_methods(methods or ()) or DEFAULT_METHODS),
+            "sets": list(sets or ()), "version": __version__,
+            "runs": [{"case": u.case.id, "method": u.method, "out": str(u.out), "key": u.key} for u in units]},
+            indent=2))
+        rows: dict[str, dict] = {}
+        todo = []
+        for u in units:
+            marker = read_marker(u)
+            if marker is not None:
+                rows[u.name] = marker["row"]
+            elif u.error is not None:
+                rows[u.name] = case_row(u.case.id, u.method, "failed", error=u.error)
+                _write_marker(u, rows[u.name])
+            else:
+                todo.append(u)
+        if todo:
+            sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))
+            rows.update(sub(todo, progress, len(units) - len(todo), len(units)))
+        else:
+            _progress_artifact(len(units), len(units))
+        ordered = [rows[u.name] for u in units]
+        write_summary_csv(out_dir / "summary.csv", ordered)
+        write_summary_html(out_dir / "summary.html", ordered, title=f"consistentex sweep: {Path(manifest).name}",
+                           note=f"{len(todo)} run now, {len(units) - len(todo)} finished before.")
+        table = method_table(ordered)
+        try:
+            from prefect.artifacts import create_table_artifact
+
+            create_table_artifact(table_records(table), key="sweep-summary",
+                                  description=f"texture_sweep of {Path(manifest).name}: mean ± std per method")
+        except Exception:
+            pass
+    counts = {s: sum(r["status"] == s for r in ordered) for s in ("done", "failed")}
+    return {"rows": ordered, "table": table, "counts": counts, "ran": len(todo)}
+
+
+def run_sweep(manifest: str, out: str, methods: list[str] | None = None, sets: list[str] | None = None,
+              workers: int = 2, dask_address: str | None = None, progress: bool = False) -> dict:
+    """:func:`texture_sweep`, inside a loopback Prefect server when its cases run on Dask workers
+    and no ``PREFECT_API_URL`` is configured."""
+    from contextlib import nullcontext
+
+    from consistentex.flows.runtime import ensure_prefect_server
+
+    dask = dask_address is not None or int(workers) > 1
+    with ensure_prefect_server() if dask else nullcontext():
+        return texture_sweep(manifest, out, methods, sets, workers, dask_address, progress)
