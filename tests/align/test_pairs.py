@@ -108,17 +108,38 @@ def test_drift_recovered_in_both_frames(scene, drifted):
 
 
 def test_drift_residual_matches_both_references(scene, drifted):
-    """drift_residual against (a) the fixed-point construction above for a drifted view j and
-    (b) the drift itself for a drifted view i (p + d(p) goes to view j and back: identity)."""
+    """drift_residual against (a) what the surface itself says, for a drifted view j: view i's
+    pixel p and the drifted view j brought into view i (warped_j, by the geometry) at p + f(p)
+    show the same 3D point; (b) the drift itself for a drifted view i (p + d(p) goes to view j
+    and back: identity)."""
     from consistentex.align.pairs import drift_residual
+    from consistentex.render import surface_points
 
     mesh, cams, gb, _ = scene
     d, _, _ = drifted
-    want, ok = _expected_f_ij(mesh, gb, cams, I, J, d)
     got, valid = drift_residual(mesh, gb, cams, I, J, drift_j=d)
-    sel = ok & valid
-    assert sel.sum() > 0.9 * ok.sum()
-    assert np.abs(got - want)[sel].max() < 1e-3
+    _, ok = _expected_f_ij(mesh, gb, cams, I, J, d)
+    assert valid.sum() > 0.9 * (ok & valid).sum() and valid.sum() > 300
+
+    # (a) point maps: view i's, and view j's as the drifted image shows it, output(x) = clean(x + d(x))
+    def remap(a, pos):
+        return cv2.remap(np.ascontiguousarray(a, np.float32), np.ascontiguousarray(pos[..., 0], np.float32),
+                         np.ascontiguousarray(pos[..., 1], np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    yy, xx = np.mgrid[0:S, 0:S].astype(np.float32)
+    grid = np.stack([xx, yy], -1)
+    P_i = surface_points(mesh, gb.face_id[I], gb.bary[I])
+    P_j = surface_points(mesh, gb.face_id[J], gb.bary[J])
+    drifted_j = remap(P_j, grid + d)
+    g, _ = correspondence(mesh, gb, cams, I, J)
+    warped_j = remap(drifted_j, g)  # view j brought into view i: warped_j(x) = drifted_j(g(x))
+    err_f = np.linalg.norm(remap(warped_j, grid + got) - P_i, axis=-1)[valid]
+    err_0 = np.linalg.norm(warped_j - P_i, axis=-1)[valid]
+    pixel = float(np.median(gb.depth[I][gb.mask[I]])) / float(cams[I].K[0, 0])  # footprint, unit frame
+    assert np.median(err_0) > 2 * pixel  # the drift (up to 5 px) moves the content several pixels
+    # bilinear lookups of the point maps next to depth edges mix two surfaces: a robust test
+    close = float(np.mean(err_f < 0.5 * pixel))
+    assert np.median(err_f) < 0.15 * pixel and close > 0.8, (np.median(err_f) / pixel, close)
     back, v2 = drift_residual(mesh, gb, cams, J, I, drift_i=d)
     inner = v2 & ndimage.binary_erosion(gb.mask[J], np.ones((3, 3), bool), iterations=3)
     assert inner.sum() > 300
