@@ -5,10 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import skimage.data
 
 from consistentex import flow_to_rgb
-from consistentex.align.known_flow import smooth_flow_field, warp_with_flow
 from consistentex.align.viz import OUTSIDE, contact_sheet, pair_row
 from consistentex.errors import InputError
 
@@ -33,15 +31,28 @@ def test_flow_colours_follow_direction_and_length():
         flow_to_rgb(np.zeros((4, 4, 3)))
 
 
+def _pattern(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A smooth RGB pattern defined everywhere (uint8 sRGB), to sample at exact positions."""
+    r = 127.5 + 100 * np.sin(2 * np.pi * x / 23) * np.cos(2 * np.pi * y / 31)
+    g = 127.5 + 100 * np.cos(2 * np.pi * (x + y) / 29)
+    b = 127.5 + 100 * np.sin(2 * np.pi * (x - 0.5 * y) / 37)
+    return np.clip(np.rint(np.stack([r, g, b], -1)), 0, 255).astype(np.uint8)
+
+
 def test_pair_row_error_drops_to_near_zero_with_the_true_flow():
-    target = cv2.resize(skimage.data.astronaut(), (128, 128), interpolation=cv2.INTER_AREA)
-    gt = smooth_flow_field(128, 128, 6.0, seed=1)
-    source, valid = warp_with_flow(target, gt)
-    mask = valid.copy()
-    mask[:8], mask[-8:], mask[:, :8], mask[:, -8:] = False, False, False, False
+    # view i = the pattern seen through a known flow, computed in closed form (no warping code):
+    # image_i(x) = pattern(x + f(x)), warped_j = pattern; so f is view i's exact flow to warped_j
+    yy, xx = np.mgrid[0:128, 0:128].astype(np.float64)
+    gt = np.stack([4.0 * np.sin(2 * np.pi * yy / 128), 3.0 * np.cos(2 * np.pi * xx / 128)], -1).astype(np.float32)
+    target = _pattern(xx, yy)
+    source = _pattern(xx + gt[..., 0], yy + gt[..., 1])
+    mask = np.zeros((128, 128), bool)
+    mask[8:-8, 8:-8] = True
     row, (before, after) = pair_row(source, target, gt, mask, "pair (0, 1)", tile=128)
     assert row.shape == (128, 4 * 128, 3)
-    assert before > 10 and after < 0.01 * before  # the true flow aligns the pair exactly
+    assert before > 10 and after < 0.05 * before  # the true flow aligns the pair up to interpolation
+    # and pair_row's own number is the plain mean absolute difference before the flow
+    assert before == pytest.approx(float(np.abs(source.astype(float) - target)[mask].mean()), rel=1e-6)
     row0, (b0, a0) = pair_row(source, target, np.zeros_like(gt), mask, "zero flow", tile=128)
     assert a0 == pytest.approx(b0)
     sheet = contact_sheet([row, row[:, :256]])
