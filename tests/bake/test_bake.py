@@ -239,12 +239,24 @@ def test_unseen_face_is_counted_and_filled(spot):
     tp = texel_points(atlas, 256, mesh.to_unit)
     n_hidden = int((tp.face == hidden).sum())
     assert n_hidden > 0
-    # independent count: texels whose point no camera sees
-    nrm = mesh.face_normals()[tp.face]
+    # independent count, by the rasterizer's face ids instead of the bake's depth test: a texel is
+    # seen when its face owns the pixel it projects to (or one of that pixel's 8 neighbours, for
+    # texels on a face's edge) in some view
     seen = np.zeros(tp.n, bool)
     for k, c in enumerate(cams):
-        seen |= visible_in(tp.points, nrm, c, gb.depth[k], gb.mask[k])[1]
-    assert res.n_unseen_texels == int((~seen).sum()) >= n_hidden
+        uv, _ = c.project(tp.points)
+        x = np.rint(uv[:, 0]).astype(int)
+        y = np.rint(uv[:, 1]).astype(int)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                xx, yy = x + dx, y + dy
+                inside = (xx >= 0) & (xx < c.width) & (yy >= 0) & (yy < c.height)
+                hit = np.zeros(tp.n, bool)
+                hit[inside] = gb.face_id[k][yy[inside], xx[inside]] == tp.face[inside]
+                seen |= hit
+    n_ref = int((~seen).sum())
+    assert n_hidden <= res.n_unseen_texels and n_hidden <= n_ref
+    assert abs(res.n_unseen_texels - n_ref) <= 0.01 * res.n_texels, (res.n_unseen_texels, n_ref, res.n_texels)
     assert res.n_unseen_texels < 0.2 * res.n_texels
     filled = res.texture[tp.rows[tp.face == hidden], tp.cols[tp.face == hidden]]
     assert filled.min() > 0  # filled from surface neighbours, not left black
