@@ -173,7 +173,7 @@ def generate_views(model, mesh: Mesh, cameras: list[Camera], gbuffers: GBuffers,
                 zb = z[s:s + B]
                 b = len(zb)
                 x = torch.cat([zb, zb]) if cfg_on else zb
-                x = sched.scale_model_input(x, tt).to(dtype)
+                x = sched.scale_model_input(x, t).to(dtype)
                 emb = embeds.repeat_interleave(b, 0) if cfg_on else embeds[1:].expand(b, -1, -1)
                 c = cond[s:s + B].to(dev, dtype)
                 c = torch.cat([c, c]) if cfg_on else c
@@ -184,7 +184,8 @@ def generate_views(model, mesh: Mesh, cameras: list[Camera], gbuffers: GBuffers,
                 if cfg_on:
                     e_neg, e_pos = eps.chunk(2)
                     eps = e_neg + config.guidance * (e_pos - e_neg)
-                out.append(sched.step(eps, tt, zb.float(), eta=0.0, return_dict=False)[0])
+                # the scheduler's tables live on the CPU: index them with a Python int
+                out.append(sched.step(eps, t, zb.float(), eta=0.0, return_dict=False)[0])
             z = torch.cat(out)
             if phases[k] == 2:
                 z = sync_latents(z, uvmap)
