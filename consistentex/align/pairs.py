@@ -44,7 +44,7 @@ from consistentex.mesh import Mesh
 from consistentex.render import GBuffers
 from consistentex.tolerances import ERODE_PX
 
-__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers"]
+__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers", "flow_window"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -283,7 +283,30 @@ def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px) -> tuple[np.
     if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
         return np.zeros((H, W, 2), np.float32), m
     warped = warped_into(mesh, gb, cams, images, a, b, coords, overlap)
-    return sift_flow(images[a], warped, mask=m, config=config), m
+    y0, y1, x0, x1 = flow_window(m)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[y0:y1, x0:x1] = sift_flow(images[a][y0:y1, x0:x1], warped[y0:y1, x0:x1], mask=m[y0:y1, x0:x1],
+                                   config=config)
+    return flow, m
+
+
+#: Pixels of context kept around a flow mask's bounding box: the descriptor support (4 cells of
+#: the finest level) and the few-pixel residuals the flow looks for, with room to spare.
+FLOW_MARGIN_PX = 24
+
+
+def flow_window(mask: np.ndarray, margin: int = FLOW_MARGIN_PX) -> tuple[int, int, int, int]:
+    """``(y0, y1, x0, x1)``: the bounding box of ``mask (H, W) bool`` grown by ``margin`` pixels
+    and clipped to the image. SIFT Flow runs on that window only (its cost grows with the pixels it
+    covers): the flow is zero outside the mask anyway, and the window keeps every descriptor and
+    search window of a mask pixel that lies inside the image (measured in tests/align/test_pairs.py:
+    the same flow on the mask within a small tolerance)."""
+    H, W = mask.shape
+    ys, xs = np.nonzero(mask)
+    if not len(ys):
+        return 0, H, 0, W
+    return (max(0, int(ys.min()) - margin), min(H, int(ys.max()) + 1 + margin),
+            max(0, int(xs.min()) - margin), min(W, int(xs.max()) + 1 + margin))
 
 
 def pair_flow(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int,
