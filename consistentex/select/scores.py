@@ -403,7 +403,7 @@ def image_scores(
     modes: ColorModes,
     percentile: float = 20.0,
     *,
-    domain: Literal["density", "log"] = "density",
+    domain: Literal["density", "log"] = "log",
 ) -> np.ndarray:
     """Image scores ``s(I)`` in [0, 1], small for good views.
 
@@ -520,7 +520,7 @@ def consistency_matrix(
     *,
     min_overlap: int = 20,
     metric: Literal["l2", "l1"] = "l2",
-    normalize: Literal["none", "minmax"] = "none",
+    normalize: Literal["none", "minmax"] = "minmax",
 ) -> np.ndarray:
     """Consistency scores ``S_ij = s(I_i, I_j)``: the mean color difference over the vertices
     visible in both views, 0 when fewer than ``min_overlap`` are (the views "do not overlap").
@@ -562,9 +562,9 @@ def consistency_matrix(
 def coverage_matrix(
     face_area_px: np.ndarray,
     face_cos: np.ndarray,
-    min_area_px: float = 4.0,
+    min_area_px: float = 1.0,
     min_cos: float = 0.3,
-    rel_area: float = 0.0,
+    rel_area: float = 0.25,
 ) -> np.ndarray:
     """``C_fi = 1`` when face ``f`` is seen well enough by view ``i``.
 

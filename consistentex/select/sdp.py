@@ -28,6 +28,7 @@ from typing import Iterable, Literal
 import numpy as np
 
 from ..errors import InputError, SolverError
+from .config import LAM_DEFAULT
 from .scores import compress_coverage
 
 __all__ = [
@@ -265,7 +266,7 @@ def select_views(
     scores: np.ndarray,
     consistency: np.ndarray,
     coverage: np.ndarray,
-    lam: float = 1.0,
+    lam: float = LAM_DEFAULT,
     *,
     solver: Literal["SCS", "CLARABEL"] = "SCS",
     fixed: Iterable[int] = (),
@@ -429,7 +430,7 @@ def greedy_select(
     scores: np.ndarray,
     consistency: np.ndarray,
     coverage: np.ndarray,
-    lam: float = 1.0,
+    lam: float = LAM_DEFAULT,
     *,
     fixed: Iterable[int] = (),
     prune: bool = True,
@@ -503,7 +504,7 @@ def brute_force_select(
     scores: np.ndarray,
     consistency: np.ndarray,
     coverage: np.ndarray,
-    lam: float = 1.0,
+    lam: float = LAM_DEFAULT,
     *,
     fixed: Iterable[int] = (),
 ) -> SelectionResult:

@@ -116,7 +116,9 @@ def test_sigma_floor_and_single_view():
     assert m.cluster_size.tolist() == [3, 1]
 
 
-def _direct_scores(colors, vis, modes, t):
+def _direct_scores(colors, vis, modes, t, log=False):
+    """Loops over the formula: s'(I) = t-th percentile over I's visible vertices of p (or of
+    log p, the shipped 'log' domain), min-max normalized so that the best view scores 0."""
     n, V = vis.shape
     sp = []
     for i in range(n):
@@ -126,7 +128,7 @@ def _direct_scores(colors, vis, modes, t):
                 sig = modes.sigma[v]
                 d2 = float(np.sum((colors[i, v] - modes.centers[v]) ** 2))
                 ps.append((2 * np.pi) ** -1.5 / sig**3 * np.exp(-d2 / (2 * sig**2)))
-        sp.append(np.percentile(ps, t))
+        sp.append(np.percentile(np.log(ps) if log else ps, t))
     sp = np.array(sp)
     return (sp.max() - sp) / (sp.max() - sp.min())
 
@@ -135,9 +137,11 @@ def test_image_scores_formula():
     rng = np.random.default_rng(3)
     colors, vis = _mixture(rng, 8, 60, noise=0.05)
     modes = vertex_color_modes(colors, vis, 0.1)
-    s = image_scores(colors, vis, modes, 20)
-    np.testing.assert_allclose(s, _direct_scores(colors, vis, modes, 20), rtol=1e-10, atol=1e-12)
+    s = image_scores(colors, vis, modes)  # the shipped defaults: t = 20, log domain
+    np.testing.assert_allclose(s, _direct_scores(colors, vis, modes, 20, log=True), rtol=1e-10, atol=1e-12)
     assert s.min() == 0.0 and s.max() == 1.0
+    d = image_scores(colors, vis, modes, 20, domain="density")  # the paper verbatim
+    np.testing.assert_allclose(d, _direct_scores(colors, vis, modes, 20), rtol=1e-10, atol=1e-12)
 
 
 def test_image_scores_rank_corrupted_view_last():
@@ -175,7 +179,7 @@ def test_consistency_matrix_against_loops():
     vis[5] = False
     vis[5, :3] = True  # overlaps others on at most 3 vertices
     for metric in ("l2", "l1"):
-        S = consistency_matrix(colors, vis, min_overlap=5, metric=metric)
+        S = consistency_matrix(colors, vis, min_overlap=5, metric=metric, normalize="none")  # raw means
         for i in range(n):
             for j in range(n):
                 both = vis[i] & vis[j]
@@ -289,7 +293,7 @@ def test_log_domain_scores_keep_ranking_and_spread():
 def test_consistency_minmax_normalization():
     rng = np.random.default_rng(4)
     colors, vis = _mixture(rng, 5, 200)
-    raw = consistency_matrix(colors, vis, min_overlap=5)
+    raw = consistency_matrix(colors, vis, min_overlap=5, normalize="none")
     nrm = consistency_matrix(colors, vis, min_overlap=5, normalize="minmax")
     off = ~np.eye(5, dtype=bool)
     assert np.isclose(nrm[off].min(), 0) and np.isclose(nrm[off].max(), 1)
@@ -304,7 +308,7 @@ def test_coverage_relative_area():
     cos = np.full((2, 3), 0.9)
     C = coverage_matrix(area, cos, min_area_px=1.0, min_cos=0.3, rel_area=0.25)
     assert C.tolist() == [[True, False, True], [True, True, False]]
-    assert coverage_matrix(area, cos, 4.0, 0.3).tolist() == [[True, True, True], [False, False, False]]
+    assert coverage_matrix(area, cos, 4.0, 0.3, rel_area=0.0).tolist() == [[True, True, True], [False, False, False]]
     with pytest.raises(InputError, match="rel_area"):
         coverage_matrix(area, cos, rel_area=1.5)
 
@@ -323,3 +327,49 @@ def test_relax_coverage_drops_smallest_single_view_groups_first():
     assert (relax_coverage(C, w, 0.0) == C).all()
     with pytest.raises(InputError, match="slack"):
         relax_coverage(C, w, 1.0)
+
+
+def test_function_defaults_are_the_config_defaults_that_ship():
+    """Calling a Stage II function without a keyword gives what the product runs (SelectConfig)."""
+    import inspect
+
+    from consistentex.select import sdp
+    from consistentex.select.config import SelectConfig
+    from consistentex.select.stage import reliable_samples
+
+    cfg = SelectConfig()
+
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default
+
+    pairs = [
+        (sdp.select_views, "lam", cfg.lam), (sdp.greedy_select, "lam", cfg.lam), (sdp.brute_force_select, "lam", cfg.lam),
+        (sdp.select_views, "solver", cfg.solver), (sdp.select_views, "formulation", cfg.formulation),
+        (sdp.select_views, "eps", cfg.solver_eps), (sdp.select_views, "integral_tol", cfg.integral_tol),
+        (sdp.select_views, "tie_tol", cfg.tie_tol), (sdp.select_views, "prune", cfg.prune),
+        (sdp.select_views, "batch_integral", cfg.batch_integral), (sdp.greedy_select, "prune", cfg.prune),
+        (image_scores, "percentile", cfg.percentile), (image_scores, "domain", cfg.score_domain),
+        (consistency_matrix, "min_overlap", cfg.min_overlap), (consistency_matrix, "metric", cfg.consistency_metric),
+        (consistency_matrix, "normalize", cfg.consistency_normalize),
+        (coverage_matrix, "min_area_px", cfg.min_area_px), (coverage_matrix, "min_cos", cfg.min_cos),
+        (coverage_matrix, "rel_area", cfg.coverage_rel_area),
+        (vertex_color_modes, "bandwidth", cfg.bandwidth), (vertex_color_modes, "kernel", cfg.kernel),
+        (vertex_color_modes, "sigma_min", cfg.sigma_min), (vertex_color_modes, "max_iter", cfg.max_iter),
+        (reliable_samples, "min_cos", cfg.score_min_cos), (reliable_samples, "margin_px", cfg.silhouette_margin_px),
+    ]
+    wrong = [(fn.__name__, name, default(fn, name), want) for fn, name, want in pairs if default(fn, name) != want]
+    assert not wrong, wrong
+    assert cfg.lam == 0.25 and cfg.score_domain == "log"  # what ships (the tests below use these)
+
+
+def test_shipped_log_domain_scores_rank_like_density_and_spread_out():
+    """The shipped default (log domain) keeps the paper's ranking of the views and, unlike the
+    density domain, does not collapse every view but one to the same score."""
+    rng = np.random.default_rng(5)
+    colors, vis = _mixture(rng, 6, 300)
+    modes = vertex_color_modes(colors, vis)
+    s_log = image_scores(colors, vis, modes)  # the defaults that ship
+    s_den = image_scores(colors, vis, modes, domain="density")
+    assert np.array_equal(s_log, image_scores(colors, vis, modes, 20.0, domain="log"))
+    assert np.array_equal(np.argsort(s_log, kind="stable"), np.argsort(s_den, kind="stable"))
+    assert s_log.min() == 0.0 and s_log.max() == 1.0

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from consistentex.errors import InputError, SolverError
+from consistentex.select.config import LAM_DEFAULT
 from consistentex.select.scores import consistency_matrix, coverage_matrix, image_scores, vertex_color_modes
 from consistentex.select.sdp import (
     brute_force_select,
@@ -52,16 +53,17 @@ def instances():
     return [_instance(int(rng.integers(6, 11)), rng) for _ in range(20)]
 
 
-def test_sdp_near_optimal_and_always_covers(instances):
+@pytest.mark.parametrize("lam", [LAM_DEFAULT, 1.0])  # the value that ships, and a consistency-heavy one
+def test_sdp_near_optimal_and_always_covers(instances, lam):
     gaps, ggaps = [], []
     for s, S, C in instances:
-        opt = brute_force_select(s, S, C, 1.0)
-        sdp = select_views(s, S, C, 1.0)
-        gr = greedy_select(s, S, C, 1.0, prune=False)
+        opt = brute_force_select(s, S, C, lam)
+        sdp = select_views(s, S, C) if lam == LAM_DEFAULT else select_views(s, S, C, lam)
+        gr = greedy_select(s, S, C, lam, prune=False)
         assert _covers(C, sdp.indices) and _covers(C, opt.indices) and _covers(C, gr.indices)
         assert len(set(sdp.indices)) == len(sdp.indices)
         assert sdp.objective >= opt.objective - 1e-9
-        assert sdp.objective == pytest.approx(selection_objective(s, S, 1.0, sdp.indices))
+        assert sdp.objective == pytest.approx(selection_objective(s, S, lam, sdp.indices))
         # the first round's relaxation bounds the integer optimum from below
         assert sdp.lower_bound <= opt.objective + 1e-3
         gaps.append((sdp.objective - opt.objective) / opt.objective)
@@ -152,9 +154,9 @@ def test_corrupted_views_left_out():
     for seed in range(2):
         colors, vis, C = _simulate(seed=seed)
         modes = vertex_color_modes(colors, vis)
-        s = image_scores(colors, vis, modes)
+        s = image_scores(colors, vis, modes)  # the shipped defaults: log domain, minmax, lam
         S = consistency_matrix(colors, vis)
-        r = select_views(s, S, C, 1.0)
+        r = select_views(s, S, C)
         assert _covers(C, r.indices)
         assert not ({3, 8} & set(r.indices)), r.indices
 
