@@ -120,7 +120,6 @@ def test_complete_stage_returns_without_a_cluster(store, dask_run, monkeypatch):
 
 
 def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
-    from consistentex.tasks.flows_pairs import _largest_first
     from consistentex.tasks.store import RunStore
 
     s = RunStore.open_existing(store)
@@ -130,11 +129,23 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     assert np.all(area > 0)
     # the estimate (overlap fractions on a pixel grid) tracks the flows' masks (minus the bands)
     assert np.corrcoef(area, masks)[0, 1] > 0.8
-    pairs = [[0, 1], [0, 2], [1, 2]]
-    order = _largest_first(np.array([5.0, 9.0, 7.0]))
-    assert [pairs[k] for k in order] == [[0, 2], [1, 2], [0, 1]]
-    done = np.array([False, True, False])
-    assert [pairs[k] for k in order if not done[k]] == [[1, 2], [0, 1]]
+    # what prepare hands to the fan-out (the order pairs_on_runner submits them in), for a fresh
+    # stage and for a half-done one, against a plain sort of the stored estimates
+    from consistentex.tasks.flows_pairs import prepare_pairs_task
+
+    t = 7  # an alternation index no other test uses
+    prep = prepare_pairs_task.fn(store, t)
+    stage = prep["stage"]
+    pairs = [tuple(p) for p in np.asarray(s.read(stage, "pairs")).tolist()]
+    est = np.asarray(s.read(stage, "overlap_px"), dtype=np.float64)
+    reference = [pairs[k] for k in sorted(range(len(pairs)), key=lambda k: (-est[k], k))]
+    assert [tuple(p) for p in prep["todo"]] == reference
+    assert len(set(est.tolist())) > 1  # distinct estimates: the order is not the identity by accident
+    first = pairs.index(reference[0])
+    s.root[stage]["done"][first] = True  # as a finished pair task leaves it
+    again = prepare_pairs_task.fn(store, t)
+    assert [tuple(p) for p in again["todo"]] == reference[1:]
+    assert [tuple(p) for p in again["pairs"]] == pairs
 
 
 def test_warm_worker_caches_the_runs_mesh(store):
@@ -209,4 +220,5 @@ def test_cli_flows_on_a_finished_run(store):
     png = np.asarray(Image.open(run_dir / "flows_iter1.png"))
     assert png.shape[0] == 4 * 320 and png.shape[1] == 4 * 320 and png.std() > 10
     errs = s.attrs("iter/1/flow")["picture_error_before_after"]
-    assert len(errs) == 4 and all(after <= before + 0.5 for before, after in errs.values())
+    # the flow brings view j closer to view i than the geometry alone, on every pair shown
+    assert len(errs) == 4 and all(after < before for before, after in errs.values()), errs
