@@ -136,7 +136,7 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     t = 7  # an alternation index no other test uses
     prep = prepare_pairs_task.fn(store, t)
     stage = prep["stage"]
-    pairs = [tuple(p) for p in np.asarray(s.read(stage, "pairs")).tolist()]
+    pairs = [tuple(p) for p in np.asarray(s.read(stage, "pairs")).reshape(-1, 2).tolist()]
     est = np.asarray(s.read(stage, "overlap_px"), dtype=np.float64)
     reference = [pairs[k] for k in sorted(range(len(pairs)), key=lambda k: (-est[k], k))]
     assert [tuple(p) for p in prep["todo"]] == reference
