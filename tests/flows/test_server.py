@@ -1,0 +1,90 @@
+"""The kept loopback Prefect server: `consistentex server start|stop|status` and its pick-up by runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import urllib.request
+
+import pytest
+from typer.testing import CliRunner
+
+from consistentex.flows import server
+from consistentex.flows.cli import app
+
+
+@pytest.fixture
+def private_cache(tmp_path, monkeypatch):
+    """Everything under tmp_path: the state file, the server's home; no API configured."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv("CONSISTENTEX_SERVER_STATE", raising=False)
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE", raising=False)
+    return tmp_path / "cache" / "consistentex"
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_no_server_changes_nothing(private_cache):
+    assert server.state_path() == private_cache / "server.json"
+    r = CliRunner().invoke(app, ["server", "status"])
+    assert r.exit_code == 1 and "no kept server" in r.output
+    assert server.use_kept_server() is None and "PREFECT_API_URL" not in os.environ
+    r = CliRunner().invoke(app, ["server", "stop"])
+    assert r.exit_code == 0 and "no kept server was running" in r.output
+
+
+def test_stale_state_is_ignored_and_cleared(private_cache):
+    private_cache.mkdir(parents=True)
+    state = server.ServerState(url="http://127.0.0.1:9/api", pid=_dead_pid(), port=9, home=str(private_cache),
+                               log="x.log", ca_file=None, prefect_version="0", started=0.0)
+    (private_cache / "server.json").write_text(json.dumps(state.__dict__))
+    st = server.server_status()
+    assert st.state == state and not st.running and not st.healthy
+    assert "stale" in server.describe(st)
+    assert server.use_kept_server() is None and "PREFECT_API_URL" not in os.environ
+    assert server.stop_server() is None and not (private_cache / "server.json").exists()
+
+
+def test_an_api_url_already_set_wins(private_cache, monkeypatch):
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:1/api")
+    assert server.use_kept_server() is None and os.environ["PREFECT_API_URL"] == "http://127.0.0.1:1/api"
+
+
+def test_a_live_process_that_is_not_a_prefect_server_is_never_signalled(private_cache):
+    private_cache.mkdir(parents=True)
+    state = server.ServerState(url="http://127.0.0.1:9/api", pid=os.getpid(), port=9, home=str(private_cache),
+                               log="x.log", ca_file=None, prefect_version="0", started=0.0)
+    (private_cache / "server.json").write_text(json.dumps(state.__dict__))
+    assert not server.server_status().running  # pytest's pid: alive, but no `prefect server start`
+    assert server.stop_server() is None  # removed the state, signalled nothing (we are still here)
+
+
+@pytest.mark.slow
+def test_start_status_pickup_stop(private_cache, monkeypatch):
+    r = CliRunner().invoke(app, ["server", "start"])
+    assert r.exit_code == 0 and "started at http://127.0.0.1:" in r.output, r.output
+    try:
+        st = server.read_state()
+        assert st.url.startswith("http://127.0.0.1:") and st.url.endswith("/api") and st.home.startswith(str(private_cache))
+        with urllib.request.urlopen(f"{st.url}/health", timeout=5) as resp:
+            assert resp.status == 200
+        r = CliRunner().invoke(app, ["server", "status"])
+        assert r.exit_code == 0 and f"running at {st.url}" in r.output
+        again, started = server.start_server()
+        assert not started and again.pid == st.pid  # one kept server, not two
+        # a run's environment picks it up (what the CLI does before a flow)
+        assert server.use_kept_server() == st.url
+        assert os.environ["PREFECT_API_URL"] == st.url and os.path.isfile(os.environ["PREFECT_API_SSL_CERT_FILE"])
+        monkeypatch.delenv("PREFECT_API_URL")
+        monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE")
+    finally:
+        r = CliRunner().invoke(app, ["server", "stop"])
+    assert r.exit_code == 0 and f"stopped the Prefect server at {st.url} (pid {st.pid})" in r.output
+    assert not server.healthy(st.url) and not server._alive(st.pid) and server.read_state() is None
