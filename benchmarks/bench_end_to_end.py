@@ -1,5 +1,6 @@
-"""End-to-end benchmark: the demo, and `texture --method mvs` on the mug and spot at 24 views
-512x512, through the texture_mesh flow (what the CLI runs). Stage times and peak memory.
+"""End-to-end benchmark: the demo, `texture --method mvs` on the mug and spot, and the paper's
+method (`full`) on spot, at 24 views 512x512, through the texture_mesh flow (what the CLI runs).
+Stage times (Stages II-IV summed as `stages_ii_iv_seconds`) and peak memory.
 
     python benchmarks/bench_end_to_end.py [--quick]
 
@@ -42,7 +43,9 @@ def run(args: list[str], out: Path) -> dict:
     row = {"wall_seconds": round(wall, 2), "peak_rss_mb": round(peak_kb / 1024, 1), "stage_seconds": m["timings_s"],
            "outside_stages_seconds": round(wall - sum(m["timings_s"].values()), 2),  # imports, Prefect server, mesh load, report
            "psnr": m.get("psnr"), "ssim": m.get("ssim"), "seam_error": m.get("seam_error", {}).get("seam"),
-           "coverage": m["coverage"]}
+           "coverage": m["coverage"],
+           "stages_ii_iv_seconds": round(sum(v for k, v in m["timings_s"].items()
+                                             if k in ("select", "labels") or k.startswith("iter/")), 2)}
     print(f"  {out.name:<14s} wall {wall:6.1f} s  peak {row['peak_rss_mb']:7.0f} MB  "
           f"PSNR {row['psnr'] or float('nan'):6.2f}  SSIM {row['ssim'] or float('nan'):.3f}")
     return row
@@ -59,6 +62,8 @@ def main() -> None:
         "mug_mvs": ["texture", str(MESHES / "mug" / "mug.obj"), "--synthetic", "--method", "mvs", *RIG24, *size],
         "spot_mvs": ["texture", *spot, "--method", "mvs", *RIG24, *size],
         "spot_mvs_clean": ["texture", *spot, "--method", "mvs", *RIG24, *CLEAN, *size],
+        "spot_full": ["texture", *spot, "--method", "full", *RIG24, *size],
+        "spot_full_clean": ["texture", *spot, "--method", "full", *RIG24, *CLEAN, *size],
     }
     results = {}
     with tempfile.TemporaryDirectory() as tmp:

@@ -466,6 +466,11 @@ def sweep(
         raise typer.Exit(code=1)
 
 
+#: What the demo changes from the defaults: 256 x 256 views keep the paper's method (the default
+#: method) within about 2 minutes on 2 cores.
+DEMO_SETTINGS = ["rig.width=256", "rig.height=256"]
+
+
 @app.command()
 def demo(
     out: str = typer.Option("consistentex-demo", "--out", metavar="DIR", show_default=True, help="Output folder."),
@@ -483,7 +488,7 @@ def demo(
 
     try:
         _check_out(out)
-        cfg = load_config(None, [], method=method)  # bad input before anything is written
+        cfg = load_config(None, DEMO_SETTINGS, method=method)  # bad input before anything is written
         with run_lock(out, wait=wait, on_wait=_say):
             out_dir = Path(out)
             V, F = procedural_mesh("blob", subdivisions=4, seed=0)
