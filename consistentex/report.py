@@ -457,6 +457,15 @@ def label_legend(labels: np.ndarray, palette: np.ndarray | None = None, names: M
     return out
 
 
+def _interleave(first, second, captions) -> tuple[list, list]:
+    """``[first[0], second[0], first[1], ...]`` and their captions (``captions``: pairs of strings)."""
+    imgs, caps = [], []
+    for a, b, (ca, cb) in zip(first, second, captions):
+        imgs += [a, b]
+        caps += [ca, cb]
+    return imgs, caps
+
+
 def write_report(
     path: str | os.PathLike,
     title: str,
@@ -530,24 +539,16 @@ def write_report(
                            evaluation.get("mask"), caps)
     if inputs_vs_result is not None:
         ins, outs, caps = inputs_vs_result
-        imgs, cc = [], []
-        for k in range(len(ins)):
-            imgs += [ins[k], outs[k]]
-            cc += [f"input {caps[k]}", f"result from {caps[k]}"]
-        rep.add_images("Result rendered from input viewpoints", imgs, cc)
+        rep.add_images("Result rendered from input viewpoints",
+                       *_interleave(ins, outs, [(f"input {c}", f"result from {c}") for c in caps]))
     if color is not None:
         before, after, caps = color
-        imgs, cc = [], []
-        for k in range(len(before)):
-            imgs += [before[k], after[k]]
-            cc += [f"{caps[k]} before", f"{caps[k]} adjusted"]
-        rep.add_images("Stage III a: colour adjustment of the selected views", imgs, cc)
+        rep.add_images("Stage III a: colour adjustment of the selected views",
+                       *_interleave(before, after, [(f"{c} before", f"{c} adjusted") for c in caps]))
     if aligned_pairs:
-        imgs, cc = [], []
-        for before, after, cap in aligned_pairs:
-            imgs += [before, after]
-            cc += [f"{cap}: before the warp", f"{cap}: after the warp"]
-        rep.add_images("Stage III c: aligned pairs (checkerboard of view i and view j brought into i)", imgs, cc,
+        before, after, caps = zip(*aligned_pairs)
+        rep.add_images("Stage III c: aligned pairs (checkerboard of view i and view j brought into i)",
+                       *_interleave(before, after, [(f"{c}: before the warp", f"{c}: after the warp") for c in caps]),
                        note="Tiles alternate between the two views: edges that break at tile borders are misaligned.")
     if alternation:
         rep.add_table("Alternation of Stage III and IV", list(alternation))

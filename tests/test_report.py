@@ -145,3 +145,22 @@ def test_report_api_thumbnails_tables_and_atomic_write(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ["r.html"]  # no temp file, no half-written target
     with pytest.raises(InputError):
         Report("x").add_images("bad", [big], ["a", "b"])
+
+
+def test_full_method_sections(tmp_path):
+    from consistentex.report import checker_composite, write_report
+
+    a = np.zeros((32, 32, 3), np.uint8)
+    b = np.full((32, 32, 3), 200, np.uint8)
+    c = checker_composite(a, b, tile=8)
+    assert (c[:8, :8] == 0).all() and (c[:8, 8:16] == 200).all() and (c[8:16, :8] == 200).all()
+    rows = [{"iteration": 0, "energy": 10.0, "changed_fraction": None},
+            {"iteration": 1, "energy": 9.5, "changed_fraction": 0.02}]
+    p = write_report(tmp_path / "r.html", "t", inputs_vs_result=([a], [b], ["view 3"]),
+                     color=([a, a], [b, b], ["view 0", "view 1"]), aligned_pairs=[(a, c, "views 0, 1")],
+                     alternation=rows)
+    html = p.read_text()
+    for s in ("input view 3", "result from view 3", "view 1 adjusted", "views 0, 1: after the warp",
+              "Alternation of Stage III and IV", "<polyline"):
+        assert s in html, s
+    assert html.count("<img") == 2 + 4 + 2
