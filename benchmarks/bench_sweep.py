@@ -71,7 +71,7 @@ def throughput(manifest: Path, n: int, method: str, sets: list[str], work: Path,
                 "--quiet", *[a for s in sets for a in ("--set", s)]]
         out[f"sweep_workers{w}_s"] = round(_cli(args, env), 1)
     for k in ("cli_serial_s", "sweep_workers1_s", "sweep_workers2_s"):
-        out[k.replace("_s", "_cases_per_hour")] = round(3600 * n / out[k], 1)
+        out[k[:-2] + "_cases_per_hour"] = round(3600 * n / out[k], 1)
     out["efficiency_vs_cli"] = round(out["cli_serial_s"] / (2 * out["sweep_workers2_s"]), 3)
     out["efficiency_vs_sweep1"] = round(out["sweep_workers1_s"] / (2 * out["sweep_workers2_s"]), 3)
     out.update(cases=n, method=method, sets=sets)

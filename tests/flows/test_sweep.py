@@ -235,7 +235,8 @@ def test_sigkill_rerun_gives_the_same_summary_and_writes_nothing_outside(cases, 
     assert rerun.returncode == 0, log[-3000:]
     assert "3 done, 0 failed" in log
     assert {p: p.stat().st_mtime_ns for p in finished} == finished  # not redone
-    assert _det(read_summary_csv(out / "summary.csv")) == _det(read_summary_csv(swept[0] / "summary.csv"))
+    # (the first sweep's rows as returned: a later test reruns its folder with another config)
+    assert _det(read_summary_csv(out / "summary.csv")) == _det(swept[1]["rows"])
     # nothing outside DIR, Prefect's home and the temporary folder (Dask scratch, server home)
     assert _tree(cases.parent) == before
     assert not _tree(sandbox / "cwd") and not _tree(sandbox / "home")
