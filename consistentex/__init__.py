@@ -69,6 +69,9 @@ _EXPORTS = {
     "trws": "stitch.trws",
     "RuntimeConfig": "align.config",
     "AlternationConfig": "config",
+    "GenerateConfig": "generate",
+    "generate_views": "generate",
+    "load_model": "generate",
     "RunConfig": "config",
     "load_config": "config",
 }

@@ -165,7 +165,7 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
     table = {k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}
     if "seam_error" in metrics:
         table.update({f"seam_{k}": v for k, v in metrics["seam_error"].items()})
-    summary = {"mesh": ctx.mesh_path, "faces": ctx.mesh.n_faces, "views": ctx.views_path or "synthetic",
+    summary = {"mesh": ctx.mesh_path, "faces": ctx.mesh.n_faces, "views": ctx.views_path or (f"diffusion: {views_attrs['prompt']!r}" if views_attrs.get("prompt") else "synthetic"),
                "method": ctx.config.method, "view selection": ctx.config.select, "seed": ctx.config.seed,
                "config hash": ctx.config.hash()}
     from consistentex.mesh import describe_up_axis
