@@ -240,7 +240,8 @@ def test_sigkill_rerun_gives_the_same_summary_and_writes_nothing_outside(cases, 
     # nothing outside DIR, Prefect's home and the temporary folder (Dask scratch, server home)
     assert _tree(cases.parent) == before
     assert not _tree(sandbox / "cwd") and not _tree(sandbox / "home")
-    allowed = (out, sandbox / "cache" / "consistentex", sandbox / "tmp")
+    # Mesa's EGL driver keeps compiled shaders in $XDG_CACHE_HOME/mesa_shader_cache (named in deployments/README.md)
+    allowed = (out, sandbox / "cache" / "consistentex", sandbox / "cache" / "mesa_shader_cache", sandbox / "tmp")
     stray = [p for p in _tree(sandbox) if not any(a in p.parents for a in allowed)]
     assert not stray, stray
 
