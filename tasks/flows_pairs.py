@@ -175,7 +175,7 @@ def _focus(ctx: RunContext, t: int, i: int, j: int):
     return np.asarray(s.read(g, "focus_i", k), dtype=bool), np.asarray(s.read(g, "focus_j", k), dtype=bool)
 
 
-@task(name="pair-flow", **TASK_OPTS)
+@task(name="pair-flow", task_run_name="pair-{i}-{j}", tags=["consistentex-pairs"], **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
     started = time.time()
