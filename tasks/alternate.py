@@ -53,9 +53,17 @@ def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
 
 def _color(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.color import adjust_colors
+    from consistentex.align.pairs import overlapping_pairs
 
     sel, gb, cams = _selected(ctx)
     images = ctx.store.read("views", "images", sel)
+    if len(sel) < 2 or not overlapping_pairs(ctx.mesh, gb, cams, None, min_fraction=ctx.config.color.min_overlap):
+        # nothing to agree with: the views stay as they are
+        L = ctx.config.color.L
+        zero = np.zeros((len(sel), 3, L, L))
+        return StageOutput({"images": images, "c0": zero, "c1": zero, "views": sel},
+                           {"skipped": f"{len(sel)} selected view(s), no overlapping pair: nothing to adjust"},
+                           per_view=("images", "c0", "c1"))
     res = adjust_colors(ctx.mesh, gb, cams, images, masks=_masks(ctx, sel), config=ctx.config.color)
     return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel},
                        {"residual_before": res.residual_before, "residual_after": res.residual_after},
@@ -96,6 +104,12 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
 
     sel, gb, cams = _selected(ctx)
     flows, focus = stored_flows(ctx, t, sel)
+    if not flows:  # no overlapping pair: nothing to align
+        images, masks = source_images(ctx, sel), _masks(ctx, sel)
+        return StageOutput({"images": images, "masks": masks,
+                            "displacement": np.zeros(masks.shape + (2,), np.float32)},
+                           {"skipped": "no overlapping pair of selected views", "residual_before": 0.0,
+                            "residual_after": 0.0}, per_view=("images", "masks", "displacement"))
     res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
                       focus=focus or None, config=ctx.config.warp)
     attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after}
