@@ -79,8 +79,10 @@ def _check_gl_libraries() -> None:
 
 
 def _renderer(width: int, height: int):
-    """A cached pyrender OffscreenRenderer whose framebuffers are single-sampled."""
-    key = (width, height)
+    """A cached pyrender OffscreenRenderer whose framebuffers are single-sampled, one per thread:
+    an EGL context is current on one thread at a time, so a renderer made in a task's worker
+    thread fails in any other (EGL_BAD_ACCESS, 12290, in eglMakeCurrent)."""
+    key = (threading.get_ident(), width, height)
     r = _RENDERERS.get(key)
     if r is not None:
         return r

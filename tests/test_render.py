@@ -90,3 +90,22 @@ def test_render_sizes_must_match(spot):
     cams = default_rig(RigConfig(width=32, height=32))[:1] + default_rig(RigConfig(width=48, height=48))[:1]
     with pytest.raises(RenderError, match="one image size"):
         render_face_ids(spot, cams)
+
+
+def test_renders_from_another_thread_then_this_one():
+    """Each thread gets its own EGL context (a context is current on one thread at a time)."""
+    import threading
+
+    from consistentex.mesh import validate_mesh
+    from consistentex.procedural import procedural_mesh
+    from consistentex.render import render_face_ids
+    from consistentex.rig import RigConfig, default_rig
+
+    V, F = procedural_mesh("blob", subdivisions=2, seed=0)
+    mesh = validate_mesh(V, F)
+    cams = default_rig(RigConfig(width=40, height=40))[:2]
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("ids", render_face_ids(mesh, cams)))
+    t.start()
+    t.join()
+    np.testing.assert_array_equal(out["ids"], render_face_ids(mesh, cams))
