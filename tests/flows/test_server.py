@@ -82,9 +82,17 @@ def test_start_status_pickup_stop(private_cache, monkeypatch):
         # a run's environment picks it up (what the CLI does before a flow)
         assert server.use_kept_server() == st.url
         assert os.environ["PREFECT_API_URL"] == st.url and os.path.isfile(os.environ["PREFECT_API_SSL_CERT_FILE"])
-        monkeypatch.delenv("PREFECT_API_URL")
-        monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE")
+        # pop, not monkeypatch.delenv: delenv would record the kept server's URL and put it back
+        # into os.environ at teardown, pointing every later test's subprocesses at a dead server
+        os.environ.pop("PREFECT_API_URL")
+        os.environ.pop("PREFECT_API_SSL_CERT_FILE")
     finally:
         r = CliRunner().invoke(app, ["server", "stop"])
     assert r.exit_code == 0 and f"stopped the Prefect server at {st.url} (pid {st.pid})" in r.output
     assert not server.healthy(st.url) and not server._alive(st.pid) and server.read_state() is None
+
+
+def test_no_server_url_left_behind():
+    """Runs after the tests above (file order): none of them leaves PREFECT_API_URL behind, which
+    would point later tests' subprocesses at a server that is gone."""
+    assert "PREFECT_API_URL" not in os.environ and "PREFECT_API_SSL_CERT_FILE" not in os.environ
