@@ -24,11 +24,11 @@ from prefect import task
 from consistentex.align.pairs import PairFlow
 
 from .context import RunContext, as_index
-from .flows_pairs import flow_stage, focus_stage, source_images
+from .flows_pairs import COLOR_STAGE, flow_stage, focus_stage, source_images
 from .runner import StageOutput, StageSpec, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
-COLOR, WARP, LABELS = "iter/0/color", "iter/{t}/warp", "iter/{t}/labels"
+COLOR, WARP, LABELS = COLOR_STAGE, "iter/{t}/warp", "iter/{t}/labels"
 
 
 def labels_stage(t: int) -> str:
@@ -43,6 +43,14 @@ def _selected(ctx: RunContext):
     sel = as_index(ctx.store.read("select", "indices"))
     cams = ctx.cameras()
     return sel, load_gbuffers(ctx, sel), [cams[i] for i in sel]
+
+
+def _to_local(labels: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """Candidate-index labels -> positions in ``sel`` (-1 for -1 or a view not selected)."""
+    labels = as_index(labels)
+    lut = np.full(max(int(labels.max(initial=-1)), int(sel.max(initial=-1))) + 2, -1, dtype=np.int64)
+    lut[sel] = np.arange(len(sel))
+    return lut[labels]  # -1 indexes the last entry, which is -1
 
 
 def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
@@ -143,9 +151,7 @@ def _labels(ctx: RunContext, t: int) -> StageOutput:
     s = ctx.store
     prev = None
     if t > 0:
-        prev_c = as_index(s.read(labels_stage(t - 1), "labels"))
-        lut = {int(v): k for k, v in enumerate(sel)}
-        prev = np.array([lut.get(int(v), -1) for v in prev_c], dtype=np.int64)
+        prev = _to_local(s.read(labels_stage(t - 1), "labels"), sel)
     res = stitch_labels(ctx.mesh, gb, cams, stitch_images(ctx, t, sel), ctx.config.stitch, init=prev)
     local = np.asarray(res.labels, dtype=np.int64)
     labels = np.where(local >= 0, sel[np.clip(local, 0, None)], -1)
@@ -165,11 +171,9 @@ def _focus(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.stitch.labels import focus_masks
 
     sel, gb, _ = _selected(ctx)
-    pos = {int(v): k for k, v in enumerate(sel)}
     pairs = as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2)
-    labels_c = as_index(ctx.store.read(labels_stage(t), "labels"))
-    local = np.array([pos.get(int(v), -1) for v in labels_c], dtype=np.int64)
-    lp = np.array([[pos[int(i)], pos[int(j)]] for i, j in pairs], dtype=np.int64).reshape(-1, 2)
+    local = _to_local(ctx.store.read(labels_stage(t), "labels"), sel)
+    lp = _to_local(pairs.ravel(), sel).reshape(-1, 2)
     fi, fj = focus_masks(gb, ctx.mesh.faces, local, lp, ctx.config.stitch.cut_dilation_px)
     return StageOutput({"pairs": pairs, "focus_i": fi, "focus_j": fj},
                        {"focus_px": [int(a.sum() + b.sum()) for a, b in zip(fi, fj)]}, per_view=("focus_i", "focus_j"))

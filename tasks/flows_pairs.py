@@ -54,26 +54,30 @@ def _stage_hash(ctx: RunContext) -> str:
     return ctx.config.stage_hash("align")
 
 
+#: Stage III a's group (method 'full'): the colour-adjusted selected views the flows align.
+COLOR_STAGE = "iter/0/color"
+
+
 def source_images(ctx: RunContext, views) -> np.ndarray:
     """(len(views), H, W, 3) uint8: the images of candidate ``views`` that Stage III b and c align:
     the colour-adjusted ones of ``iter/0/color`` when the run has them (method 'full'), else the
     candidates of ``views/``. ``views`` must be selected views in the first case."""
     s = ctx.store
     idx = as_index(views)
-    if s.has("iter/0/color", "images"):
-        pos = {int(v): k for k, v in enumerate(as_index(s.read("iter/0/color", "views")))}
+    if s.has(COLOR_STAGE, "images"):
+        pos = {int(v): k for k, v in enumerate(as_index(s.read(COLOR_STAGE, "views")))}
         missing = [int(v) for v in idx if int(v) not in pos]
         if missing:
             raise StoreError(f"views {missing} are not among the colour-adjusted views of {s.path}/iter/0/color")
-        return s.read("iter/0/color", "images", np.array([pos[int(v)] for v in idx], dtype=np.int64))
+        return s.read(COLOR_STAGE, "images", np.array([pos[int(v)] for v in idx], dtype=np.int64))
     return s.read("views", "images", idx)
 
 
 def _inputs(ctx: RunContext, t: int) -> str:
     s = ctx.store
     parts = [s.fingerprint(k) for k in ("render", "views", "select")]
-    if s.has("iter/0/color"):
-        parts.append(s.fingerprint("iter/0/color"))
+    if s.has(COLOR_STAGE):
+        parts.append(s.fingerprint(COLOR_STAGE))
     if s.has(focus_stage(t)):
         parts.append(s.fingerprint(focus_stage(t)))
     return config_hash(parts)  # short: the fingerprint travels as the flow's return value
