@@ -40,7 +40,7 @@ class BakeConfig(BaseModel):
     size: int = Field(1024, ge=64, le=8192, description="Texture atlas width and height in texels.")
     gutter: int = Field(4, ge=0, le=64, description="Texels of padding grown around every UV island.")
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
-    seam_leveling: bool = Field(True, description="For 'mvs' and 'full': MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels.")
+    seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full' (after the colour adjustment and the warp it measured 0.2-0.5 dB worse on every spot case: benchmarks/results/ablation_leveling.json).")
 
 
 class EvalConfig(BaseModel):
@@ -59,6 +59,7 @@ class AlternationConfig(BaseModel):
     iterations: int = Field(3, ge=1, le=10, description="At most this many alternations of alignment and stitching (the paper: typically 2-3). 1 = no alternation (an ablation).")
     tol: float = Field(0.005, ge=0.0, le=1.0, description="Stop early when the labels change on fewer than this fraction of the labelled faces between two alternations.")
     align: bool = Field(True, description="Run Stage III (colour adjustment, pairwise flows, joint warp) before each stitching; false = labels on the raw selected views (the 'no alignment' ablation).")
+    reflow: bool = Field(False, description="Recompute the pairwise SIFT flows in every alternation, restricted to the focused overlaps (the paper's literal loop). False: iterations t >= 1 reuse iteration 0's flows, and the joint warp restricts them to the focused overlaps: the images the flows align are the same in every iteration (colour is adjusted once, each iteration warps the adjusted views afresh), so recomputing repeats the same matching at about 3x the flow time (measured in benchmarks/results/reflow.json).")
 
 
 class RunConfig(BaseModel):
@@ -92,6 +93,12 @@ class RunConfig(BaseModel):
         # 'select' unset (or None): on for the paper's method, off for the baselines.
         if isinstance(data, dict) and data.get("select") is None:
             data = {**data, "select": data.get("method", "full") == "full"}
+        # 'bake.seam_leveling' unset: on for 'mvs', off for 'full' (see BakeConfig)
+        if isinstance(data, dict):
+            bake = data.get("bake") or {}
+            bake = bake.model_dump() if isinstance(bake, BaseModel) else dict(bake)
+            if bake.get("seam_leveling") is None:
+                data = {**data, "bake": {**bake, "seam_leveling": data.get("method", "full") == "mvs"}}
         return data
 
     def stage_hash(self, *parts: str) -> str:

@@ -31,7 +31,8 @@ AFTER = (bake_task, evaluate_task)
 @flow(name="alternate", validate_parameters=False)
 def alternate(store_path: str, progress: bool = False) -> str:
     """The bounded alternation of method 'full' (paper Sec. 3.4): for t = 0 .. T-1, colour
-    adjustment (once) -> pairwise flows (one task per pair on this flow's task runner) -> joint
+    adjustment (once) -> pairwise flows (one task per pair on this flow's task runner; for t >= 1
+    only with ``alternation.reflow``, else the warp reuses t = 0's on the focus) -> joint
     warp -> TRW-S labels -> focused overlaps of t + 1; stops at T = ``alternation.iterations`` or
     when the labels change on fewer than ``alternation.tol`` of the faces. Returns the
     fingerprint of the final ``labels/``."""
@@ -47,8 +48,9 @@ def alternate(store_path: str, progress: bool = False) -> str:
     bar = tqdm(range(T), desc="alternation", unit="iter", disable=not progress, leave=False)
     for t in bar:
         if alt.align:
-            bar.set_postfix_str(f"flows {t}")
-            pairs_on_runner(store_path, t, progress)
+            if t == 0 or alt.reflow:
+                bar.set_postfix_str(f"flows {t}")
+                pairs_on_runner(store_path, t, progress)
             bar.set_postfix_str(f"warp {t}")
             warp_task(store_path, t)
         bar.set_postfix_str(f"labels {t}")

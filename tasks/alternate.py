@@ -5,8 +5,11 @@ Iteration ``t`` works on the k selected views (``select/indices``, candidate ind
 
 * ``iter/0/color``   Stage III a, once: colour adjustment of the selected views over their whole
   overlaps (colour is not what the cuts focus; later iterations reuse it);
-* ``iter/<t>/flow``  Stage III b: pairwise SIFT flows of the adjusted views, restricted from t = 1
-  on to ``iter/<t>/focus`` (:mod:`consistentex.tasks.flows_pairs`, one task per pair);
+* ``iter/<t>/flow``  Stage III b: pairwise SIFT flows of the adjusted views
+  (:mod:`consistentex.tasks.flows_pairs`, one task per pair): at t = 0 over the whole overlaps;
+  for t >= 1 only with ``alternation.reflow``, restricted to ``iter/<t>/focus``. By default the
+  warp of t >= 1 reuses ``iter/0/flow`` (the images it aligns do not change between iterations)
+  and restricts it to the focus itself;
 * ``iter/<t>/warp``  Stage III c: the joint FFD warp of the adjusted views from those flows;
 * ``iter/<t>/labels`` Stage IV: per-face labels of the warped views by TRW-S;
 * ``iter/<t+1>/focus`` the cuts of those labels, dilated: the next iteration's O_ij.
@@ -24,7 +27,7 @@ from prefect import task
 from consistentex.align.pairs import PairFlow
 
 from .context import RunContext, as_index
-from .flows_pairs import COLOR_STAGE, flow_stage, focus_stage, source_images
+from .flows_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
 from .runner import StageOutput, StageSpec, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
@@ -84,12 +87,12 @@ COLOR_SPEC = StageSpec(COLOR, ("color",), lambda t: ["render", "views", "select"
 # --- Stage III c ------------------------------------------------------------------------------
 
 def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
-    """The flows of ``iter/<t>/flow`` and the focus of ``iter/<t>/focus`` keyed by pairs of
-    positions in ``sel`` (what :func:`align_views` takes)."""
+    """The flows alternation ``t`` aligns with (:func:`flow_source`) and the focus of
+    ``iter/<t>/focus``, keyed by pairs of positions in ``sel`` (what :func:`align_views` takes)."""
     s = ctx.store
     pos = {int(v): k for k, v in enumerate(sel)}
     flows, focus = {}, {}
-    g = flow_stage(t)
+    g = flow_source(ctx, t)
     pairs = as_index(s.read(g, "pairs")).reshape(-1, 2)
     for p, (i, j) in enumerate(pairs):
         a, b = pos[int(i)], pos[int(j)]
@@ -128,7 +131,9 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
                        attrs, per_view=("images", "masks", "displacement"))
 
 
-WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(t), focus_stage(t)], _warp)
+# iter/0/flow and iter/<t>/flow both: which one the warp reads (flow_source) follows
+# alternation.reflow, and an iter/<t>/flow that appears or goes changes the fingerprint.
+WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(0), flow_stage(t), focus_stage(t)], _warp)
 
 
 # --- Stage IV ---------------------------------------------------------------------------------
@@ -171,7 +176,7 @@ def _focus(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.stitch.labels import focus_masks
 
     sel, gb, _ = _selected(ctx)
-    pairs = as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2)
+    pairs = as_index(ctx.store.read(flow_stage(0), "pairs")).reshape(-1, 2)  # every iteration's pairs
     local = _to_local(ctx.store.read(labels_stage(t), "labels"), sel)
     lp = _to_local(pairs.ravel(), sel).reshape(-1, 2)
     fi, fj = focus_masks(gb, ctx.mesh.faces, local, lp, ctx.config.stitch.cut_dilation_px)
@@ -179,7 +184,7 @@ def _focus(ctx: RunContext, t: int) -> StageOutput:
                        {"focus_px": [int(a.sum() + b.sum()) for a, b in zip(fi, fj)]}, per_view=("focus_i", "focus_j"))
 
 
-FOCUS_SPEC = StageSpec("iter/{t1}/focus", ("stitch",), lambda t: [labels_stage(t), flow_stage(t)], _focus)
+FOCUS_SPEC = StageSpec("iter/{t1}/focus", ("stitch",), lambda t: [labels_stage(t), flow_stage(0)], _focus)
 
 
 # --- Prefect tasks ----------------------------------------------------------------------------

@@ -1,18 +1,8 @@
 """Prefect tasks of Stage III b: the pairwise flows f_ij / f_ji, one task per pair of views.
 
-Layout of ``iter/<t>/flow/`` (P pairs, views H x W; every array chunked one pair per chunk, so
-pair tasks in different processes write disjoint chunks)::
-
-    pairs   (P, 2) int64    (i, j), i < j, indices of the candidate views (render/, views/)
-    f_ij    (P, H, W, 2) float32   flow in view i's frame (see consistentex.align.pairs)
-    f_ji    (P, H, W, 2) float32   flow in view j's frame
-    mask_i  (P, H, W) bool         O_ij in view i
-    mask_j  (P, H, W) bool         O_ji in view j
-    seconds (P,) float64           wall time of each pair's two flows (``pair_flow``)
-    task_span (P, 2) float64       epoch seconds (time.time) at the start and end of its task
-                                   body (store reads, flows, writes): a timeline of the fan-out
-    done    (P,) bool              set by each pair task after its other arrays
-    overlap_px (P,) float64        estimated overlap of the pair, pixels, both views (its cost)
+``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is filled one pair per task:
+every array is chunked one pair per chunk, so pair tasks in different processes write disjoint
+chunks.
 
 ``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks (submitted
 largest overlap first) fill one slot each, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
@@ -48,6 +38,12 @@ def flow_stage(t: int) -> str:
 
 def focus_stage(t: int) -> str:
     return f"iter/{int(t)}/focus"
+
+
+def flow_source(ctx: RunContext, t: int) -> str:
+    """The flow group alternation ``t`` aligns with: its own ``iter/<t>/flow`` with
+    ``alternation.reflow``, else ``iter/0/flow`` (the focus then restricts it in the warp)."""
+    return flow_stage(t if ctx.config.alternation.reflow else 0)
 
 
 def _stage_hash(ctx: RunContext) -> str:

@@ -15,15 +15,22 @@ place it is written down)::
                                    scores, consistency, z_rounds
       iter/0/color/                Stage III a (method 'full', once): images (k,H,W,3) u8, c0, c1
                                    (k,3,L,L), views (k,) candidate indices; attrs: residuals
-      iter/<t>/flow/               Stage III b: pairs (P,2) candidate indices, f_ij, f_ji
-                                   (P,H,W,2) f32, mask_i, mask_j (P,H,W), seconds, task_span,
-                                   done, overlap_px (layout: tasks/flows_pairs.py)
+      iter/<t>/flow/               Stage III b (t = 0; t >= 1 only with alternation.reflow):
+                                   pairs (P,2) int64 (i, j), i < j, candidate indices;
+                                   f_ij, f_ji (P,H,W,2) f32 flows in view i's / j's frame
+                                   (consistentex.align.pairs); mask_i, mask_j (P,H,W) bool O_ij,
+                                   O_ji; seconds (P,) of each pair's two flows; task_span (P,2)
+                                   epoch start/end of each pair task; done (P,) bool, set by a
+                                   pair task after its other arrays; overlap_px (P,) estimated
+                                   overlap (its cost); attrs: pending (the config hash and
+                                   inputs the arrays were prepared for), n_pairs, selected
       iter/<t>/warp/               Stage III c: images (k,H,W,3) u8, masks (k,H,W), displacement
                                    (k,H,W,2) f32; attrs: residuals, Gauss-Newton objective
       iter/<t>/labels/             Stage IV: labels (F,) candidate indices (-1: none); attrs: energy,
                                    lower bound per TRW-S iteration, changed_fraction
       iter/<t+1>/focus/            the cuts of iter/<t>/labels dilated by l px: pairs (P,2),
-                                   focus_i, focus_j (P,H,W) bool (read by iter/<t+1>/flow and warp)
+                                   focus_i, focus_j (P,H,W) bool (read by iter/<t+1>/warp, and
+                                   iter/<t+1>/flow with alternation.reflow)
       labels/                      the final per-face labels (F,) candidate indices, of the
                                    baseline or of the last alternation; attrs: images_from (the
                                    group whose images the bake uses), per-iteration table

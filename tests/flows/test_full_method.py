@@ -38,21 +38,46 @@ def test_full_runs_the_alternation_and_records_it(full_run):
     assert m["alternation"][1]["changed_fraction"] is not None
     assert m["color_residual_after"] < m["color_residual_before"]
     g = zarr.open_group(str(out / "run.zarr"), mode="r")
-    for grp in ("iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "iter/1/focus", "iter/1/flow",
+    for grp in ("iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "iter/1/focus",
                 "iter/1/warp", "iter/1/labels", "labels"):
         assert grp in g and g[grp].attrs["marker"]["complete"], grp
     sel = set(np.asarray(g["select/indices"][:]).tolist())
     labels = np.asarray(g["labels/labels"][:])
     assert set(labels[labels >= 0].tolist()) <= sel
-    # the flows of iteration 1 are restricted to the focused overlaps (cuts dilated by l)
-    f1 = np.asarray(g["iter/1/flow/mask_i"][:])
+    # alternation.reflow is off: iteration 1 computes no flows, its warp restricts iteration 0's
+    # to the focused overlaps (cuts dilated by l), which are smaller than the whole overlaps
+    assert "iter/1/flow" not in g
     focus = np.asarray(g["iter/1/focus/focus_i"][:])
-    assert not (f1 & ~focus).any()
-    assert f1.sum() < np.asarray(g["iter/0/flow/mask_i"][:]).sum()
+    f0 = np.asarray(g["iter/0/flow/mask_i"][:])
+    assert (f0 & focus).sum() < f0.sum()
+    d0, d1 = (np.asarray(g[f"iter/{k}/warp/displacement"][:]) for k in (0, 1))
+    assert np.abs(d0 - d1).max() > 1e-3  # the focus changed the warp
     assert json.loads((out / "metrics.json").read_text())["iterations_run"] == 2
     html = (out / "report.html").read_text()
     for title in ("colour adjustment", "aligned pairs", "Alternation", "input viewpoints"):
         assert title in html, title
+
+
+def test_reflow_recomputes_the_flows_of_later_iterations_on_the_focus(full_run, tmp_path):
+    """alternation.reflow: iteration 1 computes its own flows, restricted to the focused
+    overlaps; the stages of iteration 0 are reused (their config did not change)."""
+    import shutil
+
+    src, _ = full_run
+    out = tmp_path / "spot"
+    shutil.copytree(src, out)
+    g0 = zarr.open_group(str(out / "run.zarr"), mode="r")
+    before = {k: dict(g0[k].attrs["marker"]) for k in ("iter/0/flow", "iter/0/warp", "iter/0/labels")}
+    cfg = load_config(None, TINY + ["alternation.reflow=true"])
+    texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
+                 texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    assert {k: dict(g[k].attrs["marker"]) for k in before} == before
+    assert g["iter/1/flow"].attrs["marker"]["complete"]
+    f1 = np.asarray(g["iter/1/flow/mask_i"][:])
+    focus = np.asarray(g["iter/1/focus/focus_i"][:])
+    assert f1.any() and not (f1 & ~focus).any()
+    assert f1.sum() < np.asarray(g["iter/0/flow/mask_i"][:]).sum()
 
 
 def test_full_is_the_default_and_ablations_are_recorded(tmp_path):
