@@ -126,6 +126,15 @@ class ColorConfig(BaseModel):
                     "up to such a shared map, and the paper's model can only compress (gain 1 - c0 - c1 <= 1), so the QP's "
                     "consensus drifts darker and flatter than the views; a shared map keeps the views' mutual agreement "
                     "(measured on spot, all perturbations: per-view PSNR to the clean views 19.9 -> 20.9 dB).")
+    robust_scale: float | None = Field(
+        0.05, gt=0.0, le=1.0,
+        description="Colour distance (working space, [0, 1]) of the Cauchy weights 1 / (1 + (e / s)^2) that "
+                    "iteratively reweighted rounds give the samples after the first solve: views that disagree in "
+                    "content (a wrong view the selection kept) no longer pull the others towards their colours "
+                    "(pepper, 10 selected views, 2 of them wrong: the 8 good views 26.7 dB against their clean "
+                    "renders with plain least squares, 27.6 unadjusted, 29.3 with 0.05; spot, none wrong: 20.94 -> "
+                    "20.85). None: the paper's plain least squares.")
+    robust_rounds: int = Field(2, ge=0, le=10, description="Reweighted solves after the first (robust_scale).")
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
     tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
 
@@ -155,8 +164,9 @@ class WarpConfig(BaseModel):
                     "/ (H W) per sample), so mu1, mu2 mean the same at any resolution and stride.")
     stride: int | None = Field(
         None, ge=1, le=64,
-        description="Step of the pixel grid sampled for the data term; None: max(1, floor(min(hx, hy) / 4)) with "
-                    "h the lattice spacing (~16 samples per lattice cell; 3 at 512 px and L = 40).")
+        description="Step of the pixel grid sampled for the data term; None: max(1, round(min(hx, hy) / 4)) with "
+                    "h the lattice spacing (12-20 samples per lattice cell: 3 at 512 px and 2 at 256 px, L = 40; at "
+                    "256 px stride 2 moved the displacements by at most 0.06 px against stride 1, at half the time).")
     gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
     tol: float = Field(1e-2, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
     step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
@@ -174,7 +184,7 @@ class WarpConfig(BaseModel):
                                  "a depth edge: terms looking it up are dropped.")
     solver: Literal["cg", "splu"] = Field(
         "cg", description="Linear solver of the normal equations: block-Jacobi preconditioned CG or SuperLU.")
-    cg_rtol: float = Field(1e-5, gt=0.0, lt=1.0, description="Relative residual at which CG stops.")
+    cg_rtol: float = Field(1e-3, gt=0.0, lt=1.0, description="Relative residual at which CG stops (each Gauss-Newton step; spot, 11 views at 256 px: 1e-3 against 1e-5 moved the displacements by at most 0.023 px at half the CG iterations).")
     cg_maxiter: int = Field(1000, ge=1, description="Most CG iterations per Gauss-Newton step.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0, description="With flows=None: overlap fraction above which a pair is aligned "

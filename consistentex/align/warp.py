@@ -292,8 +292,8 @@ class PairTerms:
 
 
 def auto_stride(lattice: Lattice) -> int:
-    """``max(1, floor(min(hx, hy) / 4))``: about 16 samples per lattice cell."""
-    return max(1, int(np.floor(min(lattice.hx, lattice.hy) / 4.0)))
+    """``max(1, round(min(hx, hy) / 4))``: 12-20 samples per lattice cell (see WarpConfig.stride)."""
+    return max(1, int(np.floor(min(lattice.hx, lattice.hy) / 4.0 + 0.5)))
 
 
 def _with_cells(corr, max_jump):
