@@ -73,7 +73,7 @@ the returned ``uint8`` images over the same samples the objective uses.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -594,10 +594,13 @@ def _feasible(X: np.ndarray) -> np.ndarray:
 
 def color_objective(prob: ColorProblem, c0: np.ndarray, c1: np.ndarray, config: ColorConfig | None = None) -> np.ndarray:
     """(3,) float64: the QP objective per channel (R, G, B) of controls ``c0, c1 (n, 3, L, L)``."""
-    op = _Operator(prob, _config(config))
-    n, L = prob.shape[0], prob.L
-    X = np.stack([np.asarray(c0, np.float64), np.asarray(c1, np.float64)]).transpose(1, 3, 4, 0, 2).reshape(n * L * L, 6)
-    return op.objective(X)
+    return _Operator(prob, _config(config)).objective(_controls_matrix(c0, c1))
+
+
+def _controls_matrix(c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
+    """Controls ``c0, c1 (n, 3, L, L)`` as the solver's ``X (n L^2, 6)`` = [c0 RGB | c1 RGB]."""
+    n, L = c0.shape[0], c0.shape[-1]
+    return np.stack([np.asarray(c0, np.float64), np.asarray(c1, np.float64)]).transpose(1, 3, 4, 0, 2).reshape(n * L * L, 6)
 
 
 # --------------------------------------------------------------------------------------------
@@ -710,6 +713,15 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     prob = color_problem(mesh, gb, cameras, images, masks, config, focus)
     t1 = time.perf_counter()
     c0, c1, info = solve_color_problem(prob, config)
+    rounds = config.robust_rounds if config.robust_scale is not None else 0
+    base = prob.weight
+    for _ in range(rounds):
+        # IRLS: Cauchy weights of the residuals at the current solution (see robust_scale)
+        X = _controls_matrix(c0, c1)
+        e = np.linalg.norm(_Operator(prob, config).residual(X), axis=1)
+        prob = replace(prob, weight=base / (1.0 + (e / config.robust_scale) ** 2))
+        c0, c1, more = solve_color_problem(prob, config, x0=X)
+        info = {**more, "iterations": info["iterations"] + more["iterations"]}
     t2 = time.perf_counter()
     images = np.asarray(images)
     fg = gb.mask if masks is None else (gb.mask & np.asarray(masks))

@@ -356,3 +356,22 @@ def test_restore_global_undoes_the_shared_compression(ring, relit):
     assert on.residual_after < 0.6 * on.residual_before
     assert on.global_affine.shape == (3, 2) and np.all(on.global_affine[:, 0] > 1.0)  # undoes a compression
     assert np.allclose(off.global_affine, [[1, 0]] * 3)
+
+
+def test_robust_rounds_keep_a_wrong_view_from_recolouring_the_others(ring):
+    """One view of the ring with a channel swap over its whole object (a wrong view the
+    selection kept): with plain least squares its neighbours move towards it; the Cauchy
+    reweighting (robust_scale) keeps the consistent views near their clean colours."""
+    mesh, cams, gb, clean = ring
+    views = clean.copy()
+    bad = 2
+    views[bad] = np.where(gb.mask[bad][..., None], clean[bad][..., ::-1], clean[bad])
+    good = [v for v in range(len(views)) if v != bad]
+
+    def err(cfg):
+        res = adjust_colors(mesh, gb, cams, views, config=cfg)
+        return np.mean([np.abs(res.images[v].astype(float) - clean[v])[gb.mask[v]].mean() for v in good])
+
+    plain = err(ColorConfig(stride=2, robust_scale=None))
+    robust = err(ColorConfig(stride=2))
+    assert robust < 0.8 * plain, (plain, robust)  # measured 2.49 -> 1.84 levels
