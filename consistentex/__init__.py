@@ -44,6 +44,7 @@ _EXPORTS = {
     "export_glb": "export",
     "export_obj": "export",
     "mvs_labels": "stitch.mvs",
+    "label_faces": "stitch.methods",
     "MvsConfig": "stitch.mvs",
     "seam_leveling": "stitch.leveling",
     "masked_psnr": "metrics",

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from consistentex.cameras import Camera, stack_cameras, unstack_cameras
+from consistentex.cameras import Camera, unstack_cameras
 from consistentex.config import RunConfig
 from consistentex.mesh import Mesh, load_mesh
 
@@ -58,11 +58,6 @@ class RunContext:
         p = self.mesh_path
         missing = "warn" if getattr(self.config, "allow_missing_texture", False) else "error"
         return _cached_mesh(p, os.path.getmtime(p), self.config.max_faces, missing)
-
-    # cameras are stored as small arrays under cameras/
-    def write_cameras(self, cams: list[Camera], stage_hash: str, inputs: str = "", attrs: dict | None = None) -> None:
-        self.store.write_stage("cameras", stack_cameras(cams), stage_hash, inputs, attrs)
-        self._cameras = None
 
     def cameras(self) -> list[Camera]:
         """The candidate cameras of the run (read from the store once per context)."""

@@ -13,14 +13,13 @@ from consistentex.fileio import atomic_write
 from consistentex.mesh import validate_mesh
 
 from .alternate import bake_images
-from .context import RunContext, as_index, thread_limits
-from .stages import TASK_OPTS, _timed, load_gbuffers, open_stage
+from .context import RunContext, as_index
+from .runner import StageOutput, StageSpec, run_stage
+from .stages import TASK_OPTS, load_gbuffers
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
 #: Coverage (fraction of faces textured) below which the terminal and the report warn.
 LOW_COVERAGE = 0.9
-#: Methods whose labels are followed by MVS-Texturing's global seam leveling (bake.seam_leveling).
-LEVELED = ("mvs", "full")
 
 
 def _result_mesh(ctx: RunContext):
@@ -29,63 +28,46 @@ def _result_mesh(ctx: RunContext):
     return validate_mesh(V, F, uv=uv, textures=(tex,), face_material=np.zeros(len(F), np.int32), source="result")
 
 
-@task(name="bake-export", **TASK_OPTS)
-def bake_task(store_path: str, upstream: str) -> str:
-    """Bake the labelled views into a UV atlas, export GLB and OBJ -> ``bake/`` + files."""
+def _bake(ctx: RunContext, t: int) -> StageOutput:
+    """The labelled views baked into a UV atlas (``consistentex.bake.bake.bake``), exported as
+    GLB and OBJ (written before the marker: a bake killed after them is redone and rewrites them)."""
     from consistentex.bake.atlas import uv_atlas
-    from consistentex.bake.bake import average_texture, bake_texture
+    from consistentex.bake.bake import bake
     from consistentex.export import export_glb, export_obj
 
-    ctx, h, done = open_stage(store_path, "bake", ("bake", "method"), upstream)
     cfg = ctx.config
-    if done and all((ctx.out_dir / f).exists() for f in OUTPUT_FILES):
-        return ctx.store.fingerprint("bake")
-    t0 = time.perf_counter()
-    thread_limits()
     mesh = ctx.mesh.without_texture()
-    cams = ctx.cameras()
-    gb = load_gbuffers(ctx)
-    images = bake_images(ctx)  # method 'full': the adjusted, warped selected views
-    labels = as_index(ctx.store.read("labels", "labels"))
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
-    attrs: dict = {"atlas": atlas.source}
-    if cfg.method == "average":
-        sel = as_index(ctx.store.read("select", "indices"))
-        res = average_texture(mesh, atlas, [cams[i] for i in sel], images[sel], load_gbuffers(ctx, sel),
-                              size=cfg.bake.size, gutter=cfg.bake.gutter)
-    else:
-        offsets = None
-        if cfg.method in LEVELED and cfg.bake.seam_leveling:
-            from consistentex.stitch.leveling import seam_leveling
-
-            lev = seam_leveling(mesh, labels, cams, images, gb)
-            offsets = lev.corner_offsets
-            attrs.update(seam_jump_before=float(lev.seam_jump_before), seam_jump_after=float(lev.seam_jump_after))
-        res = bake_texture(mesh, atlas, cams, images, gb, labels, size=cfg.bake.size, gutter=cfg.bake.gutter,
-                           corner_offsets=offsets)
-    attrs.update(n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
+    res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), bake_images(ctx), load_gbuffers(ctx),
+                      as_index(ctx.store.read("labels", "labels")), selected=as_index(ctx.store.read("select", "indices")),
+                      size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling))
+    attrs.update(atlas=atlas.source, n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
                  n_fallback_texels=int(res.n_fallback_texels))
-    ctx.store.write_stage("bake", {"texture": res.texture, "vertices": atlas.vertices, "faces": atlas.faces,
-                                   "uv": atlas.uv}, h, upstream, attrs)
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     export_glb(ctx.out_dir / "textured.glb", atlas.vertices, atlas.faces, atlas.uv, res.texture)
     export_obj(ctx.out_dir / "textured.obj", atlas.vertices, atlas.faces, atlas.uv, res.texture,
                texture_name="textured.png")
-    _timed(ctx, "bake", time.perf_counter() - t0)
-    return ctx.store.fingerprint("bake")
+    return StageOutput({"texture": res.texture, "vertices": atlas.vertices, "faces": atlas.faces, "uv": atlas.uv},
+                       attrs)
 
 
-@task(name="evaluate", **TASK_OPTS)
-def evaluate_task(store_path: str, upstream: str) -> str:
+BAKE_SPEC = StageSpec("bake", ("bake", "method"), lambda t: ["render", "views", "select", "labels"], _bake,
+                      outputs=lambda ctx: [ctx.out_dir / f for f in OUTPUT_FILES])
+
+
+@task(name="bake-export", **TASK_OPTS)
+def bake_task(store_path: str, upstream: str = "") -> str:
+    """Bake the labelled views into a UV atlas, export GLB and OBJ -> ``bake/`` + files."""
+    return run_stage(store_path, BAKE_SPEC)
+
+
+def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     """Metrics -> ``metrics/`` and ``metrics.json``: held-out PSNR/SSIM (when ground truth
     exists), seam error, coverage, stage times."""
     from consistentex.metrics import coverage, evaluate_texture, held_out_cameras, seam_error
     from consistentex.synthetic import ground_truth
 
-    ctx, h, done = open_stage(store_path, "metrics", ("eval", "rig", "seed"), upstream)
     cfg = ctx.config
-    if done and (ctx.out_dir / "metrics.json").exists():
-        return ctx.store.fingerprint("metrics")
     t0 = time.perf_counter()
     result = _result_mesh(ctx)
     mesh = ctx.mesh
@@ -131,15 +113,22 @@ def evaluate_task(store_path: str, upstream: str) -> str:
             seam = seam_error(gbr.face_id, labels, gbr.albedo)
         metrics["seam_error"] = seam.as_dict()
     recorded = dict(ctx.store.attrs("timings"))
-    timings = {k: v for k, v in recorded.items() if not k.endswith("_peak_rss_mb")}
-    timings["evaluate"] = round(time.perf_counter() - t0, 4)
+    timings = {k: v for k, v in recorded.items() if not k.endswith("_peak_rss_mb") and k != "metrics"}
+    timings["evaluate"] = round(time.perf_counter() - t0, 4)  # this stage (the runner records it as 'metrics')
     metrics["timings_s"] = timings
     metrics["peak_rss_mb"] = {k[: -len("_peak_rss_mb")]: v for k, v in recorded.items() if k.endswith("_peak_rss_mb")}
-    ctx.store.write_stage("metrics", arrays, h, upstream, {"metrics": json.loads(json.dumps(metrics, default=float))},
-                          per_view=True)
     _write_json(ctx.out_dir / "metrics.json", metrics)
-    _timed(ctx, "evaluate", time.perf_counter() - t0)
-    return ctx.store.fingerprint("metrics")
+    return StageOutput(arrays, {"metrics": json.loads(json.dumps(metrics, default=float))}, per_view=tuple(arrays))
+
+
+EVALUATE_SPEC = StageSpec("metrics", ("eval", "rig", "seed"), lambda t: ["bake", "labels"], _evaluate,
+                          outputs=lambda ctx: [ctx.out_dir / "metrics.json"])
+
+
+@task(name="evaluate", **TASK_OPTS)
+def evaluate_task(store_path: str, upstream: str = "") -> str:
+    """Metrics -> ``metrics/`` and ``metrics.json`` (see :func:`_evaluate`)."""
+    return run_stage(store_path, EVALUATE_SPEC)
 
 
 @task(name="report", **TASK_OPTS)
@@ -218,10 +207,11 @@ def _alignment_pictures(ctx: RunContext, n_views: int = 6, n_pairs: int = 3) -> 
     out["color"] = (s.read("views", "images", sel[:k]), s.read(COLOR, "images", np.arange(k)),
                     [f"view {i}" for i in sel[:k]])
     t = int(attrs.get("iterations_run", 1)) - 1
-    if not (s.has(warp_stage(t), "images") and s.has(flow_stage(t), "pairs")):
+    fg = flow_stage(0)  # every iteration aligns the same pairs
+    if not (s.has(warp_stage(t), "images") and s.has(fg, "pairs")):
         return out
-    pairs = as_index(s.read(flow_stage(t), "pairs")).reshape(-1, 2)
-    area = np.asarray(s.read(flow_stage(t), "overlap_px")) if s.has(flow_stage(t), "overlap_px") else np.zeros(len(pairs))
+    pairs = as_index(s.read(fg, "pairs")).reshape(-1, 2)
+    area = np.asarray(s.read(fg, "overlap_px")) if s.has(fg, "overlap_px") else np.zeros(len(pairs))
     pos = {int(v): q for q, v in enumerate(sel)}
     show = [pairs[q] for q in np.argsort(-area, kind="stable")[:n_pairs]]
     views = sorted({pos[int(v)] for p in show for v in p})

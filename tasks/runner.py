@@ -1,16 +1,20 @@
-"""One declarative stage spec and one runner for the stages of the alternation loop.
+"""One declarative stage spec and one runner for every stage of a run.
 
-A :class:`StageSpec` names its store group (``iter/{t}/color`` ...), the config sections its
-result depends on, the store groups it reads (its upstream), and exactly one compute function
-``compute(ctx, t) -> StageOutput`` that calls one library function. :func:`run_stage` does what
-every stage needs alike: open the run, hash (config sections + package version, via
-``RunConfig.stage_hash``) and fingerprint the upstream groups' markers, skip when the store already
-holds the stage complete for both, time it, write its arrays, then (last) its completion marker.
-A stage killed half-way has no marker and is redone from scratch.
+A :class:`StageSpec` names its store group (``render``, ``iter/{t}/color`` ...), the config
+sections its result depends on, the store groups it reads (its upstream), and exactly one compute
+function ``compute(ctx, t) -> StageOutput`` that calls one library function. :func:`run_stage`
+does what every stage needs alike: open the run, hash (config sections + package version, via
+``RunConfig.stage_hash``, plus the spec's ``salt``) and fingerprint the upstream groups' markers,
+skip when the store already holds the stage complete for both (and its ``outputs`` files exist),
+time it, write its arrays, then (last) its completion marker. A stage killed half-way has no
+marker and is redone from scratch.
 
-(The stages before the loop, ``cameras`` to ``select``, and the pairwise flows' per-pair fan-out
-in :mod:`consistentex.tasks.flows_pairs` still use their own task functions with the same
-marker protocol.)
+The stages before the loop (``cameras`` .. ``select``, a baseline's ``labels``) and after it
+(``bake``, ``metrics``) are specs of :mod:`consistentex.tasks.stages` and
+:mod:`consistentex.tasks.finish`, the loop's of :mod:`consistentex.tasks.alternate`. Only the
+pairwise flows (:mod:`consistentex.tasks.flows_pairs`) keep their own per-pair protocol, because
+their items complete one by one in other processes (a killed fan-out redoes only its missing
+pairs).
 """
 
 from __future__ import annotations
@@ -40,16 +44,22 @@ class StageSpec:
     """A stage of the run store.
 
     name : store group, may contain ``{t}`` (the alternation index) and ``{t1}`` (t + 1).
-    sections : config sections (RunConfig field names) the result depends on.
+    sections : config sections (RunConfig field names) the result depends on, or
+        ``fn(config) -> tuple`` when that depends on the config (e.g. on the method).
     upstream : ``fn(t) -> list of store groups`` whose completion markers are this stage's inputs
         (a group absent from the store counts as absent, which is part of the fingerprint too).
     compute : ``fn(ctx, t) -> StageOutput``.
+    salt : ``fn(ctx) -> str`` added to the hash: what else the result depends on (input files).
+    outputs : ``fn(ctx) -> list of paths`` the stage writes outside the store; it is redone when
+        one of them is missing.
     """
 
     name: str
-    sections: tuple
+    sections: tuple | Callable
     upstream: Callable[[int], list]
     compute: Callable[[RunContext, int], StageOutput]
+    salt: Callable[[RunContext], str] | None = None
+    outputs: Callable[[RunContext], list] | None = None
 
     def group(self, t: int) -> str:
         return self.name.format(t=int(t), t1=int(t) + 1)
@@ -59,11 +69,15 @@ def stage_key(ctx: RunContext, spec: StageSpec, t: int) -> tuple[str, str]:
     """``(config hash, inputs fingerprint)`` of ``spec`` at alternation ``t`` for this run."""
     s = ctx.store
     ups = [s.fingerprint(g) if s.has(g) else f"{g}:absent" for g in spec.upstream(int(t))]
-    return ctx.config.stage_hash(*spec.sections), config_hash(ups)
+    sections = spec.sections(ctx.config) if callable(spec.sections) else spec.sections
+    h = ctx.config.stage_hash(*sections) + (spec.salt(ctx) if spec.salt is not None else "")
+    return h, config_hash(ups)
 
 
 def is_done(ctx: RunContext, spec: StageSpec, t: int) -> bool:
     h, inputs = stage_key(ctx, spec, t)
+    if spec.outputs is not None and not all(p.exists() for p in spec.outputs(ctx)):
+        return False
     return ctx.store.is_complete(spec.group(t), h, inputs)
 
 
@@ -75,7 +89,7 @@ def run_stage(store_path: str, spec: StageSpec, t: int = 0) -> str:
     s = ctx.store
     group = spec.group(t)
     h, inputs = stage_key(ctx, spec, t)
-    if s.is_complete(group, h, inputs):
+    if is_done(ctx, spec, t):
         return s.fingerprint(group)
     t0 = time.perf_counter()
     thread_limits()

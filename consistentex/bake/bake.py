@@ -482,3 +482,30 @@ def _check_views(mesh: Mesh, atlas: Atlas, cameras, views, gbuffers) -> int:
         if (c.height, c.width) != views.shape[1:3]:
             raise InputError(f"camera {c.name!r} is {c.width}x{c.height} but views are {views.shape[2]}x{views.shape[1]}")
     return k
+
+
+def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np.ndarray, gbuffers: GBuffers,
+         labels: np.ndarray, selected: np.ndarray | None = None, size: int = 1024, gutter: int = 4,
+         seam_leveling: bool = False) -> tuple[BakeResult, dict]:
+    """The texture of ``method`` from its per-face ``labels``, one entry point for every method.
+
+    ``average`` blends the ``selected`` views (indices into ``views``; None: all) with
+    :func:`average_texture` and ignores the labels; every other method bakes each face from its
+    labelled view with :func:`bake_texture`, after MVS-Texturing's global seam leveling when
+    ``seam_leveling`` (``bake.seam_leveling``: on for 'mvs', off for 'full' by default).
+    Returns the result and small JSON-able facts (seam jumps before/after the leveling).
+    """
+    attrs: dict = {}
+    if method == "average":
+        sel = np.arange(len(views)) if selected is None else np.asarray(selected, dtype=np.int64).reshape(-1)
+        gb = GBuffers(*(getattr(gbuffers, k)[sel] for k in ("face_id", "bary", "depth", "normal", "mask")), albedo=None)
+        return average_texture(mesh, atlas, [cameras[i] for i in sel], views[sel], gb, size=size, gutter=gutter), attrs
+    offsets = None
+    if seam_leveling:
+        from consistentex.stitch.leveling import seam_leveling as level
+
+        lev = level(mesh, labels, cameras, views, gbuffers)
+        offsets = lev.corner_offsets
+        attrs.update(seam_jump_before=float(lev.seam_jump_before), seam_jump_after=float(lev.seam_jump_after))
+    res = bake_texture(mesh, atlas, cameras, views, gbuffers, labels, size=size, gutter=gutter, corner_offsets=offsets)
+    return res, attrs
