@@ -45,7 +45,11 @@ METHODS = {
     "average": ["--method", "average"],
     "mvs": ["--method", "mvs"],
     "full (clean views)": ["--method", "full", "CLEAN"],
+    # not ablations: the two choices the pipeline made against the paper's literal loop / bake
+    "full --set alternation.reflow=true": ["--method", "full", "--set", "alternation.reflow=true"],
+    "full --set bake.seam_leveling=true": ["--method", "full", "--set", "bake.seam_leveling=true"],
 }
+DEFAULT_METHODS = [m for m in METHODS if "--set" not in m]
 
 
 def perturb_sets(kind: str) -> list[str]:
@@ -65,7 +69,8 @@ def run_case(work: Path, mesh: str, method: str, seed: int, size: int, perturb: 
         sets += perturb_sets(perturb)
     mesh_args = [str(MESHES / MESH_ARGS[mesh][0])] + [str(MESHES / a) if a.endswith((".png", ".jpg")) else a
                                                       for a in MESH_ARGS[mesh][1:]]
-    out = work / f"{mesh}-{seed}-{perturb}-{method.replace(' ', '_').replace('(', '').replace(')', '')}"
+    tag = "".join(c if c.isalnum() or c in "-_." else "_" for c in method)
+    out = work / f"{mesh}-{seed}-{perturb}-{tag}"
     cmd = [sys.executable, "-m", "consistentex.flows.cli", "texture", *mesh_args, "--synthetic", "--out", str(out),
            "--seed", str(seed), "--quiet", *args] + [x for s in sets for x in ("--set", s)]
     t0 = time.perf_counter()
@@ -91,7 +96,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--perturb", default="all", choices=["all", *OFF])
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, choices=list(METHODS))
     ap.add_argument("--set", action="append", default=[], help="extra config override for every case")
     ap.add_argument("--work", default=None, help="folder for the run folders (default: a temporary one)")
     ap.add_argument("--name", default="ablation")
