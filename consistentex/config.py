@@ -40,7 +40,7 @@ class BakeConfig(BaseModel):
     size: int = Field(1024, ge=64, le=8192, description="Texture atlas width and height in texels.")
     gutter: int = Field(4, ge=0, le=64, description="Texels of padding grown around every UV island.")
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
-    seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full' (after the colour adjustment and the warp it measured 0.2-0.5 dB worse on every spot case: benchmarks/results/ablation_leveling.json).")
+    seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full': after the colour adjustment and the warp it measured worse on 6 of 8 synthetic cases (mean held-out PSNR 28.40 against 28.50 dB, SSIM 0.949 against 0.957; it helped PSNR only on the two flat meshes, duck and pepper, +0.3 and +0.4 dB, where it cost 0.025 SSIM): benchmarks/results/bake_choice.json")
 
 
 class EvalConfig(BaseModel):
