@@ -30,8 +30,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from distributed.diagnostics.plugin import WorkerPlugin
-from prefect_dask import DaskTaskRunner
 
 log = logging.getLogger("consistentex")
 
@@ -139,87 +137,9 @@ def _warm_in_background(store_path: str | None) -> None:
         log.warning("worker warm-up failed (the first task will do it): %s", exc)
 
 
-class WorkerSetup(WorkerPlugin):
-    """Sets the worker's environment (one thread per library, the Prefect API URL), caps the
-    thread pools already loaded and, with ``warm``, starts :func:`warm_worker` in a background
-    thread (so that a new worker imports and loads while the parent still prepares); registered
-    on every worker the runner's client reaches."""
-
-    name = "consistentex-worker-setup"
-
-    def __init__(self, env: dict[str, str], warm: bool = False, store_path: str | None = None):
-        self.env = dict(env)
-        self.warm = bool(warm)
-        self.store_path = store_path
-
-    def setup(self, worker) -> None:  # noqa: D401 - distributed's hook
-        os.environ.update(self.env)
-        limit_threads(int(self.env.get("OMP_NUM_THREADS", "1")))
-        if self.warm:
-            import threading
-
-            threading.Thread(target=_warm_in_background, args=(self.store_path,), name="consistentex-warm-up",
-                             daemon=True).start()
-
-    def teardown(self, worker) -> None:
-        # Flush queued Prefect logs/events while the API still answers. drain_all returns a
-        # coroutine inside an event loop (teardown runs in the worker's loop), so drain from a
-        # plain thread.
-        import threading
-
-        th = threading.Thread(target=drain_prefect_services, kwargs={"timeout": 3.0}, daemon=True)
-        th.start()
-        th.join(3.5)
-
-
-def _in_dask_worker() -> bool:
-    from distributed import get_worker
-
-    try:
-        get_worker()
-        return True
-    except ValueError:
-        return False
-
-
-class ConsistentexDaskTaskRunner(DaskTaskRunner):
-    """``DaskTaskRunner`` that registers :class:`WorkerSetup` on its cluster's workers."""
-
-    def __init__(self, *args, worker_env: dict[str, str] | None = None, warm: bool = False,
-                 store_path: str | None = None, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.worker_env = dict(worker_env or {})
-        self.warm, self.store_path = bool(warm), store_path
-        self._setup_done = False
-
-    def duplicate(self):
-        dup = super().duplicate()
-        dup.worker_env = dict(self.worker_env)
-        dup.warm, dup.store_path = self.warm, self.store_path
-        return dup
-
-    def __enter__(self):
-        out = super().__enter__()
-        # Start the cluster and register the setup plugin now, so that the workers warm up while
-        # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
-        # the parent flow's runner around every task it runs (hydrated_context), and registering
-        # the plugin from there again cost every task a round trip to all workers.
-        if not _in_dask_worker():
-            self.client  # noqa: B018
-        return out
-
-    @property
-    def client(self):
-        client = super().client
-        if not self._setup_done:
-            client.register_plugin(WorkerSetup(self.worker_env, self.warm, self.store_path))
-            self._setup_done = True
-        return client
-
-
 def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool = False,
-                     store_path: str | None = None) -> DaskTaskRunner:
-    """A Dask task runner for coarse, CPU-bound tasks.
+                     store_path: str | None = None):
+    """A Dask task runner (``prefect_dask.DaskTaskRunner``) for coarse, CPU-bound tasks.
 
     Parameters
     ----------
@@ -234,6 +154,8 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool 
     existing cluster through the :class:`WorkerSetup` plugin (which also caps thread pools the
     workers loaded before).
     """
+    from .dask_runner import ConsistentexDaskTaskRunner
+
     env = worker_env()
     if address:
         return ConsistentexDaskTaskRunner(address=address, worker_env=env, warm=warm, store_path=store_path)
