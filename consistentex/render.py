@@ -70,6 +70,12 @@ class GBuffers:
         return surface_points(mesh, self.face_id[i], self.bary[i])
 
 
+def subset_gbuffers(gb: GBuffers, views) -> GBuffers:
+    """The G-buffers of ``views`` only (indices into ``gb``), albedo dropped."""
+    idx = np.asarray(views, dtype=np.int64).reshape(-1)
+    return GBuffers(gb.face_id[idx], gb.bary[idx], gb.depth[idx], gb.normal[idx], gb.mask[idx], albedo=None)
+
+
 def _check_gl_libraries() -> None:
     platform = os.environ.get("PYOPENGL_PLATFORM", "egl")
     lib = {"egl": "EGL", "osmesa": "OSMesa"}.get(platform)

@@ -74,8 +74,10 @@ def stage_key(ctx: RunContext, spec: StageSpec, t: int) -> tuple[str, str]:
     return h, config_hash(ups)
 
 
-def is_done(ctx: RunContext, spec: StageSpec, t: int) -> bool:
-    h, inputs = stage_key(ctx, spec, t)
+def is_done(ctx: RunContext, spec: StageSpec, t: int, key: tuple[str, str] | None = None) -> bool:
+    """Whether the store holds ``spec`` at ``t`` complete (``key``: its :func:`stage_key`, when
+    the caller has it already) and the files it writes exist."""
+    h, inputs = key if key is not None else stage_key(ctx, spec, t)
     if spec.outputs is not None and not all(p.exists() for p in spec.outputs(ctx)):
         return False
     return ctx.store.is_complete(spec.group(t), h, inputs)
@@ -89,7 +91,7 @@ def run_stage(store_path: str, spec: StageSpec, t: int = 0) -> str:
     s = ctx.store
     group = spec.group(t)
     h, inputs = stage_key(ctx, spec, t)
-    if is_done(ctx, spec, t):
+    if is_done(ctx, spec, t, (h, inputs)):
         return s.fingerprint(group)
     t0 = time.perf_counter()
     thread_limits()

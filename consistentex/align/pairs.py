@@ -41,7 +41,7 @@ from consistentex.cameras import Camera
 from consistentex.correspond import correspondence, overlap_fractions
 from consistentex.errors import InputError
 from consistentex.mesh import Mesh
-from consistentex.render import GBuffers
+from consistentex.render import GBuffers, subset_gbuffers
 from consistentex.tolerances import ERODE_PX
 
 __all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers", "flow_window"]
@@ -71,12 +71,6 @@ class PairFlow:
     mask_i: np.ndarray
     mask_j: np.ndarray
     seconds: float
-
-
-def subset_gbuffers(gb: GBuffers, views) -> GBuffers:
-    """The G-buffers of ``views`` only (indices into ``gb``), albedo dropped."""
-    idx = np.asarray(views, dtype=np.int64).reshape(-1)
-    return GBuffers(gb.face_id[idx], gb.bary[idx], gb.depth[idx], gb.normal[idx], gb.mask[idx], albedo=None)
 
 
 def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None,

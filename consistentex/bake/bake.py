@@ -28,7 +28,7 @@ from ..cameras import Camera
 from ..correspond import DEPTH_TOLERANCE, visible_in
 from ..errors import InputError
 from ..mesh import Mesh
-from ..render import GBuffers, remap_points
+from ..render import GBuffers, remap_points, subset_gbuffers
 from .atlas import Atlas, rasterize_uv
 
 ColorFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -498,8 +498,8 @@ def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np
     attrs: dict = {}
     if method == "average":
         sel = np.arange(len(views)) if selected is None else np.asarray(selected, dtype=np.int64).reshape(-1)
-        gb = GBuffers(*(getattr(gbuffers, k)[sel] for k in ("face_id", "bary", "depth", "normal", "mask")), albedo=None)
-        return average_texture(mesh, atlas, [cameras[i] for i in sel], views[sel], gb, size=size, gutter=gutter), attrs
+        return average_texture(mesh, atlas, [cameras[i] for i in sel], views[sel], subset_gbuffers(gbuffers, sel),
+                               size=size, gutter=gutter), attrs
     offsets = None
     if seam_leveling:
         from consistentex.stitch.leveling import seam_leveling as level
