@@ -45,9 +45,12 @@ METHODS = {
     "average": ["--method", "average"],
     "mvs": ["--method", "mvs"],
     "full (clean views)": ["--method", "full", "CLEAN"],
-    # not ablations: the two choices the pipeline made against the paper's literal loop / bake
+    # not ablations: choices the pipeline made against the paper's literal loop, bake, single
+    # cover, and all-pairs alignment
     "full --set alternation.reflow=true": ["--method", "full", "--set", "alternation.reflow=true"],
     "full --set bake.seam_leveling=true": ["--method", "full", "--set", "bake.seam_leveling=true"],
+    "full --set selection.redundancy=1": ["--method", "full", "--set", "selection.redundancy=1"],
+    "full --set align.max_neighbours=null": ["--method", "full", "--set", "align.max_neighbours=null"],
 }
 DEFAULT_METHODS = [m for m in METHODS if "--set" not in m]
 

@@ -121,19 +121,25 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
                             "displacement": np.zeros(masks.shape + (2,), np.float32)},
                            {"skipped": "no overlapping pair of selected views", "residual_before": 0.0,
                             "residual_after": 0.0}, per_view=("images", "masks", "displacement"))
+    prior = None
+    if t > 0 and ctx.config.warp.warm_start and ctx.store.has(warp_stage(t - 1), "controls"):
+        prior = np.asarray(ctx.store.read(warp_stage(t - 1), "controls"))
     res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
-                      focus=focus or None, config=ctx.config.warp)
+                      focus=focus or None, config=ctx.config.warp, prior=prior)
     attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after}
     for k in ("objective", "iterations", "seconds"):
         if hasattr(res, k):
             attrs[k] = getattr(res, k)
-    return StageOutput({"images": res.images, "masks": res.masks, "displacement": res.displacement},
-                       attrs, per_view=("images", "masks", "displacement"))
+    attrs["warm_start"] = prior is not None
+    return StageOutput({"images": res.images, "masks": res.masks, "displacement": res.displacement,
+                        "controls": res.controls}, attrs, per_view=("images", "masks", "displacement"))
 
 
 # iter/0/flow and iter/<t>/flow both: which one the warp reads (flow_source) follows
 # alternation.reflow, and an iter/<t>/flow that appears or goes changes the fingerprint.
-WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(0), flow_stage(t), focus_stage(t)], _warp)
+# iter/<t-1>/warp: its controls start iteration t's warp (warp.warm_start).
+WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(0), flow_stage(t), focus_stage(t)]
+                      + ([warp_stage(t - 1)] if t > 0 else []), _warp)
 
 
 # --- Stage IV ---------------------------------------------------------------------------------

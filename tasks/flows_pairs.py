@@ -131,7 +131,8 @@ def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     sel = as_index(s.read("select", "indices"))
     gb = load_gbuffers(ctx)
     acfg = ctx.config.align
-    pairs, area = pair_overlaps(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=acfg.min_overlap)
+    pairs, area = pair_overlaps(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=acfg.min_overlap,
+                                max_neighbours=acfg.max_neighbours)
     s.begin_stage(stage)
     n, H, W = gb.mask.shape
     create_flow_arrays(s, stage, pairs, H, W)

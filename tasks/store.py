@@ -25,7 +25,8 @@ place it is written down)::
                                    overlap (its cost); attrs: pending (the config hash and
                                    inputs the arrays were prepared for), n_pairs, selected
       iter/<t>/warp/               Stage III c: images (k,H,W,3) u8, masks (k,H,W), displacement
-                                   (k,H,W,2) f32; attrs: residuals, Gauss-Newton objective
+                                   (k,H,W,2) f32, controls (k,2,L,L) f64 (start of iteration t+1's
+                                   warp); attrs: residuals, Gauss-Newton objective, warm_start
       iter/<t>/labels/             Stage IV: labels (F,) candidate indices (-1: none); attrs: energy,
                                    lower bound per TRW-S iteration, changed_fraction
       iter/<t+1>/focus/            the cuts of iter/<t>/labels dilated by l px: pairs (P,2),

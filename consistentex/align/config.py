@@ -170,6 +170,15 @@ class WarpConfig(BaseModel):
     gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
     tol: float = Field(1e-2, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
     step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
+    warm_start: bool = Field(
+        False, description="In the alternation's iterations t >= 1, start each view's deformation from iteration "
+                          "t-1's and let mu1, mu2 regularize towards it (the c_i^(0) of Eq. Obj:Func is the "
+                          "iteration's initialisation). From t = 1 on the flow terms cover only the focused "
+                          "overlaps (the cuts); started from the identity, a view's warp away from its cuts "
+                          "relaxes back to the identity, undoing iteration 0's alignment of the regions the "
+                          "bake samples. Off by default: at 256 px the dilated cuts cover most of every overlap and it measured no better "
+                          "(all perturbations, seed 0: spot without selection 26.90 against 26.96 dB, bell pepper "
+                          "31.75 against 31.77); every iteration then starts at the identity, as the paper says.")
     confidence: Literal["none", "fb", "texture", "both"] = Field(
         "both", description="Per-pixel weight of the flow terms: forward-backward consistency ('fb'), image structure "
                             "('texture'), their product ('both') or none.")
@@ -226,6 +235,14 @@ class AlignConfig(BaseModel):
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
         description="A pair of selected views is aligned when one of them sees at least this fraction of the other's foreground.")
+    max_neighbours: int | None = Field(
+        8, ge=1, le=64,
+        description="Align a pair only when it is among this many largest overlaps of one of its views "
+                    "(overlapping_pairs); None: every pair above min_overlap. With the selection's redundant cover "
+                    "(selection.redundancy) 20-26 views are selected and their overlapping pairs number ~120 "
+                    "(spot, all 26 views at 256 px, all perturbations, seed 0: held-out PSNR 26.96 dB with every "
+                    "pair, 26.88 with 8 neighbours at 0.45x the Stages II-IV time, 26.76 with 6; bell pepper, 21 "
+                    "views: 31.77 with every pair and with 6).")
     erode_px: int = Field(ERODE_PX, ge=0, le=64, description="Band, pixels, along both silhouettes left out of the flow masks.")
 
     def stage_dict(self) -> dict:

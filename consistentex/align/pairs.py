@@ -74,7 +74,8 @@ class PairFlow:
 
 
 def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None,
-                      min_fraction: float = 0.05, stride: int | None = None) -> list[tuple[int, int]]:
+                      min_fraction: float = 0.05, stride: int | None = None,
+                      max_neighbours: int | None = None) -> list[tuple[int, int]]:
     """The pairs of ``views_idx`` that overlap enough to be aligned.
 
     Parameters
@@ -89,16 +90,22 @@ def overlapping_pairs(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=No
         Pixel grid step of the fraction estimate (``overlap_fractions``). None: the largest step
         that keeps a 128 x 128 grid, ``min(H, W) // 128`` (mug, 8 views at 512 x 512: stride 4,
         0.03 s against 1.09 s at stride 1, fractions within 0.006 of the full ones).
+    max_neighbours : int or None
+        Keep a pair only when it is among the ``max_neighbours`` largest overlaps (estimated
+        area) of at least one of its two views; None keeps every pair above ``min_fraction``.
+        The pairs grow with the square of the views (26 views: ~130 overlapping pairs) while
+        each view's alignment rests mostly on its largest overlaps.
 
     Returns
     -------
     list of (i, j) with ``i < j``, indices into ``gb`` / ``cams``, sorted.
     """
-    return pair_overlaps(mesh, gb, cams, views_idx, min_fraction, stride)[0]
+    return pair_overlaps(mesh, gb, cams, views_idx, min_fraction, stride, max_neighbours)[0]
 
 
 def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, min_fraction: float = 0.05,
-                  stride: int | None = None) -> tuple[list[tuple[int, int]], np.ndarray]:
+                  stride: int | None = None, max_neighbours: int | None = None
+                  ) -> tuple[list[tuple[int, int]], np.ndarray]:
     """:func:`overlapping_pairs`, and for each pair the estimated overlap area in pixels, both
     directions together (``frac_ij * foreground_i + frac_ji * foreground_j``): what its two SIFT
     Flows cost, roughly (mug, 16 pairs: correlation 0.79 with their seconds)."""
@@ -117,7 +124,18 @@ def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, 
             if max(frac[a, b], frac[b, a]) >= min_fraction and (frac[a, b] > 0 or frac[b, a] > 0):
                 out.append((int(idx[a]), int(idx[b])))
                 area.append(frac[a, b] * fg[a] + frac[b, a] * fg[b])
-    return out, np.asarray(area, dtype=np.float64)
+    area = np.asarray(area, dtype=np.float64)
+    if max_neighbours is not None and out:
+        k = int(max_neighbours)
+        if k < 1:
+            raise InputError(f"max_neighbours must be None or >= 1, got {max_neighbours}")
+        keep = np.zeros(len(out), dtype=bool)
+        for v in {x for p in out for x in p}:
+            mine = np.array([q for q, p in enumerate(out) if v in p])
+            keep[mine[np.argsort(-area[mine], kind="stable")[:k]]] = True
+        out = [p for p, kp in zip(out, keep) if kp]
+        area = area[keep]
+    return out, area
 
 
 def drift_residual(mesh: Mesh, gb: GBuffers, cams: list[Camera], i: int, j: int,

@@ -595,7 +595,7 @@ def _global_matrix(grid: list, n: int, m: int) -> sparse.csr_matrix:
 
 
 def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, config: WarpConfig,
-                   map_fn: Callable = map) -> tuple[np.ndarray, dict]:
+                   map_fn: Callable = map, prior: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Gauss-Newton on Eq. Obj:Func for the controls of ``n`` views.
 
     Parameters
@@ -608,6 +608,8 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
         ``concurrent.futures`` executor's ``map``, or for Dask
         ``lambda f, *a: client.gather(client.map(f, *a, pure=False))``. Every call ships each
         view's terms (with their correspondence fields, ``(H, W, 2) float32`` per ordered pair).
+    prior : (n, 2, L, L) absolute controls or None (the identity): ``c_i^(0)``, where Gauss-Newton
+        starts and what mu1 and mu2 regularize towards (a previous alternation's solution).
 
     Returns
     -------
@@ -618,7 +620,8 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     L = lattice.L
     m = 2 * L * L
     c0 = np.broadcast_to(identity_controls(lattice), (n, 2, L, L)).copy()
-    delta = np.zeros((n, 2, L, L))  # c - c^(0): exactly 0 at the identity
+    delta0 = np.zeros((n, 2, L, L)) if prior is None else np.asarray(prior, np.float64) - c0
+    delta = delta0.copy()  # c - identity: exactly 0 at the identity
     R = _regularizer(L, config.mu1, config.mu2)
     Rg = sparse.block_diag([R] * n, format="csr")
     stats: dict = {}
@@ -628,7 +631,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
             "block_seconds": [0.0] * len(view_terms), "solver": stats}
 
     def objective(d):
-        dv = d.reshape(-1)
+        dv = (d - delta0).reshape(-1)
         return sum(_data_objective(t, d, L) for t in view_terms) + float(dv @ (Rg @ dv))
 
     def clock():
@@ -658,7 +661,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
         for a in range(n):
             grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
         Hm = _global_matrix(grid, n, m)
-        g += Rg @ delta.reshape(-1)
+        g += Rg @ (delta - delta0).reshape(-1)
         spent("assembly", t0)
         info["iterations"] = it + 1
         if not g.any():  # nothing pulls: the identity (or the current controls) is the optimum
@@ -820,7 +823,7 @@ def _mean_stats(res_list, weights):
 
 
 def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, config=None,
-                map_fn: Callable = map) -> WarpResult:
+                map_fn: Callable = map, prior=None) -> WarpResult:
     """Joint FFD warp of ``n`` views so that their pairwise flows are satisfied (module doc).
 
     Parameters
@@ -832,6 +835,8 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
         computed by ``pair_flow`` (default SIFT Flow, serially) for ``overlapping_pairs``.
     focus : dict ordered ``(i, j) -> (H, W) bool`` in view i (O_ij) or None (whole overlap).
     config : WarpConfig or None; map_fn : see :func:`solve_controls`.
+    prior : (n, 2, L, L) controls (``WarpResult.controls`` of an earlier solve) or None: the
+        deformations start there and are regularized towards them (``WarpConfig.warm_start``).
 
     Returns
     -------
@@ -851,6 +856,11 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
         for i, j in overlapping_pairs(mesh, gb, cameras, min_fraction=config.min_overlap):
             flows[(i, j)] = pair_flow(mesh, gb, cameras, images, i, j, focus_i=focus.get((i, j)), focus_j=focus.get((j, i)))
     lattice = Lattice(config.L, H, W)
+    if prior is not None:
+        prior = np.asarray(prior, dtype=np.float64)
+        if prior.shape != (n, 2, config.L, config.L) or not np.isfinite(prior).all():
+            raise InputError(f"prior controls must be finite ({n}, 2, {config.L}, {config.L}) (views, x|y, L, L), "
+                             f"got {prior.shape}")
     stride = config.stride or auto_stride(lattice)
     scale = stride * stride * config.reference_pixels / float(H * W)
 
@@ -898,9 +908,10 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
     t_prep = time.perf_counter() - t0
 
     if view_terms:
-        controls, info = solve_controls(view_terms, n, lattice, config, map_fn=map_fn)
+        controls, info = solve_controls(view_terms, n, lattice, config, map_fn=map_fn, prior=prior)
     else:
-        controls = np.broadcast_to(identity_controls(lattice), (n, 2, config.L, config.L)).copy()
+        controls = (np.broadcast_to(identity_controls(lattice), (n, 2, config.L, config.L)).copy()
+                    if prior is None else prior.copy())
         info = {"objective": [0.0], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
                 "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0, "solver": {}}
 

@@ -188,6 +188,20 @@ class SelectConfig(BaseModel):
         "removal keeps coverage and, with s, S >= 0, never raises the objective).",
     )
 
+    redundancy: int = Field(
+        3,
+        ge=1,
+        le=8,
+        description="Cover every face this many times where its candidates allow: after the "
+        "paper's sequential SDP covers the mesh once (redundancy 1 = the paper), each further "
+        "pass runs the same SDP with the views selected so far fixed, over the faces that fewer "
+        "than k selected views cover and only their other candidates (coverage_slack applies "
+        "again). The joint warp aligns the views to one another, not to the geometry, so what "
+        "remains of the drift is the mean drift of the views that see a point: where one "
+        "selected view sees a face, its drift stays whole (measured in "
+        "benchmarks/bench_ablation.py --name redundancy).",
+    )
+
     def sdp_kwargs(self) -> dict:
         """Keyword arguments of :func:`consistentex.select.sdp.select_views` from this config."""
         return dict(

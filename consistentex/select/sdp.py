@@ -29,11 +29,13 @@ import numpy as np
 
 from ..errors import InputError, SolverError
 from .config import LAM_DEFAULT
-from .scores import compress_coverage
+from .scores import compress_coverage, relax_coverage
 
 __all__ = [
     "SelectionResult",
     "select_views",
+    "select_views_redundant",
+    "recover_coverage",
     "greedy_select",
     "brute_force_select",
     "selection_objective",
@@ -420,6 +422,72 @@ def select_views(
         lam=lam,
         solver=solver_u,
     )
+
+
+def recover_coverage(coverage: np.ndarray, chosen: Iterable[int], k: int) -> np.ndarray:
+    """Coverage of the k-th covering pass: ``(F, n) bool``, True where view i (not among
+    ``chosen``) covers face f and fewer than ``k`` of the ``chosen`` views cover f. Every other
+    entry is False: faces already covered k times, or that no further candidate covers, drop
+    out of the constraint (``select_views`` leaves all-False rows out)."""
+    C = np.asarray(coverage, dtype=bool)
+    idx = np.asarray(list(chosen), dtype=np.int64)
+    have = C[:, idx].sum(axis=1) if idx.size else np.zeros(C.shape[0], dtype=np.int64)
+    out = C.copy()
+    out[:, idx] = False
+    out[have >= k] = False
+    return out
+
+
+def select_views_redundant(
+    scores: np.ndarray,
+    consistency: np.ndarray,
+    coverage: np.ndarray,
+    redundancy: int = 1,
+    *,
+    face_weight: np.ndarray | None = None,
+    slack: float = 0.0,
+    fixed: Iterable[int] = (),
+    **kwargs,
+) -> SelectionResult:
+    """The sequential SDP of :func:`select_views`, repeated until every face is covered
+    ``redundancy`` times where its candidates allow (``redundancy = 1``: the paper exactly).
+
+    Pass k >= 2 solves the same program (same ``s``, ``S``, ``lam``) with the views selected so
+    far fixed and the constraint :func:`recover_coverage` ``(coverage, selected, k)``: every
+    face that fewer than k selected views cover needs one more among its other candidates.
+    So each pass adds the cheapest, most mutually consistent views that raise the coverage by
+    one, and never drops a view an earlier pass chose. ``slack`` (with ``face_weight``)
+    exempts the faces with the fewest further candidates in every pass >= 2, as
+    :func:`~consistentex.select.scores.relax_coverage` does for the first (the caller relaxes
+    ``coverage`` itself). The result carries the last pass's rounds and timings; ``timings``
+    ``"passes"`` holds every pass's total. ``kwargs`` go to :func:`select_views`.
+
+    Why more than the paper's single cover: the joint warp (Stage III c) aligns the views to
+    one another, not to the geometry, so the drift left after it is the mean drift of the
+    views that see a point; where one selected view sees a face its drift stays whole.
+    """
+
+    try:
+        r = int(redundancy)
+    except (TypeError, ValueError):
+        raise InputError(f"select_views_redundant: redundancy must be an integer >= 1, got {redundancy!r}") from None
+    if r < 1 or r != redundancy:
+        raise InputError(f"select_views_redundant: redundancy must be an integer >= 1, got {redundancy!r}")
+    res = select_views(scores, consistency, coverage, fixed=fixed, **kwargs)
+    passes = [res.timings["total"]]
+    C = np.asarray(coverage, dtype=bool)
+    for k in range(2, r + 1):
+        Ck = recover_coverage(C, res.indices, k)
+        if slack > 0 and Ck.any():
+            w = np.ones(C.shape[0]) if face_weight is None else face_weight
+            Ck = relax_coverage(Ck, w, slack)
+        if not Ck.any():
+            break
+        res = select_views(scores, consistency, Ck, fixed=res.indices, **kwargs)
+        passes.append(res.timings["total"])
+    res.timings["passes"] = tuple(passes)
+    res.timings["total"] = float(sum(passes))
+    return res
 
 
 # --------------------------------------------------------------------------------------------

@@ -198,6 +198,26 @@ def test_overlapping_pairs_match_overlap_fractions(scene):
         overlapping_pairs(mesh, gb, cams, [0, 1], min_fraction=1.5)
 
 
+def test_max_neighbours_keeps_each_views_largest_overlaps(scene):
+    from consistentex.align.pairs import pair_overlaps
+
+    mesh, cams, gb, _ = scene
+    views = list(range(gb.n_views))
+    every, area = pair_overlaps(mesh, gb, cams, views, min_fraction=0.0)
+    for k in (1, 2, 3):
+        got = overlapping_pairs(mesh, gb, cams, views, min_fraction=0.0, max_neighbours=k)
+        # reference: per view, rank its pairs by area by hand; a pair stays if either view keeps it
+        want = set()
+        for v in views:
+            mine = sorted((p for p in every if v in p), key=lambda p: -area[every.index(p)])
+            want |= set(mine[:k])
+        assert set(got) == want and got == sorted(got)
+        assert all(sum(v in p for p in got) >= min(k, sum(v in p for p in every)) for v in views)
+    assert overlapping_pairs(mesh, gb, cams, views, min_fraction=0.0, max_neighbours=10 ** 3) == every
+    with pytest.raises(InputError, match="max_neighbours"):
+        overlapping_pairs(mesh, gb, cams, views, max_neighbours=0)
+
+
 def test_overlap_fractions_on_a_pixel_grid_estimate_the_full_ones(scene):
     mesh, cams, gb, _ = scene
     full = overlap_fractions(mesh, gb, cams)

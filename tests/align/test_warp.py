@@ -221,6 +221,31 @@ def test_focus_narrows_the_terms(triple):
     assert 0 < part.n_terms < full.n_terms and part.pairs == [(1, 0)]
 
 
+def test_prior_keeps_the_alignment_away_from_the_focus(triple):
+    """warp.warm_start: iteration t >= 1 sees flows only in the focus; from the identity, the
+    rest of a view relaxes back to its drifted place, from the prior it keeps the alignment."""
+    mesh, g, cs, _, drift, flows, solid = triple
+    cfg = WarpConfig(confidence="none")
+    first = align_views(mesh, g, cs, solid, flows=flows, config=cfg)
+    focus = {(a, b): np.zeros((96, 96), bool) for a in range(3) for b in range(3) if a != b}
+    for key in focus:
+        focus[key][:, 40:56] = True  # a vertical band: the "cut"
+    cold = align_views(mesh, g, cs, solid, flows=flows, focus=focus, config=cfg)
+    warm = align_views(mesh, g, cs, solid, flows=flows, focus=focus, config=cfg, prior=first.controls)
+    away = g.mask[1].copy()
+    away[:, 30:66] = False  # far from the band (the lattice spacing is ~2.5 px)
+    dist = lambda r: np.hypot(*(r.displacement[1] - first.displacement[1])[away].T).mean()  # noqa: E731
+    moved = np.hypot(*first.displacement[1][away].T).mean()
+    assert moved > 0.3
+    assert dist(warm) < 0.15 * moved < dist(cold), (dist(warm), dist(cold), moved)
+    # views without terms stay exactly at the prior, and a bad prior is one line
+    none = {k: np.zeros((96, 96), bool) for k in focus}
+    idle = align_views(mesh, g, cs, solid, flows=flows, focus=none, config=cfg, prior=first.controls)
+    assert np.array_equal(idle.controls, first.controls)
+    with pytest.raises(InputError, match="prior controls"):
+        align_views(mesh, g, cs, solid, flows=flows, config=cfg, prior=first.controls[:2])
+
+
 def test_map_fn_and_determinism(triple):
     mesh, g, cs, images, _, flows, _ = triple
     cfg = WarpConfig(gn_iterations=2)

@@ -15,7 +15,9 @@ from consistentex.select.scores import consistency_matrix, coverage_matrix, imag
 from consistentex.select.sdp import (
     brute_force_select,
     greedy_select,
+    recover_coverage,
     select_views,
+    select_views_redundant,
     selection_objective,
 )
 
@@ -232,3 +234,64 @@ def test_max_rounds(instances):
     assert len(full.indices) > 1  # one round per selected view without batching
     with pytest.raises(SolverError, match="coverage not reached after max_rounds = 1"):
         select_views(s, S, C, 1.0, batch_integral=False, max_rounds=1)
+
+
+# --------------------------------------------------------------------------------------------
+# redundant covers (SelectConfig.redundancy)
+
+
+def test_recover_coverage_rows_against_a_direct_count():
+    rng = np.random.default_rng(3)
+    C = rng.random((300, 9)) < 0.35
+    chosen = [1, 4, 7]
+    for k in (2, 3):
+        R = recover_coverage(C, chosen, k)
+        for f in range(C.shape[0]):
+            have = sum(C[f, i] for i in chosen)
+            want = [bool(C[f, i] and i not in chosen and have < k) for i in range(9)]
+            assert R[f].tolist() == want
+
+
+@pytest.mark.parametrize("r", [2, 3])
+def test_redundant_cover_reaches_r_fold_coverage_and_keeps_the_first_cover(instances, r):
+    for s, S, C in instances:
+        one = select_views(s, S, C, LAM_DEFAULT)
+        res = select_views_redundant(s, S, C, r, lam=LAM_DEFAULT)
+        assert res.indices[: len(one.indices)] == one.indices  # earlier passes are never undone
+        cnt = C[:, list(res.indices)].sum(axis=1)
+        need = np.minimum(r, C.sum(axis=1))  # "where its candidates allow"
+        assert (cnt >= need).all()
+        # and no more views than needed: every view added after the first cover is the only
+        # way some face reaches its count without it
+        for i in res.indices[len(one.indices):]:
+            rest = [j for j in res.indices if j != i]
+            assert (C[:, rest].sum(axis=1) < need).any(), i
+
+
+def test_each_redundant_pass_is_near_the_integer_optimum_of_its_own_problem(instances):
+    """Pass 2 is the paper's program with the first cover fixed: the same brute-force check as
+    the first pass (within the SDP's usual gap)."""
+    gaps = []
+    for s, S, C in instances:
+        one = select_views(s, S, C, LAM_DEFAULT)
+        C2 = recover_coverage(C, one.indices, 2)
+        if not C2.any():
+            continue
+        two = select_views_redundant(s, S, C, 2, lam=LAM_DEFAULT)
+        opt = brute_force_select(s, S, C2, LAM_DEFAULT, fixed=one.indices)
+        assert two.objective >= opt.objective - 1e-6
+        gaps.append(two.objective / opt.objective - 1)
+    assert len(gaps) >= 10
+    assert np.mean(gaps) < 0.05 and max(gaps) < 0.2, gaps
+
+
+def test_redundancy_one_is_the_paper_and_slack_exempts_thin_faces(instances):
+    s, S, C = instances[0]
+    assert select_views_redundant(s, S, C, 1).indices == select_views(s, S, C).indices
+    exact = select_views_redundant(s, S, C, 3)
+    loose = select_views_redundant(s, S, C, 3, slack=0.2, face_weight=np.ones(C.shape[0]))
+    assert set(select_views(s, S, C).indices) <= set(loose.indices)
+    assert len(loose.indices) <= len(exact.indices)
+    for bad in (0, 1.5, "2"):
+        with pytest.raises(InputError, match="redundancy"):
+            select_views_redundant(s, S, C, bad)
