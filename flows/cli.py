@@ -468,7 +468,10 @@ def sweep(
 
 #: What the demo changes from the defaults: 256 x 256 views keep the paper's method (the default
 #: method) within about 2 minutes on 2 cores.
-DEMO_SETTINGS = ["rig.width=256", "rig.height=256"]
+# Each view is aligned with its 4 largest overlaps (align.max_neighbours; the default 8): the
+# demo selects 21 of its 26 candidates, and on 2 cores without a kept Prefect server it took 138 s
+# with 8, 120 s with 6 and 106 s with 4, its PSNR within 0.02 dB.
+DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4"]
 
 
 @app.command()

@@ -239,10 +239,10 @@ class AlignConfig(BaseModel):
         8, ge=1, le=64,
         description="Align a pair only when it is among this many largest overlaps of one of its views "
                     "(overlapping_pairs); None: every pair above min_overlap. With the selection's redundant cover "
-                    "(selection.redundancy) 20-26 views are selected and their overlapping pairs number ~120 "
-                    "(spot, all 26 views at 256 px, all perturbations, seed 0: held-out PSNR 26.96 dB with every "
-                    "pair, 26.88 with 8 neighbours at 0.45x the Stages II-IV time, 26.76 with 6; bell pepper, 21 "
-                    "views: 31.77 with every pair and with 6).")
+                    "(selection.redundancy) 20-26 views are selected and their overlapping pairs number up to ~250 "
+                    "(spot, all 26 views at 256 px, all perturbations, seed 0: held-out PSNR 26.96 dB with all 243 "
+                    "pairs, 26.88 with 8 neighbours (119 pairs), 26.76 with 6; bell pepper, 21 views: 31.77 with "
+                    "every pair and with 6).")
     erode_px: int = Field(ERODE_PX, ge=0, le=64, description="Band, pixels, along both silhouettes left out of the flow masks.")
 
     def stage_dict(self) -> dict:

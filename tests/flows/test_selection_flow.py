@@ -17,9 +17,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.gl]
 
 # 256 px: at 160 px the same seed left out only 2 of the 6 corrupted views (fewer, blurrier
 # samples per vertex); see the report of the change.
+# selection.redundancy = 1: the paper's single cover, whose job is to leave views out (the default
+# triple cover keeps all 26 candidates of spot; benchmarks/results/ablation_redundant.json).
 def _run(out: Path, select: bool, method: str = "mvs") -> dict:
     cfg = {"select": select, "seed": 0, "method": method, "rig": {"width": 256, "height": 256},
-           "bake": {"size": 512}, "eval": {"held_out_views": 4}}
+           "bake": {"size": 512}, "eval": {"held_out_views": 4}, "selection": {"redundancy": 1}}
     return texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
                         texture=str(mesh_path("spot", "spot_texture.png")), config=cfg)
 
