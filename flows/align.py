@@ -67,7 +67,7 @@ def needs_server(ctx_config, address: str | None = None, n_workers: int | None =
 @flow(name="pairwise-flows", validate_parameters=False)
 def pairwise_flows(store_path: str, t: int = 0, address: str | None = None, n_workers: int | None = None,
                    progress: bool = False, picture: bool = False) -> str:
-    """f_ij / f_ji of every overlapping pair of selected views -> ``iter/<t>/flow/``.
+    """f_ij / f_ji of the overlapping pairs of selected views (each view with its ``align.max_neighbours`` largest overlaps) -> ``iter/<t>/flow/``.
 
     The pairs run on Dask: an existing cluster at ``address``, or a local cluster of
     ``n_workers`` one-thread processes (both default to the run's ``runtime`` config:

@@ -371,7 +371,7 @@ def flows(
     wait: bool = typer.Option(False, "--wait", help="When another run holds RUN_DIR, wait for it instead of exiting."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Stage III b: SIFT Flow f_ij / f_ji of every overlapping pair of the run's selected views,
+    """Stage III b: SIFT Flow f_ij / f_ji of the overlapping pairs of the run's selected views (align.max_neighbours),
     one Prefect task per pair on Dask, into RUN_DIR/run.zarr; a picture in RUN_DIR/flows_iter<t>.png."""
     from consistentex.tasks.store import run_lock
 

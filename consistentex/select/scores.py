@@ -742,6 +742,12 @@ def selection_inputs(
                            normalize=cfg.consistency_normalize)
     C = coverage_matrix(face_area_px, face_cos, cfg.min_area_px, cfg.min_cos, cfg.coverage_rel_area)
     if cfg.coverage_slack > 0:
-        a = np.nan_to_num(np.asarray(face_area_px, dtype=np.float64), nan=0.0)
-        C = relax_coverage(C, a.max(axis=1) if a.shape[1] else np.zeros(a.shape[0]), cfg.coverage_slack)
+        C = relax_coverage(C, best_view_area(face_area_px), cfg.coverage_slack)
     return s, S, C
+
+
+def best_view_area(face_area_px: np.ndarray) -> np.ndarray:
+    """(F,) float64: each face's largest projected area in pixels over the views (0 where no view
+    sees it), the face weight of the coverage slack."""
+    a = np.nan_to_num(np.asarray(face_area_px, dtype=np.float64), nan=0.0)
+    return a.max(axis=1) if a.ndim == 2 and a.shape[1] else np.zeros(a.shape[0])

@@ -12,7 +12,7 @@ from ..correspond import face_visibility, vertex_observations
 from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers
-from .scores import SelectConfig, selection_inputs
+from .scores import SelectConfig, best_view_area, selection_inputs
 from ..tolerances import DEPTH_EDGE
 from .sdp import SelectionResult, select_views_redundant
 
@@ -86,10 +86,8 @@ def select_candidates(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], ima
     t.append(time.perf_counter())
     s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
     t.append(time.perf_counter())
-    a = np.nan_to_num(np.asarray(fv.area_px, dtype=np.float64), nan=0.0)
-    weight = a.max(axis=1) if a.shape[1] else np.zeros(a.shape[0])
-    res = select_views_redundant(s, S, C, cfg.redundancy, face_weight=weight, slack=cfg.coverage_slack,
-                                 **cfg.sdp_kwargs())
+    res = select_views_redundant(s, S, C, cfg.redundancy, face_weight=best_view_area(fv.area_px),
+                                 slack=cfg.coverage_slack, **cfg.sdp_kwargs())
     t.append(time.perf_counter())
     seconds = {"vertex_observations": t[1] - t[0], "face_visibility": t[2] - t[1], "reliable_samples": t[3] - t[2],
                "observations": t[3] - t[0], "scores": t[4] - t[3], "sdp": t[5] - t[4], "total": t[5] - t[0]}
