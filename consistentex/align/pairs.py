@@ -111,6 +111,8 @@ def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, 
     Flows cost, roughly (mug, 16 pairs: correlation 0.79 with their seconds)."""
     if not 0.0 <= min_fraction <= 1.0:
         raise InputError(f"min_fraction must be in [0, 1], got {min_fraction}")
+    if max_neighbours is not None and int(max_neighbours) < 1:
+        raise InputError(f"max_neighbours must be None or >= 1, got {max_neighbours}")
     idx = np.arange(gb.n_views) if views_idx is None else np.unique(np.asarray(views_idx, dtype=np.int64).reshape(-1))
     if idx.size and (idx.min() < 0 or idx.max() >= gb.n_views or gb.n_views != len(cams)):
         raise InputError(f"views_idx must index the {gb.n_views} views (and {len(cams)} cameras), got {idx.tolist()}")
@@ -127,8 +129,6 @@ def pair_overlaps(mesh: Mesh, gb: GBuffers, cams: list[Camera], views_idx=None, 
     area = np.asarray(area, dtype=np.float64)
     if max_neighbours is not None and out:
         k = int(max_neighbours)
-        if k < 1:
-            raise InputError(f"max_neighbours must be None or >= 1, got {max_neighbours}")
         keep = np.zeros(len(out), dtype=bool)
         for v in {x for p in out for x in p}:
             mine = np.array([q for q, p in enumerate(out) if v in p])

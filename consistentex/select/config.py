@@ -198,8 +198,9 @@ class SelectConfig(BaseModel):
         "than k selected views cover and only their other candidates (coverage_slack applies "
         "again). The joint warp aligns the views to one another, not to the geometry, so what "
         "remains of the drift is the mean drift of the views that see a point: where one "
-        "selected view sees a face, its drift stays whole (measured in "
-        "benchmarks/bench_ablation.py --name redundancy).",
+        "selected view sees a face, its drift stays whole (192 px, all perturbations, seed 0: mean "
+        "held-out PSNR over spot, mug, duck and bell pepper 29.22 dB against 27.73 with the "
+        "single cover; benchmarks/results/ablation_redundant.json).",
     )
 
     def sdp_kwargs(self) -> dict:

@@ -466,7 +466,6 @@ def select_views_redundant(
     one another, not to the geometry, so the drift left after it is the mean drift of the
     views that see a point; where one selected view sees a face its drift stays whole.
     """
-
     try:
         r = int(redundancy)
     except (TypeError, ValueError):
