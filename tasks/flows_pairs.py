@@ -21,7 +21,7 @@ import time
 import numpy as np
 from prefect import task
 
-from consistentex.align.pairs import pair_flow, pair_overlaps, warped_into
+from consistentex.align.pairs import flow_reduction, pair_flow, pair_overlaps, warped_into
 from consistentex.errors import StoreError
 from consistentex.fileio import atomic_write, png_bytes
 
@@ -194,7 +194,7 @@ def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     focus_i, focus_j = _focus(ctx, t, i, j)
     acfg = ctx.config.align
     pf = pair_flow(ctx.mesh, gb, cams, images, 0, 1, focus_i=focus_i, focus_j=focus_j, config=acfg.sift_flow,
-                   erode_px=acfg.erode_px)
+                   erode_px=acfg.erode_px, reduce=flow_reduction(*gb.mask.shape[1:], acfg.flow_max_side))
     g = s.root[stage]
     # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
     g["f_ij"][p] = pf.f_ij

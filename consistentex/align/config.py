@@ -21,7 +21,7 @@ class SiftFlowConfig(BaseModel):
     are the released code's; the descriptor floors, illumination normalization, iteration
     schedule and final refinement are this module's (see module doc). The released code's
     behaviour: ``noise_floor=0, illumination_sigma=0, iteration_schedule="original",
-    n_iterations=30, n_top_iterations=60, fill_smoothness=0``."""
+    n_iterations=30, n_top_iterations=60, fill_smoothness=0, bp_finest_level=0``."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -72,6 +72,14 @@ class SiftFlowConfig(BaseModel):
         "coarse_heavy",
         description="BP iterations of the non-top levels: 'coarse_heavy' = min(n_top_iterations, n_iterations * 2**level) (cheap coarse levels converge, the warm-started finest level only polishes); 'original' = linspace(n_iterations, 0.6 n_iterations).",
     )
+    bp_finest_level: int = Field(
+        1, ge=0, le=7,
+        description="Finest pyramid level the belief propagation runs on (0: full resolution, the original). Above "
+                    "0 the integer flow of that level is interpolated to full resolution and only the sub-pixel "
+                    "refinement (and fill) runs there. 1: 1.5x faster at 512 px (1.05 against 1.58 s a pair "
+                    "direction, one core) with the same accuracy on known smooth warps (EPE within 0.01 px or "
+                    "better, 256 and 512 px) and end to end (spot 512 px, all perturbations: 30.05 against 30.02 "
+                    "dB); 2 loses 0.1-0.4 px.")
     subpixel: bool = Field(True, description="Refine the integer flow to sub-pixel precision (not in the original).")
     subpixel_iterations: int = Field(2, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
     subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
@@ -244,6 +252,13 @@ class AlignConfig(BaseModel):
                     "pairs, 26.88 with 8 neighbours (119 pairs), 26.76 with 6; bell pepper, 21 views: 31.77 with "
                     "every pair and with 6).")
     erode_px: int = Field(ERODE_PX, ge=0, le=64, description="Band, pixels, along both silhouettes left out of the flow masks.")
+    flow_max_side: int | None = Field(
+        None, ge=32, le=8192,
+        description="A speed knob for large views: SIFT Flow runs on the views reduced by the smallest power of two "
+                    "that brings their longer side to at most this many pixels (pairs.flow_reduction, "
+                    "pairs.reduced_sift_flow), the flows interpolated back to full size. None: full resolution. "
+                    "Spot at 512 px, all perturbations, seed 0, 256: flow stage 76 -> 45 s wall (2 workers) but "
+                    "30.02 -> 29.72 dB, the sub-pixel precision being the reduced grid's; hence off.")
 
     def stage_dict(self) -> dict:
         """What the flows depend on."""

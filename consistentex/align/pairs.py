@@ -44,7 +44,8 @@ from consistentex.mesh import Mesh
 from consistentex.render import GBuffers, subset_gbuffers
 from consistentex.tolerances import ERODE_PX
 
-__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers", "flow_window"]
+__all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers", "flow_window",
+           "flow_reduction", "reduced_sift_flow"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -288,18 +289,56 @@ def warped_into(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray
     return warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
 
 
-def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px) -> tuple[np.ndarray, np.ndarray]:
+def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px, reduce) -> tuple[np.ndarray, np.ndarray]:
     coords, overlap = correspondence(mesh, gb, cams, a, b)
     m = pair_mask(overlap, coords, gb.mask[a], gb.mask[b], focus, erode_px)
     H, W = m.shape
     if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
         return np.zeros((H, W, 2), np.float32), m
     warped = warped_into(mesh, gb, cams, images, a, b, coords, overlap)
-    y0, y1, x0, x1 = flow_window(m)
+    y0, y1, x0, x1 = flow_window(m, FLOW_MARGIN_PX * reduce)
     flow = np.zeros((H, W, 2), np.float32)
-    flow[y0:y1, x0:x1] = sift_flow(images[a][y0:y1, x0:x1], warped[y0:y1, x0:x1], mask=m[y0:y1, x0:x1],
-                                   config=config)
+    flow[y0:y1, x0:x1] = reduced_sift_flow(images[a][y0:y1, x0:x1], warped[y0:y1, x0:x1], m[y0:y1, x0:x1],
+                                           config, reduce)
     return flow, m
+
+
+def flow_reduction(height: int, width: int, max_side: int | None) -> int:
+    """The power of two by which views of ``height x width`` are reduced before SIFT Flow so that
+    their longer side is at most ``max_side`` (1: none; ``max_side`` None: never reduce)."""
+    r = 1
+    if max_side is not None:
+        while max(height, width) > int(max_side) * r:
+            r *= 2
+    return r
+
+
+def reduced_sift_flow(source: np.ndarray, target: np.ndarray, mask: np.ndarray,
+                      config: SiftFlowConfig | None, reduce: int) -> np.ndarray:
+    """``sift_flow(source, target, mask)`` computed on both images reduced ``reduce`` times
+    (area averaging), the flow brought back to full size (bilinear, vectors times ``reduce``,
+    pixel centres kept in place) and set to 0 outside ``mask``. ``reduce = 1`` is plain
+    ``sift_flow``. A mask too thin to survive the reduction gives the zero flow."""
+    if reduce <= 1:
+        return sift_flow(source, target, mask=mask, config=config)
+    h, w = mask.shape
+    size = (max(1, -(-w // reduce)), max(1, -(-h // reduce)))  # cv2 sizes are (width, height)
+    small = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (source, target)]
+    m_small = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) >= 0.5
+    if not m_small.any():
+        return np.zeros((h, w, 2), np.float32)
+    f = sift_flow(small[0], small[1], mask=m_small, config=config)
+    # outside its mask the reduced flow is 0: extend the inside outwards before interpolating,
+    # so that the full-size flow along the mask's border is not pulled towards 0
+    idx = ndimage.distance_transform_edt(~m_small, return_distances=False, return_indices=True)
+    f = f[idx[0], idx[1]]
+    # full-size pixel x sits at reduced coordinate (x + 0.5) / reduce - 0.5
+    ys = (np.arange(h, dtype=np.float32) + 0.5) / reduce - 0.5
+    xs = (np.arange(w, dtype=np.float32) + 0.5) / reduce - 0.5
+    mx, my = np.meshgrid(xs, ys)
+    up = cv2.remap(f, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) * float(reduce)
+    up[~mask] = 0.0
+    return up.astype(np.float32)
 
 
 #: Pixels of context kept around a flow mask's bounding box: the descriptor support (4 cells of
@@ -323,7 +362,7 @@ def flow_window(mask: np.ndarray, margin: int = FLOW_MARGIN_PX) -> tuple[int, in
 
 def pair_flow(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int,
               focus_i: np.ndarray | None = None, focus_j: np.ndarray | None = None,
-              config: SiftFlowConfig | None = None, erode_px: int = ERODE_PX) -> PairFlow:
+              config: SiftFlowConfig | None = None, erode_px: int = ERODE_PX, reduce: int = 1) -> PairFlow:
     """Residual dense alignments f_ij and f_ji of views ``i`` and ``j`` (see the module doc).
 
     Parameters
@@ -337,6 +376,9 @@ def pair_flow(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, 
         the whole overlap (the first alternation, O_ij = I_ij).
     config : SiftFlowConfig or None (the released code's defaults).
     erode_px : band, pixels, along both silhouettes left out of the masks.
+    reduce : int >= 1
+        SIFT Flow runs on the (warped) images reduced this many times (:func:`reduced_sift_flow`,
+        :func:`flow_reduction` of ``AlignConfig.flow_max_side``); the flows and masks keep full size.
 
     Returns
     -------
@@ -347,7 +389,9 @@ def pair_flow(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, 
     images = _check(gb, cams, images, i, j, focus_i, focus_j)
     if erode_px < 0:
         raise InputError(f"erode_px must be >= 0, got {erode_px}")
+    if int(reduce) != reduce or reduce < 1:
+        raise InputError(f"reduce must be an integer >= 1, got {reduce}")
     t0 = time.perf_counter()
-    f_ij, m_i = _one_way(mesh, gb, cams, images, int(i), int(j), focus_i, config, erode_px)
-    f_ji, m_j = _one_way(mesh, gb, cams, images, int(j), int(i), focus_j, config, erode_px)
+    f_ij, m_i = _one_way(mesh, gb, cams, images, int(i), int(j), focus_i, config, erode_px, int(reduce))
+    f_ji, m_j = _one_way(mesh, gb, cams, images, int(j), int(i), focus_j, config, erode_px, int(reduce))
     return PairFlow(f_ij, f_ji, m_i, m_j, time.perf_counter() - t0)

@@ -52,6 +52,9 @@ What differs (measured in ``benchmarks/bench_sift_flow.py``, see its JSON):
   not implemented; both dual messages are initialized from the data term before the first sweep;
 - the final labels are the joint argmin of the (u, v) pair belief at each pixel (the released
   code takes the argmin of each plane's belief separately);
+- ``bp_finest_level = 1``: BP stops at half resolution; its flow, interpolated to full
+  resolution, starts the sub-pixel refinement there (the finest level's BP is most of the cost;
+  same accuracy on known warps, see the config field);
 - a sub-pixel refinement (not in the original): Gauss-Newton on the descriptor images around the
   integer solution, normal equations pooled over a small window, at most ``subpixel_max_shift``
   away from the integer flow.
@@ -783,7 +786,8 @@ def sift_flow(
         iters = [min(cfg.n_top_iterations, cfg.n_iterations * 2**lv) for lv in range(n)]
 
     flow = None
-    for level in range(n - 1, -1, -1):
+    finest = min(cfg.bp_finest_level, n - 1)
+    for level in range(n - 1, finest - 1, -1):
         a, b, m = pyr[level]
         H, W = a.shape[:2]
         if flow is None:
@@ -796,6 +800,10 @@ def sift_flow(
             cv = np.ascontiguousarray(up[:, :, 1])
             r, n_iter = cfg.wsize, int(iters[level])
         flow = _solve_level(a, b, m, cu, cv, r, cfg.eta * 2.0**level, cfg, n_iter)
+    if finest > 0:  # BP stopped above full resolution: interpolate its flow there (cv2 pixel centres)
+        H0, W0 = mask.shape
+        coarse = _fill_outside(flow, pyr[finest][2]).astype(np.float32)
+        flow = cv2.resize(coarse, (W0, H0), interpolation=cv2.INTER_LINEAR) * np.float32(2**finest)
 
     if cfg.subpixel and cfg.subpixel_iterations > 0:
         flow = _refine_subpixel(s1, s2, flow, mask, cfg)

@@ -102,8 +102,9 @@ class WarpResult:
     displacement : (n, H, W, 2) float32, ``D_i(p) - p`` as ``(dx, dy)``, pixels.
     controls : (n, 2, L, L) float64, control positions ``c_i`` (pixels, ``[x|y, row, column]``).
     residual_before, residual_after : float
-        Mean ``|r_ij(p)|`` (px, unweighted) over every mask pixel of every ordered pair where the
-        composition is valid at the identity and at the solution; before = identity (= mean |f|).
+        Mean ``|r_ij(p)|`` (px, unweighted) over the samples of the data term (the mask pixels on
+        the ``stride`` grid) of every ordered pair where the composition is valid at the
+        identity and at the solution; before = identity (= mean |f| there).
     residual_weighted_before, residual_weighted_after : float
         The same, confidence-weighted mean.
     objective : list of float
@@ -142,23 +143,40 @@ def _bilinear(field_: np.ndarray, xy: np.ndarray, cell_ok: np.ndarray | None = N
 
     Returns ``value (N, C)``, ``d/dx (N, C)``, ``d/dy (N, C)`` (float64) and ``ok (N,) bool``: xy
     inside ``[0, W-1] x [0, H-1]`` and (when given) ``cell_ok (H-1, W-1)`` true at its cell.
+    Points outside the image take the values of the nearest border cell (``ok`` False).
     """
-    H, W = field_.shape[:2]
-    x, y = xy[:, 0], xy[:, 1]
-    ok = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
-    x0 = np.clip(np.floor(x), 0, W - 2).astype(np.int64)
-    y0 = np.clip(np.floor(y), 0, H - 2).astype(np.int64)
-    if cell_ok is not None:
-        ok &= cell_ok[y0, x0]
-    fx = (x - x0)[:, None]
-    fy = (y - y0)[:, None]
-    a = field_[y0, x0].astype(np.float64)
-    b = field_[y0, x0 + 1].astype(np.float64)
-    c = field_[y0 + 1, x0].astype(np.float64)
-    d = field_[y0 + 1, x0 + 1].astype(np.float64)
-    val = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-    ddx = (b - a) * (1 - fy) + (d - c) * fy
-    ddy = (c - a) * (1 - fx) + (d - b) * fx
+    xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    has_cells = cell_ok is not None
+    cells = np.ascontiguousarray(cell_ok) if has_cells else np.ones((1, 1), dtype=bool)
+    return _bilinear_kernel(np.ascontiguousarray(field_), xy, cells, has_cells)
+
+
+@njit(cache=True)
+def _bilinear_kernel(field_, xy, cells, has_cells):  # pragma: no cover (numba)
+    H, W, C = field_.shape
+    N = xy.shape[0]
+    val = np.empty((N, C))
+    ddx = np.empty((N, C))
+    ddy = np.empty((N, C))
+    ok = np.empty(N, dtype=np.bool_)
+    for n in range(N):
+        x, y = xy[n, 0], xy[n, 1]
+        inside = (x >= 0) and (x <= W - 1) and (y >= 0) and (y <= H - 1)
+        x0 = int(min(max(np.floor(x), 0.0), W - 2.0))
+        y0 = int(min(max(np.floor(y), 0.0), H - 2.0))
+        if has_cells:
+            inside = inside and cells[y0, x0]
+        ok[n] = inside
+        fx = x - x0
+        fy = y - y0
+        for c in range(C):
+            a = np.float64(field_[y0, x0, c])
+            b = np.float64(field_[y0, x0 + 1, c])
+            cc = np.float64(field_[y0 + 1, x0, c])
+            d = np.float64(field_[y0 + 1, x0 + 1, c])
+            val[n, c] = (a * (1 - fx) + b * fx) * (1 - fy) + (cc * (1 - fx) + d * fx) * fy
+            ddx[n, c] = (b - a) * (1 - fy) + (d - cc) * fy
+            ddy[n, c] = (cc - a) * (1 - fx) + (d - b) * fx
     return val, ddx, ddy, ok
 
 
@@ -334,13 +352,6 @@ def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern) -> PairTerms:
     pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern and len(p) else None
     return PairTerms(int(i), int(j), p, base_p, A, q, base_q, B, f, w,
                      np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2], gq, pattern)
-
-
-def _subsample(t: PairTerms, lattice: Lattice, stride: int, scale: float) -> PairTerms:
-    """The terms of ``t`` (stride 1, scale 1) on the ``stride`` grid, weights times ``scale``."""
-    pi = t.p.astype(np.int64)
-    k = (pi[:, 0] % stride == 0) & (pi[:, 1] % stride == 0)
-    return _terms(t.i, t.j, lattice, t.p[k], t.q[k], t.f[k], t.w[k] * float(scale), t.gq[k], (t.field, None, t.cell_ok), True)
 
 
 def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
@@ -879,7 +890,6 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
         structure = {v: texture_strength(images[v], masks[v], config.texture_sigma_px) for v in used}
 
     terms_by_view: dict[int, list] = {}
-    full_terms: list = []  # stride-1 terms for the residual statistics
     for (i, j) in sorted(flows):
         pf = flows[(i, j)]
         for a, b, f_ab, f_ba, m_a, m_b in ((i, j, pf.f_ij, pf.f_ji, pf.mask_i, pf.mask_j),
@@ -897,10 +907,8 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
                     return np.ones(len(p))
                 return flow_confidence(p, f_ab, f_ba, m_b, c_ab, c_ba, structure.get(a), config)
 
-            full = prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, 1.0, 1,
-                                      config.max_cell_jump_px, with_pattern=False)
-            full_terms.append(full)
-            t = _subsample(full, lattice, stride, scale)
+            t = prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, scale, stride,
+                                   config.max_cell_jump_px)
             if t.n:
                 terms_by_view.setdefault(a, []).append(t)
     view_ids = sorted(terms_by_view)
@@ -916,10 +924,13 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
                 "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0, "solver": {}}
 
     c0 = np.broadcast_to(identity_controls(lattice), controls.shape).copy()
-    before = warp_residual(full_terms, np.zeros_like(c0), config.L)
-    after = warp_residual(full_terms, controls - c0, config.L, [ok for _, ok in before])
+    # the residual statistics on the solve's own samples (the stride grid of the masks): the
+    # mean of a smooth field over a regular subgrid, at 1/stride^2 of the cost of every pixel
+    all_terms = [t for ts in view_terms for t in ts]
+    before = warp_residual(all_terms, np.zeros_like(c0), config.L)
+    after = warp_residual(all_terms, controls - c0, config.L, [ok for _, ok in before])
     before = [(r, ok_a) for (r, _), (_, ok_a) in zip(before, after)]
-    ws = [t.w for t in full_terms]
+    ws = [t.w for t in all_terms]
     rb, rwb = _mean_stats(before, ws)
     ra, rwa = _mean_stats(after, ws)
 

@@ -118,8 +118,10 @@ def test_subpixel_refinement_lowers_epe():
     target = _photo("astronaut")
     gt = smooth_flow_field(N, N, 3, 7) + np.array([0.45, -0.35], dtype=np.float32)
     source, valid = warp_with_flow(target, gt)
-    integer = sift_flow(source, target, config=SiftFlowConfig(subpixel=False))
-    refined = sift_flow(source, target)
+    # the refinement of the full pyramid's integer flow (bp_finest_level = 0; above 0 the flow it
+    # starts from is already interpolated, not integer)
+    integer = sift_flow(source, target, config=SiftFlowConfig(subpixel=False, bp_finest_level=0))
+    refined = sift_flow(source, target, config=SiftFlowConfig(bp_finest_level=0))
     assert np.all(integer == np.round(integer))
     e_int, e_ref = _epe(integer, gt, valid), _epe(refined, gt, valid)
     assert e_ref < 0.75 * e_int, (e_int, e_ref)
@@ -429,3 +431,83 @@ def test_config_defaults_frozen_documented():
         cfg.alpha = 3.0  # frozen
     for name, field in SiftFlowConfig.model_fields.items():
         assert field.description, name
+
+
+# ---------------------------------------------------------------------------------------------
+# flows on reduced images (AlignConfig.flow_max_side)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_flow_reduction_is_the_smallest_power_of_two_that_fits():
+    from consistentex.align.pairs import flow_reduction
+
+    assert flow_reduction(256, 256, 256) == 1
+    assert flow_reduction(257, 100, 256) == 2
+    assert flow_reduction(512, 512, 256) == 2
+    assert flow_reduction(384, 640, 256) == 4
+    assert flow_reduction(1024, 1024, 256) == 4
+    assert flow_reduction(4096, 4096, None) == 1
+
+
+@pytest.mark.parametrize("name,amp,seed,appearance", [("astronaut", 6, 0, False), ("coffee", 8, 1, False),
+                                                       ("astronaut", 6, 2, True), ("spot", 6, 3, False)])
+def test_reduced_flow_recovers_a_known_warp_as_well_as_full_resolution(name, amp, seed, appearance):
+    """At 256 px, the flow of the images reduced twice, brought back to full size, recovers the
+    known warp up to the sub-pixel precision of the reduced grid, and is exactly 0 outside the
+    mask (measured: astronaut 0.23 against 0.15 px at full size, coffee 0.81 against 0.38)."""
+    from consistentex.align.pairs import reduced_sift_flow
+
+    n = 256
+    target = _photo(name, n)
+    gt = smooth_flow_field(n, n, amp, seed)
+    source, valid = warp_with_flow(target, gt)
+    if appearance:
+        target = _appearance_change(target, seed)
+    mask = np.zeros((n, n), bool)
+    mask[20:236, 30:226] = True
+    if name == "spot":
+        valid &= _informative(source)
+    valid &= mask
+    full = reduced_sift_flow(source, target, mask, None, 1)
+    np.testing.assert_array_equal(full, sift_flow(source, target, mask=mask))
+    half = reduced_sift_flow(source, target, mask, None, 2)
+    assert half.shape == (n, n, 2) and half.dtype == np.float32 and np.isfinite(half).all()
+    assert not half[~mask].any()
+    e_full, e_half, e_zero = _epe(full, gt, valid), _epe(half, gt, valid), _epe(np.zeros_like(gt), gt, valid)
+    print(f"{name} EPE full {e_full:.3f} half {e_half:.3f} zero flow {e_zero:.3f}")
+    assert e_half < 0.3 * e_zero
+    # sub-pixel precision is that of the reduced grid: within half a reduced pixel's quarter...
+    # i.e. reduce / 4 = 0.5 px of the full-resolution flow
+    assert e_half < e_full + 0.5, (e_half, e_full)
+
+
+def test_reduced_flow_of_a_mask_too_thin_to_survive_is_zero():
+    from consistentex.align.pairs import reduced_sift_flow
+
+    img = _photo("astronaut", 64)
+    mask = np.zeros((64, 64), bool)
+    mask[10:50, 20] = True  # one pixel wide: covers 1/4 of every 4 x 4 block it crosses
+    out = reduced_sift_flow(img, np.roll(img, 1, axis=1), mask, None, 4)
+    assert out.shape == (64, 64, 2) and not out.any()
+
+
+@pytest.mark.parametrize("name,amp,seed,appearance", [("astronaut", 6, 0, False), ("coffee", 8, 1, False),
+                                                       ("chelsea", 10, 4, True), ("spot", 6, 3, False)])
+def test_bp_above_full_resolution_is_as_accurate_as_the_full_pyramid(name, amp, seed, appearance):
+    """The default ``bp_finest_level = 1`` (BP down to half resolution, then the full-resolution
+    Gauss-Newton refinement) against the released code's full pyramid (0), on known warps at
+    256 px: as accurate (measured at 256 and 512 px: within 0.01 px or better on all four)."""
+    n = 256
+    target = _photo(name, n)
+    gt = smooth_flow_field(n, n, amp, seed)
+    source, valid = warp_with_flow(target, gt)
+    if appearance:
+        target = _appearance_change(target, seed)
+    if name == "spot":
+        valid &= _informative(source)
+    assert SiftFlowConfig().bp_finest_level == 1
+    e = {lv: _epe(sift_flow(source, target, config=SiftFlowConfig(bp_finest_level=lv)), gt, valid) for lv in (0, 1)}
+    e_zero = _epe(np.zeros_like(gt), gt, valid)
+    print(name, {k: round(v, 3) for k, v in e.items()}, round(e_zero, 3))
+    assert e[1] < 0.2 * e_zero
+    assert e[1] < e[0] + 0.05, e
