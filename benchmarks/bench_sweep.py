@@ -160,6 +160,11 @@ def main() -> None:
         six = write_evalset(work / "ci", 6, MESHES if MESHES.is_dir() else None, texture_size=256)
         results["table"] = table(six, sets, work)
         print(json.dumps(results["table"], indent=1), flush=True)
+    # sections not measured this time keep their earlier figures
+    old = REPO / "benchmarks" / "results" / "sweep.json"
+    if old.is_file():
+        kept = {k: v for k, v in json.loads(old.read_text()).items() if k not in results and k != "machine"}
+        results = {**kept, **results}
     write_results("sweep", results)
 
 

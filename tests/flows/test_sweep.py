@@ -315,3 +315,34 @@ def test_evalset_manifest(tmp_path):
     assert [(c.id, c.overrides) for c in six] == [(c.id, c.overrides) for c in cases[:6]]
     with open(p) as f:
         assert next(csv.reader(f))[:3] == ["id", "mesh", "views"]
+
+
+def test_ci_evaluation_set_through_the_sweep(tmp_path):
+    """CI's 6-case version of the 300-case evaluation manifest, through ``texture_sweep`` as a
+    user runs it: the default method and the strongest baseline on every case, every row done,
+    the summary's table and its per-case links. (The table with every method of the paper is
+    ``benchmarks/bench_sweep.py --table``: about 3 minutes, too long for CI.)"""
+    from consistentex.evalset import write_evalset
+    from consistentex.flows.sweep import run_sweep
+
+    from ..conftest import MESHES
+
+    six = write_evalset(tmp_path / "ci", 6, MESHES if MESHES.is_dir() else None, texture_size=64)
+    out = tmp_path / "out"
+    small = ["rig.width=48", "rig.height=48", "rig.n_azimuth=4", "rig.elevations_deg=[-20,30]", "bake.size=64",
+             "eval.held_out_views=1"]
+    res = run_sweep(str(six), str(out), ["full", "average"], small, workers=2)
+    rows = read_summary_csv(out / "summary.csv")
+    assert len(rows) == 12 and len({r["case"] for r in rows}) == 6
+    bad = [f"{r['case']}/{r['method']}: {r['error']}" for r in rows if r["status"] != "done"]
+    assert not bad, bad
+    for r in rows:
+        assert 10.0 < float(r["psnr"]) < 80.0 and 0.0 < float(r["ssim"]) <= 1.0, r
+        assert (out / r["report"]).is_file()
+        m = json.loads((out / r["case"] / r["method"] / "metrics.json").read_text())
+        assert m["method"] == r["method"] and abs(m["psnr"] - float(r["psnr"])) < 1e-6
+    table = {e["method"]: e for e in res["table"]}
+    assert list(table) == ["average", "full"]  # the paper's table order, not the command's
+    assert all(e["done"] == 6 and e["failed"] == 0 for e in table.values())
+    html = (out / "summary.html").read_text()
+    assert all(f">{m}<" in html for m in table)
