@@ -224,10 +224,20 @@ def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = N
         missing = np.asarray(s.read(stage, "pairs")).reshape(-1, 2)[~done].tolist()
         raise StoreError(f"{s.path}/{stage}: {len(missing)} of {len(done)} pairs have no flow yet: {missing}")
     secs = np.asarray(s.read(stage, "seconds"), dtype=np.float64)
+    span = np.asarray(s.read(stage, "task_span"), dtype=np.float64).reshape(-1, 2)
+    # the stage's time is its wall time (the pairs run side by side), not the sum of its pairs':
+    # the length of the union of the pairs' spans (a stage resumed later leaves out the pause)
+    wall = float(s.attrs(stage).get("prepare_seconds", 0.0))
+    end = -np.inf
+    for a, b in span[np.argsort(span[:, 0], kind="stable")]:
+        if b > end:
+            wall += b - max(a, end)
+            end = b
     s.root[stage].attrs.update({"pair_seconds_sum": round(float(secs.sum()), 4),
-                                "pair_seconds_max": round(float(secs.max()) if secs.size else 0.0, 4)})
+                                "pair_seconds_max": round(float(secs.max()) if secs.size else 0.0, 4),
+                                "wall_seconds": round(wall, 4)})
     s.mark_complete(stage, h, inputs)
-    s.root.require_group("timings").attrs[stage] = round(float(secs.sum()), 4)
+    s.root.require_group("timings").attrs[stage] = round(wall, 4)
     return s.fingerprint(stage)
 
 

@@ -449,24 +449,32 @@ def test_flow_reduction_is_the_smallest_power_of_two_that_fits():
     assert flow_reduction(4096, 4096, None) == 1
 
 
+def _known_warp_case(name: str, amp: float, seed: int, appearance: bool, n: int = 256):
+    """``source, target, valid``: ``_photo(name)`` warped by a known smooth flow of amplitude
+    ``amp`` (the ground truth, returned first), the target optionally with an appearance change;
+    ``valid`` leaves out spot's flat regions."""
+    target = _photo(name, n)
+    gt = smooth_flow_field(n, n, amp, seed)
+    source, valid = warp_with_flow(target, gt)
+    if appearance:
+        target = _appearance_change(target, seed)
+    if name == "spot":
+        valid &= _informative(source)
+    return gt, source, target, valid
+
+
 @pytest.mark.parametrize("name,amp,seed,appearance", [("astronaut", 6, 0, False), ("coffee", 8, 1, False),
                                                        ("astronaut", 6, 2, True), ("spot", 6, 3, False)])
-def test_reduced_flow_recovers_a_known_warp_as_well_as_full_resolution(name, amp, seed, appearance):
+def test_reduced_flow_recovers_a_known_warp_up_to_the_reduced_grid(name, amp, seed, appearance):
     """At 256 px, the flow of the images reduced twice, brought back to full size, recovers the
     known warp up to the sub-pixel precision of the reduced grid, and is exactly 0 outside the
     mask (measured: astronaut 0.23 against 0.15 px at full size, coffee 0.81 against 0.38)."""
     from consistentex.align.pairs import reduced_sift_flow
 
     n = 256
-    target = _photo(name, n)
-    gt = smooth_flow_field(n, n, amp, seed)
-    source, valid = warp_with_flow(target, gt)
-    if appearance:
-        target = _appearance_change(target, seed)
+    gt, source, target, valid = _known_warp_case(name, amp, seed, appearance, n)
     mask = np.zeros((n, n), bool)
     mask[20:236, 30:226] = True
-    if name == "spot":
-        valid &= _informative(source)
     valid &= mask
     full = reduced_sift_flow(source, target, mask, None, 1)
     np.testing.assert_array_equal(full, sift_flow(source, target, mask=mask))
@@ -476,8 +484,8 @@ def test_reduced_flow_recovers_a_known_warp_as_well_as_full_resolution(name, amp
     e_full, e_half, e_zero = _epe(full, gt, valid), _epe(half, gt, valid), _epe(np.zeros_like(gt), gt, valid)
     print(f"{name} EPE full {e_full:.3f} half {e_half:.3f} zero flow {e_zero:.3f}")
     assert e_half < 0.3 * e_zero
-    # sub-pixel precision is that of the reduced grid: within half a reduced pixel's quarter...
-    # i.e. reduce / 4 = 0.5 px of the full-resolution flow
+    # the sub-pixel precision is the reduced grid's, whose pixels are 2 px here: allow 0.5 px
+    # more error than at full size
     assert e_half < e_full + 0.5, (e_half, e_full)
 
 
@@ -496,15 +504,8 @@ def test_reduced_flow_of_a_mask_too_thin_to_survive_is_zero():
 def test_bp_above_full_resolution_is_as_accurate_as_the_full_pyramid(name, amp, seed, appearance):
     """The default ``bp_finest_level = 1`` (BP down to half resolution, then the full-resolution
     Gauss-Newton refinement) against the released code's full pyramid (0), on known warps at
-    256 px: as accurate (measured at 256 and 512 px: within 0.01 px or better on all four)."""
-    n = 256
-    target = _photo(name, n)
-    gt = smooth_flow_field(n, n, amp, seed)
-    source, valid = warp_with_flow(target, gt)
-    if appearance:
-        target = _appearance_change(target, seed)
-    if name == "spot":
-        valid &= _informative(source)
+    256 px: as accurate (measured at 256 and 512 px: within 0.02 px, better on three of four)."""
+    gt, source, target, valid = _known_warp_case(name, amp, seed, appearance)
     assert SiftFlowConfig().bp_finest_level == 1
     e = {lv: _epe(sift_flow(source, target, config=SiftFlowConfig(bp_finest_level=lv)), gt, valid) for lv in (0, 1)}
     e_zero = _epe(np.zeros_like(gt), gt, valid)

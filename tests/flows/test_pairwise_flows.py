@@ -78,6 +78,20 @@ def test_fan_out_stores_every_pair_equal_to_serial(store, serial, dask_run):
         assert pf.mask_i.any() and s.read(st, "seconds", k) > 0
     # One chunk per pair along the first axis.
     assert s.root[f"{st}/f_ij"].chunks == (1, 96, 96, 2)
+    # The stage's time is its wall time: the union of the pairs' spans, by hand, plus the
+    # listing of the pairs; with 2 workers less than the sum of the pairs' own times.
+    a = s.attrs(st)
+    span = sorted(map(tuple, np.asarray(s.read(st, "task_span")).tolist()))
+    union, lo, hi = 0.0, *span[0]
+    for x, y in span[1:]:
+        if x > hi:
+            union, lo, hi = union + hi - lo, x, y
+        else:
+            hi = max(hi, y)
+    union += hi - lo
+    assert a["wall_seconds"] == pytest.approx(union + a["prepare_seconds"], abs=1e-3)
+    assert s.root["timings"].attrs[st] == pytest.approx(a["wall_seconds"])
+    assert a["wall_seconds"] < sum(y - x for x, y in span) + a["prepare_seconds"]
 
 
 def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
