@@ -40,6 +40,15 @@ class BakeConfig(BaseModel):
     size: int = Field(1024, ge=64, le=8192, description="Texture atlas width and height in texels.")
     gutter: int = Field(4, ge=0, le=64, description="Texels of padding grown around every UV island.")
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
+    blend_sigma: float | None = Field(
+        None, gt=0.0, le=1.0,
+        description="For the methods that bake one view per face: None bakes each face from its labelled view alone (the "
+                    "paper). A colour distance (sRGB in [0, 1], RMS over channels): each texel becomes the cos^2-weighted mean "
+                    "of its labelled view and of every selected view that sees it, each other view weighted also by "
+                    "exp(-d^2 / (2 sigma^2)), d its difference to the labelled view's colour (bake.anchored_blend). "
+                    "Off: at 512 px, 24 candidates, 0.05 measured +0.04 dB on spot (all perturbations; SSIM 0.982 -> 0.987), "
+                    "-0.16 dB on the duck (SSIM +0.003) and +0.14 dB on the duck's clean views (41.11 -> 41.25; 'average' "
+                    "42.60, '--no-align' 41.87).")
     seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full': after the colour adjustment and the warp it measured worse on 6 of 8 synthetic cases (mean held-out PSNR 28.40 against 28.50 dB, SSIM 0.949 against 0.957; it helped PSNR only on the two flat meshes, duck and pepper, +0.3 and +0.4 dB, where it cost 0.025 SSIM): benchmarks/results/bake_choice.json")
 
 

@@ -76,7 +76,7 @@ def correspondence(mesh: Mesh, gb: GBuffers, cameras: list[Camera], i: int, j: i
     m = gb.mask[i]
     if not m.any():
         return coords, overlap
-    pts = surface_points(mesh, gb.face_id[i], gb.bary[i])[m]
+    pts = surface_points(mesh, gb.face_id[i][m], gb.bary[i][m])  # the foreground's pixels only
     nrm = gb.normal[i][m].astype(np.float64)
     uv, vis = visible_in(pts, nrm, cameras[j], gb.depth[j], gb.mask[j], tol)
     sub = np.zeros(len(pts), dtype=np.float32).reshape(-1, 1).repeat(2, 1) - 1

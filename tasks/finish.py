@@ -40,7 +40,8 @@ def _bake(ctx: RunContext, t: int) -> StageOutput:
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
     res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), bake_images(ctx), load_gbuffers(ctx),
                       as_index(ctx.store.read("labels", "labels")), selected=as_index(ctx.store.read("select", "indices")),
-                      size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling))
+                      size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling),
+                      blend_sigma=cfg.bake.blend_sigma)
     attrs.update(atlas=atlas.source, n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
                  n_fallback_texels=int(res.n_fallback_texels))
     ctx.out_dir.mkdir(parents=True, exist_ok=True)

@@ -150,6 +150,8 @@ def bake_texture(
     warp_fn: WarpFn | None = None,
     depth_tol: float = DEPTH_TOLERANCE,
     corner_offsets: np.ndarray | None = None,
+    blend_sigma: float | None = None,
+    blend_views: np.ndarray | None = None,
 ) -> BakeResult:
     """Bake one view per face into the atlas texture.
 
@@ -184,6 +186,12 @@ def bake_texture(
         Additive colour per face corner (sRGB in [0, 1] units, e.g. seam leveling's
         ``LevelingResult.corner_offsets``), interpolated with barycentrics over each face and
         added to the texels sampled from the face's own labelled view.
+    blend_sigma : float or None
+        None: every texel is its labelled view's sample. A float: the label anchors a blend,
+        see :func:`anchored_blend` (``bake.blend_sigma``).
+    blend_views : (m,) int or None
+        The views the blend may use (indices into ``views``; None: all): those whose colours
+        were adjusted and aligned with the labelled ones.
 
     Returns
     -------
@@ -236,9 +244,53 @@ def bake_texture(
             raise InputError(f"corner_offsets must have shape ({atlas.n_faces}, 3, 3), got {off.shape}")
         own = np.flatnonzero(source == lab)
         colors[own] = np.clip(colors[own] + np.einsum("nk,nkc->nc", tp.bary[own], off[tp.face[own]]), 0.0, 1.0)
+    if blend_sigma is not None:
+        if not np.isfinite(blend_sigma) or blend_sigma <= 0:
+            raise InputError(f"blend_sigma must be a number > 0 or None, got {blend_sigma!r}")
+        use = np.arange(k) if blend_views is None else np.asarray(blend_views, dtype=np.int64).reshape(-1)
+        if use.size and (use.min() < 0 or use.max() >= k):
+            raise InputError(f"blend_views must index the {k} views, got {use.tolist()}")
+        own = np.flatnonzero(source == lab)
+        colors[own] = anchored_blend(sampler, cameras, tp.points[own], normals[own], lab[own], colors[own], use,
+                                     float(blend_sigma))
     counts = np.bincount(source[source >= 0], minlength=k).astype(np.int64)
     texture, n_unseen = _finish(tp, colors, done, normals, gutter)
     return BakeResult(texture, tp.mask(), n_unseen, N, counts, n_fallback, time.perf_counter() - t0)
+
+
+def anchored_blend(sampler, cameras, points, normals, label, anchor, views_idx, sigma: float,
+                   power: float = 2.0) -> np.ndarray:
+    """Colours of texels anchored at their labelled view's sample ``anchor (N, 3)``: the weighted
+    mean over the labelled view and every view of ``views_idx`` that sees the texel, with weight
+    ``cos(theta) ** power * exp(-d^2 / (2 sigma^2))``, ``d`` the RMS over channels of the
+    view's difference to the anchor (sRGB in [0, 1]; the labelled view has d = 0).
+
+    Not in the paper, which bakes each face from its label alone. Views that agree with the label
+    (after the colour adjustment and the warp) average out what each still carries of its own
+    drift, gain and resampling; views that disagree (changed content, a residual misalignment at
+    an edge) get weight ~0, so the label's choice still decides, and the seams between labels
+    blend the same views on both sides."""
+    acc = np.zeros((len(anchor), 3), dtype=np.float64)
+    wsum = np.zeros(len(anchor), dtype=np.float64)
+    for v in np.unique(label):
+        m = label == v
+        w = np.clip(_cos_to_camera(cameras[int(v)], points[m], normals[m]), 0.0, 1.0) ** power + 1e-12
+        acc[m] = w[:, None] * anchor[m]
+        wsum[m] = w
+    inv = 1.0 / (2.0 * sigma * sigma)
+    for v in views_idx:
+        other = np.flatnonzero(label != v)
+        if not len(other):
+            continue
+        vis, rgb = sampler.sample(int(v), points[other], normals[other])
+        idx = other[vis]
+        if not len(idx):
+            continue
+        d2 = ((rgb - anchor[idx]) ** 2).mean(axis=1)
+        w = np.clip(_cos_to_camera(cameras[int(v)], points[idx], normals[idx]), 0.0, 1.0) ** power * np.exp(-d2 * inv)
+        acc[idx] += w[:, None] * rgb
+        wsum[idx] += w
+    return (acc / wsum[:, None]).astype(np.float32)
 
 
 def average_texture(
@@ -486,7 +538,7 @@ def _check_views(mesh: Mesh, atlas: Atlas, cameras, views, gbuffers) -> int:
 
 def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np.ndarray, gbuffers: GBuffers,
          labels: np.ndarray, selected: np.ndarray | None = None, size: int = 1024, gutter: int = 4,
-         seam_leveling: bool = False) -> tuple[BakeResult, dict]:
+         seam_leveling: bool = False, blend_sigma: float | None = None) -> tuple[BakeResult, dict]:
     """The texture of ``method`` from its per-face ``labels``, one entry point for every method.
 
     ``average`` blends the ``selected`` views (indices into ``views``; None: all) with
@@ -507,5 +559,6 @@ def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np
         lev = level(mesh, labels, cameras, views, gbuffers)
         offsets = lev.corner_offsets
         attrs.update(seam_jump_before=float(lev.seam_jump_before), seam_jump_after=float(lev.seam_jump_after))
-    res = bake_texture(mesh, atlas, cameras, views, gbuffers, labels, size=size, gutter=gutter, corner_offsets=offsets)
+    res = bake_texture(mesh, atlas, cameras, views, gbuffers, labels, size=size, gutter=gutter, corner_offsets=offsets,
+                       blend_sigma=blend_sigma, blend_views=selected)
     return res, attrs

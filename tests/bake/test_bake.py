@@ -274,3 +274,37 @@ def test_bake_rejects_bad_inputs(spot_setup):
         bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=3)
     with pytest.raises(InputError, match="gutter"):
         average_texture(mesh, atlas, cams, gb.albedo, gb, size=64, gutter=-2)
+
+
+def test_anchored_blend_averages_agreeing_views_and_rejects_a_wrong_one(fuze_setup):
+    """Fuze's own renders with independent noise in every view, and one view's channels permuted
+    wherever it is not the label: against the ground-truth texture, the blend anchored at the labels
+    beats the labelled views alone (it averages the noise of the views that agree) and the plain
+    average (the wrong pixels disagree with the labelled views and get ~no weight); a tiny sigma is the labelled bake; only ``blend_views`` are blended."""
+    mesh, cams, gb, labels = fuze_setup
+    T = 512
+    atlas = uv_atlas(mesh, size=T)
+    gt = cv2.resize(mesh.textures[0], (T, T), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng(0)
+    views = np.clip(gb.albedo.astype(np.float64) + rng.normal(0, 6, gb.albedo.shape), 0, 255).astype(np.uint8)
+    # the view with the most foreground is wrong (channels permuted) wherever it is not the label
+    wrong = int(gb.mask.reshape(gb.n_views, -1).sum(1).argmax())
+    fid = gb.face_id[wrong]
+    bad = gb.mask[wrong] & (labels[np.clip(fid, 0, None)] != wrong)
+    views[wrong][bad] = views[wrong][bad][:, [2, 0, 1]]
+    plain = bake_texture(mesh, atlas, cams, views, gb, labels, size=T)
+    blend = bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.05)
+    avg = average_texture(mesh, atlas, cams, views, gb, size=T)
+    m = plain.coverage_mask
+    p_plain, p_blend, p_avg = (psnr(r.texture, gt, m) for r in (plain, blend, avg))
+    print(f"labels {p_plain:.2f} dB, anchored blend {p_blend:.2f}, average {p_avg:.2f}")
+    assert p_blend > p_plain + 1.0 and p_blend > p_avg + 1.0
+    tiny = bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=1e-6)
+    assert np.abs(tiny.texture.astype(int) - plain.texture.astype(int)).max() <= 1
+    only_labelled = bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.05,
+                                 blend_views=np.array([], dtype=np.int64))
+    assert np.abs(only_labelled.texture.astype(int) - plain.texture.astype(int)).max() <= 1
+    with pytest.raises(InputError, match="blend_sigma"):
+        bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.0)
+    with pytest.raises(InputError, match="blend_views"):
+        bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.05, blend_views=np.array([99]))
