@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from consistentex.align.sift_flow import SiftFlowConfig, sift_flow
+from consistentex.align.sift_flow import SiftFlowConfig, fill_outside, sift_flow
 from consistentex.cameras import Camera
 from consistentex.correspond import correspondence, overlap_fractions
 from consistentex.errors import InputError
@@ -330,8 +330,7 @@ def reduced_sift_flow(source: np.ndarray, target: np.ndarray, mask: np.ndarray,
     f = sift_flow(small[0], small[1], mask=m_small, config=config)
     # outside its mask the reduced flow is 0: extend the inside outwards before interpolating,
     # so that the full-size flow along the mask's border is not pulled towards 0
-    idx = ndimage.distance_transform_edt(~m_small, return_distances=False, return_indices=True)
-    f = f[idx[0], idx[1]]
+    f = fill_outside(f, m_small)
     # full-size pixel x sits at reduced coordinate (x + 0.5) / reduce - 0.5
     ys = (np.arange(h, dtype=np.float32) + 0.5) / reduce - 0.5
     xs = (np.arange(w, dtype=np.float32) + 0.5) / reduce - 0.5

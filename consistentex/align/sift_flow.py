@@ -86,7 +86,7 @@ from consistentex.align.dense_sift import dense_sift
 from consistentex.errors import InputError
 from consistentex.align.config import SiftFlowConfig  # noqa: F401  (defined in the light config module)
 
-__all__ = ["SiftFlowConfig", "sift_flow", "sift_flow_energy"]
+__all__ = ["SiftFlowConfig", "sift_flow", "sift_flow_energy", "fill_outside"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -561,8 +561,8 @@ def _downsample_mask(m: np.ndarray) -> np.ndarray:
     return p.reshape(p.shape[0] // 2, 2, p.shape[1] // 2, 2).any(axis=(1, 3))
 
 
-def _fill_outside(flow: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """Copy each inactive pixel's flow from its nearest active pixel (before upsampling)."""
+def fill_outside(flow: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Copy each inactive pixel's flow from its nearest active pixel (before interpolating it)."""
     if active.all():
         return flow
     idx = ndimage.distance_transform_edt(~active, return_distances=False, return_indices=True)
@@ -795,14 +795,14 @@ def sift_flow(
             cv = np.zeros((H, W), dtype=np.int32)
             r, n_iter = cfg.top_wsize, cfg.n_top_iterations
         else:
-            up = _upsample_flow(_fill_outside(flow, pyr[level + 1][2]), (H, W))
+            up = _upsample_flow(fill_outside(flow, pyr[level + 1][2]), (H, W))
             cu = np.ascontiguousarray(up[:, :, 0])
             cv = np.ascontiguousarray(up[:, :, 1])
             r, n_iter = cfg.wsize, int(iters[level])
         flow = _solve_level(a, b, m, cu, cv, r, cfg.eta * 2.0**level, cfg, n_iter)
     if finest > 0:  # BP stopped above full resolution: interpolate its flow there (cv2 pixel centres)
         H0, W0 = mask.shape
-        coarse = _fill_outside(flow, pyr[finest][2]).astype(np.float32)
+        coarse = fill_outside(flow, pyr[finest][2]).astype(np.float32)
         flow = cv2.resize(coarse, (W0, H0), interpolation=cv2.INTER_LINEAR) * np.float32(2**finest)
 
     if cfg.subpixel and cfg.subpixel_iterations > 0:
