@@ -70,6 +70,32 @@ def test_correspondence_reprojects_clean_renders(spot):
         assert (coords[~ov] == -1).all()
 
 
+def test_correspondence_kernel_matches_surface_points_and_visible_in(spot_render):
+    """The fused numba pass gives what its two numpy building blocks give, pair by pair."""
+    from consistentex.correspond import visible_in
+    from consistentex.render import surface_points
+
+    mesh, cams, gb = spot_render
+    H, W = gb.mask.shape[1:]
+    n_pairs = 0
+    for i, j in [(0, 1), (1, 0), (0, 5), (3, 24), (24, 25), (7, 2), (10, 11)]:
+        m = gb.mask[i]
+        pts = surface_points(mesh, gb.face_id[i][m], gb.bary[i][m])
+        uv, vis = visible_in(pts, gb.normal[i][m].astype(np.float64), cams[j], gb.depth[j], gb.mask[j])
+        ref = np.full((H, W, 2), -1.0, np.float32)
+        ref[np.nonzero(m)[0][vis], np.nonzero(m)[1][vis]] = uv[vis]
+        ref_ov = np.zeros((H, W), bool)
+        ref_ov[m] = vis
+        coords, ov = correspondence(mesh, gb, cams, i, j)
+        # ties of the depth test or of the rounding may flip a pixel or two: none in practice
+        assert (ov != ref_ov).sum() <= 2, (i, j)
+        both = ov & ref_ov
+        np.testing.assert_allclose(coords[both], ref[both], atol=1e-3)
+        assert (coords[~ov] == -1).all()
+        n_pairs += int(ref_ov.any())
+    assert n_pairs >= 5
+
+
 def test_face_visibility_and_vertex_observations(spot_render):
     mesh, cams, gb = spot_render
     fv = face_visibility(mesh, gb, cams)
