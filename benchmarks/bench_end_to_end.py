@@ -1,8 +1,10 @@
 """End-to-end benchmark: the demo, `texture --method mvs` on the mug and spot, and the paper's
 method (`full`) on spot, at 24 views 512x512, through the texture_mesh flow (what the CLI runs).
-Stage times (Stages II-IV summed as `stages_ii_iv_seconds`) and peak memory.
+Stage times (Stages II-IV summed as `stages_ii_iv_seconds`) and peak memory. `spot_full_single`
+is `full` with the paper's single cover (`selection.redundancy=1`: about 9 of the 24 views
+selected, the setting of issue 12's 40 s target); `spot_full` uses the default triple cover.
 
-    python benchmarks/bench_end_to_end.py [--quick]
+    python benchmarks/bench_end_to_end.py [--quick] [--only CASE ...]
 
 Each case runs in its own process (`consistentex texture ...`), so peak RSS is per run; the
 spot case is the setting of MVS-Texturing's `texrecon` figures (24 perturbed 512x512 views:
@@ -23,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_results  # noqa: E402
+from _common import RESULTS, write_results  # noqa: E402
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
 RIG24 = ["--set", "rig.top=false", "--set", "rig.bottom=false"]
@@ -54,6 +56,7 @@ def run(args: list[str], out: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="256 px views instead of 512")
+    ap.add_argument("--only", nargs="+", default=None, help="run these cases only (the others keep their figures)")
     args = ap.parse_args()
     size = ["--set", "rig.width=256", "--set", "rig.height=256"] if args.quick else []
     spot = [str(MESHES / "spot" / "spot_triangulated.obj"), "--synthetic", "--texture", str(MESHES / "spot" / "spot_texture.png")]
@@ -63,9 +66,17 @@ def main() -> None:
         "spot_mvs": ["texture", *spot, "--method", "mvs", *RIG24, *size],
         "spot_mvs_clean": ["texture", *spot, "--method", "mvs", *RIG24, *CLEAN, *size],
         "spot_full": ["texture", *spot, "--method", "full", *RIG24, *size],
+        "spot_full_single": ["texture", *spot, "--method", "full", *RIG24, "--set", "selection.redundancy=1", *size],
         "spot_full_clean": ["texture", *spot, "--method", "full", *RIG24, *CLEAN, *size],
     }
+    unknown = sorted(set(args.only or ()) - set(cases))
+    if unknown:
+        ap.error(f"unknown case(s) {unknown}; the cases are {sorted(cases)}")
     results = {}
+    if args.only:
+        old = RESULTS / "end_to_end.json"
+        results = dict(json.loads(old.read_text()).get("cases", {})) if old.exists() else {}
+        cases = {k: v for k, v in cases.items() if k in args.only}
     with tempfile.TemporaryDirectory() as tmp:
         for name, a in cases.items():
             a = a if name != "demo" else ["demo"]

@@ -1,6 +1,6 @@
 """Benchmark: Stage III b pairwise flows, serial loop vs Dask fan-out (2 one-thread workers).
 
-Usage: ``python benchmarks/bench_pairwise_flows.py [--size 512] [--workers 2] [--rounds 3] [--quick]``
+Usage: ``python benchmarks/bench_pairwise_flows.py [--size 512] [--workers 2] [--rounds 3] [--pairs-per-task 4] [--quick]``
 
 The run store: the mug (``../shared/data/meshes/mug/mug.obj``, its own texture as ground truth)
 seen by 8 cameras on one ring (elevation 10 degrees), synthetic perturbed views as the
@@ -20,6 +20,8 @@ interleaved: every round times, back to back,
 * ``prefect``: the ``pairwise_flows`` flow (prepare, one Prefect task per pair on the same
   running cluster through ``DaskTaskRunner``, finish), workers warm: a long-lived cluster's
   steady state;
+* ``prefect_batched``: the same with ``--pairs-per-task`` pairs per Prefect task (default 4, the
+  pipeline's ``runtime.pairs_per_task``): what each Prefect task's orchestration costs;
 
 and each round's efficiencies use that round's serial time. Parallel efficiency = serial /
 (workers x parallel). Once, at the end, ``prefect_fresh_cluster``: ``pairwise_flows`` starting
@@ -167,6 +169,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--pairs-per-task", type=int, default=4, help="pairs per Prefect task of the prefect_batched mode")
     ap.add_argument("--quick", action="store_true", help="256x256, one round")
     ap.add_argument("--out", default=None, help="folder of the run store (default: a temporary one)")
     args = ap.parse_args()
@@ -257,7 +260,7 @@ def main() -> None:
                 t_pf, t_next = t_next, t_next + 1
                 with CpuMeter() as cpu:
                     t0, e0 = time.perf_counter(), time.time()
-                    pairwise_flows(sp, t_pf, address=cluster.scheduler_address, n_workers=w)
+                    pairwise_flows(sp, t_pf, address=cluster.scheduler_address, n_workers=w, pairs_per_task=1)
                     p_wall = time.perf_counter() - t0
                 fig = _stage_figures(sp, t_pf)
                 assert fig["pairs"] == pairs, (fig["pairs"], pairs)
@@ -268,6 +271,18 @@ def main() -> None:
                     "cpu_s": cpu.seconds, **timeline(fig["spans"], e0, w),
                     "max_abs_diff_f_ij_vs_serial": max(float(np.abs(a - p.f_ij).max()) for a, p in zip(fig["f_ij"], ref)),
                 }
+                t_pb, t_next = t_next, t_next + 1
+                with CpuMeter() as cpu:
+                    t0, e0 = time.perf_counter(), time.time()
+                    pairwise_flows(sp, t_pb, address=cluster.scheduler_address, n_workers=w,
+                                   pairs_per_task=args.pairs_per_task)
+                    b_wall = time.perf_counter() - t0
+                fig = _stage_figures(sp, t_pb)
+                row["prefect_batched"] = {
+                    "pairs_per_task": args.pairs_per_task, "total_s": round(b_wall, 3),
+                    "efficiency": round(s_wall / (w * b_wall), 3), "cpu_s": cpu.seconds,
+                    "max_abs_diff_f_ij_vs_serial": max(float(np.abs(a - p.f_ij).max()) for a, p in zip(fig["f_ij"], ref)),
+                }
                 row["load_after"] = load()
                 rounds.append(row)
                 print(f"round {r}: serial {s_wall:.2f} s ({row['serial_mean_pair_s']:.2f} s/pair)   "
@@ -276,7 +291,9 @@ def main() -> None:
                       f"dask {d_wall:.2f} s (efficiency {row['dask']['efficiency']:.2f})   "
                       f"prefect {p_wall:.2f} s (efficiency {row['prefect']['efficiency']:.2f}; "
                       f"first task at {row['prefect']['first_task_start_s']:.2f} s, "
-                      f"gap {row['prefect']['mean_gap_between_tasks_s']:.3f} s; cpu {row['prefect']['cpu_s']})", flush=True)
+                      f"gap {row['prefect']['mean_gap_between_tasks_s']:.3f} s; cpu {row['prefect']['cpu_s']})   "
+                      f"prefect, {args.pairs_per_task} pairs a task, {b_wall:.2f} s "
+                      f"(efficiency {row['prefect_batched']['efficiency']:.2f})", flush=True)
             pool.shutdown()
 
         # What `consistentex flows` does: the flow starts its own local cluster (cold workers).
@@ -294,7 +311,8 @@ def main() -> None:
         print(f"prefect, fresh local cluster: {c_wall:.2f} s (efficiency {fresh['efficiency_vs_median_serial']:.2f} "
               f"against the median serial {serial_med:.2f} s; first task at {fresh['first_task_start_s']:.2f} s)")
 
-    med = {k: float(np.median([r[k]["efficiency"] for r in rounds])) for k in ("processes", "dask", "prefect")}
+    med = {k: float(np.median([r[k]["efficiency"] for r in rounds]))
+           for k in ("processes", "dask", "prefect", "prefect_batched")}
     result = {
         "note": ("2 CPU cores shared with other jobs, whose speed drifts within minutes: the modes are interleaved "
                  "per round and every efficiency uses its own round's serial time; load averages are per round"),
@@ -305,6 +323,7 @@ def main() -> None:
         "efficiency": round(med["prefect"], 3),
         "efficiency_what": "median over rounds of serial_s / (workers * prefect total_s), warm workers",
         "efficiency_dask_without_prefect": round(med["dask"], 3),
+        "efficiency_prefect_batched": round(med["prefect_batched"], 3), "pairs_per_task": args.pairs_per_task,
         "efficiency_plain_processes": round(med["processes"], 3),
         "efficiency_plain_processes_what": "the same pair_flow calls in plain processes, inputs in memory: the hardware's ceiling",
         "prefect_share_of_ceiling": round(med["prefect"] / med["processes"], 3) if med["processes"] else None,
@@ -315,6 +334,7 @@ def main() -> None:
         "prefect_api": url,
     }
     print(f"parallel efficiency (median of {len(rounds)} rounds): Prefect tasks {med['prefect']:.2f}, "
+          f"{args.pairs_per_task} pairs a Prefect task {med['prefect_batched']:.2f}, "
           f"plain Dask {med['dask']:.2f}, plain processes {med['processes']:.2f}; "
           f"fresh cluster {fresh['efficiency_vs_median_serial']:.2f}")
     print(f"startup: {result['startup']}")

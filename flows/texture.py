@@ -31,7 +31,7 @@ AFTER = (bake_task, evaluate_task)
 @flow(name="alternate", validate_parameters=False)
 def alternate(store_path: str, progress: bool = False) -> str:
     """The bounded alternation of method 'full' (paper Sec. 3.4): for t = 0 .. T-1, colour
-    adjustment (once) -> pairwise flows (one task per pair on this flow's task runner; for t >= 1
+    adjustment (once) -> pairwise flows (one task per batch of pairs on this flow's task runner; for t >= 1
     only with ``alternation.reflow``, else the warp reuses t = 0's on the focus) -> joint
     warp -> TRW-S labels -> focused overlaps of t + 1; stops at T = ``alternation.iterations`` or
     when the labels change on fewer than ``alternation.tol`` of the faces. Returns the

@@ -1,11 +1,12 @@
-"""Prefect tasks of Stage III b: the pairwise flows f_ij / f_ji, one task per pair of views.
+"""Prefect tasks of Stage III b: the pairwise flows f_ij / f_ji, one task per batch of pairs (each pair its own slot).
 
-``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is filled one pair per task:
+``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is filled one pair at a time:
 every array is chunked one pair per chunk, so pair tasks in different processes write disjoint
 chunks.
 
 ``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks (submitted
-largest overlap first) fill one slot each, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
+largest overlap first, ``runtime.pairs_per_task`` pairs each: a Prefect task on a Dask worker
+costs about 0.4 s of orchestration) fill one slot per pair, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
 killed half-way keeps its finished pairs: when the stage's ``pending`` attribute still matches
 the config and inputs, prepare keeps the arrays and only the pairs not yet done run again.
 
@@ -24,6 +25,7 @@ from prefect import task
 from consistentex.align.pairs import flow_reduction, pair_flow, pair_overlaps, warped_into
 from consistentex.errors import StoreError
 from consistentex.fileio import atomic_write, png_bytes
+from consistentex.render import subset_gbuffers
 
 from .context import RunContext, as_index, thread_limits
 from .stages import TASK_OPTS, load_gbuffers
@@ -157,10 +159,10 @@ def _largest_first(area: np.ndarray) -> list[int]:
     return [int(k) for k in np.argsort(-np.asarray(area, dtype=np.float64), kind="stable")]
 
 
-def _read_pair_inputs(ctx: RunContext, i: int, j: int):
-    """G-buffers, cameras and images of views i and j only (two chunks of each array)."""
+def _read_views(ctx: RunContext, views) -> tuple:
+    """G-buffers, cameras and images of candidate ``views`` only (their chunks of each array)."""
     cams = ctx.cameras()
-    return load_gbuffers(ctx, [i, j]), [cams[i], cams[j]], source_images(ctx, [i, j])
+    return load_gbuffers(ctx, views), [cams[v] for v in as_index(views)], source_images(ctx, views)
 
 
 def _focus(ctx: RunContext, t: int, i: int, j: int):
@@ -179,32 +181,65 @@ def _focus(ctx: RunContext, t: int, i: int, j: int):
 @task(name="pair-flow", task_run_name="pair-{i}-{j}", tags=["consistentex-pairs"], **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
+    return _pair_flows(store_path, t, [(i, j)])[0]
+
+
+@task(name="pair-flows", task_run_name="pairs-{pairs[0][0]}-{pairs[0][1]}-and-more", tags=["consistentex-pairs"],
+      **TASK_OPTS)
+def pair_flows_task(store_path: str, t: int, pairs: list) -> list[str]:
+    """:func:`pair_flow_task` for a batch of pairs in one task (``runtime.pairs_per_task``): the
+    store opened and the views' inputs read once; each pair written, and marked done, as soon as
+    it is computed. Returns one line per pair."""
+    return _pair_flows(store_path, t, pairs)
+
+
+def _pair_flows(store_path: str, t: int, pairs) -> list[str]:
     started = time.time()
     ctx = RunContext.load(store_path)
     s = ctx.store
     stage = flow_stage(t)
     if not s.has(stage, "pairs"):
         raise StoreError(f"run store {s.path} has no {stage}/pairs: run prepare_pairs_task(store, {t}) first")
-    i, j = int(i), int(j)
-    p = _slot(as_index(s.read(stage, "pairs")).reshape(-1, 2), i, j, f"{s.path}/{stage}")
-    if bool(s.read(stage, "done", p)):
-        return f"{stage}[{p}] ({i},{j}) already done"
+    listed = as_index(s.read(stage, "pairs")).reshape(-1, 2)
+    done = np.asarray(s.read(stage, "done"), dtype=bool)
+    pairs = [(int(i), int(j)) for i, j in pairs]
+    slots = [_slot(listed, i, j, f"{s.path}/{stage}") for i, j in pairs]
+    out = [f"{stage}[{p}] ({i},{j}) already done" for (i, j), p in zip(pairs, slots)]
+    todo = [k for k, p in enumerate(slots) if not done[p]]
+    if not todo:
+        return out
     thread_limits()
-    gb, cams, images = _read_pair_inputs(ctx, i, j)
-    focus_i, focus_j = _focus(ctx, t, i, j)
+    views = sorted({v for k in todo for v in pairs[k]})
+    at = {v: k for k, v in enumerate(views)}
+    gb_all, cams_all, images_all = _read_views(ctx, views)
     acfg = ctx.config.align
-    pf = pair_flow(ctx.mesh, gb, cams, images, 0, 1, focus_i=focus_i, focus_j=focus_j, config=acfg.sift_flow,
-                   erode_px=acfg.erode_px, reduce=flow_reduction(*gb.mask.shape[1:], acfg.flow_max_side))
     g = s.root[stage]
-    # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
-    g["f_ij"][p] = pf.f_ij
-    g["f_ji"][p] = pf.f_ji
-    g["mask_i"][p] = pf.mask_i
-    g["mask_j"][p] = pf.mask_j
-    g["seconds"][p] = pf.seconds
-    g["task_span"][p] = [started, time.time()]
-    g["done"][p] = True  # last: a pair killed before this line is recomputed
-    return f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
+    for k in todo:
+        (i, j), p = pairs[k], slots[k]
+        sub = [at[i], at[j]]
+        gb = subset_gbuffers(gb_all, sub)
+        focus_i, focus_j = _focus(ctx, t, i, j)
+        pf = pair_flow(ctx.mesh, gb, [cams_all[at[i]], cams_all[at[j]]], images_all[sub], 0, 1, focus_i=focus_i,
+                       focus_j=focus_j, config=acfg.sift_flow, erode_px=acfg.erode_px,
+                       reduce=flow_reduction(*gb.mask.shape[1:], acfg.flow_max_side))
+        # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
+        g["f_ij"][p] = pf.f_ij
+        g["f_ji"][p] = pf.f_ji
+        g["mask_i"][p] = pf.mask_i
+        g["mask_j"][p] = pf.mask_j
+        g["seconds"][p] = pf.seconds
+        g["task_span"][p] = [started, time.time()]
+        g["done"][p] = True  # last: a pair killed before this line is recomputed
+        out[k] = f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
+        started = time.time()
+    return out
+
+
+def batches(todo: list, size: int) -> list[list]:
+    """``todo`` (largest overlap first) in consecutive batches of ``size``: the batches keep the
+    largest-first order, so the small ones still fill the end."""
+    size = max(1, int(size))
+    return [todo[k:k + size] for k in range(0, len(todo), size)]
 
 
 @task(name="finish-pairs", **TASK_OPTS)

@@ -28,7 +28,8 @@ def store(tmp_path_factory):
     out = tmp_path_factory.mktemp("pairs")
     mesh = mesh_path("spot", "spot_triangulated.obj")
     tex = mesh_path("spot", "spot_texture.png")
-    cfg = RunConfig.model_validate({"rig": RIG})
+    # two pairs per task: 4 pairs make 2 tasks, one per worker
+    cfg = RunConfig.model_validate({"rig": RIG, "runtime": {"pairs_per_task": 2}})
     ctx = RunContext.create(out / "run.zarr", load_mesh(mesh), str(mesh), cfg, out, texture=str(tex))
     sp = str(ctx.store.path)
     fp = cameras_task.fn(sp)
@@ -96,7 +97,7 @@ def test_fan_out_stores_every_pair_equal_to_serial(store, serial, dask_run):
 
 def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
     from consistentex.errors import StoreError
-    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
+    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, pair_flows_task, prepare_pairs_task
     from consistentex.tasks.store import RunStore
 
     assert prepare_pairs_task.fn(store, 0)["complete"] is True
@@ -115,7 +116,9 @@ def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
         finish_pairs_task.fn(store, 0)
     i, j = prep["todo"][0]
     assert "already done" in pair_flow_task.fn(store, 0, *prep["pairs"][0])
-    pair_flow_task.fn(store, 0, i, j)
+    # a batch with a finished pair and the missing one computes only the missing one
+    lines = pair_flows_task.fn(store, 0, [prep["pairs"][0], [i, j]])
+    assert "already done" in lines[0] and "already done" not in lines[1] and f"({i},{j})" in lines[1]
     np.testing.assert_allclose(np.asarray(g["f_ij"][2]), before, atol=1e-5)
     finish_pairs_task.fn(store, 0)
     assert dict(RunStore.open_existing(store).root[st].attrs)["marker"] == marker
@@ -160,6 +163,11 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     again = prepare_pairs_task.fn(store, t)
     assert [tuple(p) for p in again["todo"]] == reference[1:]
     assert [tuple(p) for p in again["pairs"]] == pairs
+    # the fan-out's batches (runtime.pairs_per_task) keep that order
+    from consistentex.tasks.flows_pairs import batches
+
+    assert batches(reference, 3) == [reference[:3], reference[3:]]
+    assert sum(batches(list(range(10)), 4), []) == list(range(10)) and batches([], 4) == []
 
 
 def test_warm_worker_caches_the_runs_mesh(store):

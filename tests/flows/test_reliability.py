@@ -140,15 +140,12 @@ def test_full_killed_during_the_pair_fan_out_then_rerun_matches(cli_env, tmp_pat
 
     seen = _run_and_kill(cli_env, out, "full", FEW_CAMERAS, in_fan_out)
     assert not seen["iter/0/flow"] and not seen["bake"], seen
+    # the rerun finishes the missing pairs and is killed in turn during the joint warp of
+    # iteration 0 (the flows complete, the labels not yet); a second rerun finishes the run
+    seen = _run_and_kill(cli_env, out, "full", FEW_CAMERAS, _after("iter/0/flow"))
+    assert seen["iter/0/flow"] and not seen["iter/0/labels"], seen
     _run(cli_env, out, "full", FEW_CAMERAS)
     assert _png(out) == _png(ref)
-
-    # and killed during the joint warp of iteration 0 (the flows are complete)
-    out2 = tmp_path_factory.mktemp("killed-full-warp")
-    seen = _run_and_kill(cli_env, out2, "full", FEW_CAMERAS, _after("iter/0/flow"))
-    assert seen["iter/0/flow"] and not seen["iter/0/labels"], seen
-    _run(cli_env, out2, "full", FEW_CAMERAS)
-    assert _png(out2) == _png(ref)
 
 
 # --- what a rerun redoes ----------------------------------------------------------------------
