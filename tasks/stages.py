@@ -34,7 +34,7 @@ def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:
     s = ctx.store
     if views is None:
         return GBuffers(*(s.read("render", k) for k in RENDER_KEYS), albedo=None)
-    idx = as_index(views)  # orthogonal selection: zarr reads only those views' chunks
+    idx = as_index(views)  # RunStore.read: only the chunks those views span
     return GBuffers(*(s.read("render", k, idx) for k in RENDER_KEYS), albedo=None)
 
 

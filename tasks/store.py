@@ -306,10 +306,14 @@ class RunStore:
                                                           "arrays": manifest}
 
     def read(self, stage: str, name: str, index: Any = ...) -> np.ndarray:
+        """The array ``stage/name``, or ``[index]`` of it (an int, a slice, or an integer array
+        of positions along the first axis)."""
         try:
             arr = self.root[f"{stage}/{name}"]
         except KeyError:
             raise StoreError(f"run store {self.path} has no array {stage}/{name} (has the stage run?)") from None
+        if isinstance(index, (list, tuple, np.ndarray)):
+            return _take_first_axis(arr, np.asarray(index))
         return np.asarray(arr[index])
 
     def has(self, stage: str, name: str | None = None) -> bool:
@@ -323,3 +327,23 @@ class RunStore:
         """The completion marker hash of ``stage`` (the input fingerprint of what follows it)."""
         m = self.attrs(stage).get("marker") or {}
         return f"{stage}:{m.get('config_hash')}:{m.get('inputs')}"
+
+
+def _take_first_axis(arr, idx: np.ndarray) -> np.ndarray:
+    """``arr[idx]`` for an integer array ``idx`` along the first axis, as zarr's orthogonal
+    selection gives it but 3-4x faster: zarr's fancy indexing costs more than decoding the chunks
+    (23 of 24 views' barycentrics at 512 px: 0.8 s against 0.2 s). A dense index reads the
+    contiguous block it spans, a sparse one its rows one by one."""
+    if idx.dtype == bool:
+        idx = np.flatnonzero(idx)
+    idx = idx.astype(np.int64).reshape(-1)
+    n = arr.shape[0]
+    if idx.size == 0:
+        return np.asarray(arr[0:0])
+    idx = np.where(idx < 0, idx + n, idx)
+    if idx.min() < 0 or idx.max() >= n:
+        raise IndexError(f"index {idx.tolist()} out of range for {n} rows of {arr.name}")
+    lo, hi = int(idx.min()), int(idx.max()) + 1
+    if 2 * idx.size >= hi - lo:
+        return np.asarray(arr[lo:hi])[idx - lo]
+    return np.stack([np.asarray(arr[int(k)]) for k in idx])

@@ -78,6 +78,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from consistentex.align.pairs import ERODE_PX, _erode, overlapping_pairs
@@ -440,10 +441,14 @@ class _Operator:
         nv = n * L * L
         indptr = np.arange(0, 32 * N + 1, 16)[: 2 * N + 1]
         self.S = sp.csr_matrix((np.concatenate([w_i, w_j]).ravel(), np.concatenate([idx_i, idx_j]).ravel(), indptr), shape=(2 * N, nv))
-        self.ST = self.S.T.tocsr()
-        self.t_i, self.t_j = prob.t_i, prob.t_j
-        self.a = prob.t_i - prob.t_j  # residual at c = 0
+        self.t_i = np.ascontiguousarray(prob.t_i, dtype=np.float64)
+        self.t_j = np.ascontiguousarray(prob.t_j, dtype=np.float64)
+        self.a = self.t_i - self.t_j  # residual at c = 0
         self.w = (prob.weight / prob.weight.sum())[:, None]  # data weights, summing to 1
+        # the rows of S as the fused gradient kernel reads them
+        self._idx = (np.ascontiguousarray(idx_i, dtype=np.int64), np.ascontiguousarray(idx_j, dtype=np.int64))
+        self._wts = (np.ascontiguousarray(w_i, dtype=np.float64), np.ascontiguousarray(w_j, dtype=np.float64))
+        self._w2 = np.ascontiguousarray(2.0 * self.w[:, 0])
         act = prob.active.reshape(-1)
         self.active = act
         self.n_a = max(int(act.sum()), 1)
@@ -457,7 +462,6 @@ class _Operator:
         d += 2 * self.w_lap * self.lap.diagonal()[:, None] + 2 * self.w_fid
         d[~act] = 1.0
         self.d = d
-        self._R = np.empty((2 * N, 6))
 
     def residual(self, X: np.ndarray, with_constant: bool = True) -> np.ndarray:
         """(N, 3): Î_i(p) - Î_j(q) per channel."""
@@ -467,25 +471,23 @@ class _Operator:
         r = U[:N, 3:] - self.t_i * (U[:N, 3:] + U[:N, :3]) - U[N:, 3:] + self.t_j * (U[N:, 3:] + U[N:, :3])
         return r + self.a if with_constant else r
 
-    def _grad_from_residual(self, r: np.ndarray, X: np.ndarray) -> np.ndarray:
-        N = self.N
-        r = (2.0 * self.w) * r
-        R = self._R
-        np.multiply(self.t_i, r, out=R[:N, :3])
-        np.negative(R[:N, :3], out=R[:N, :3])
-        np.add(r, R[:N, :3], out=R[:N, 3:])
-        np.multiply(self.t_j, r, out=R[N:, :3])
-        np.subtract(R[N:, :3], r, out=R[N:, 3:])
-        g = self.ST @ R
+    def _gradient(self, X: np.ndarray, with_constant: bool) -> np.ndarray:
+        """``2 S^T (w * dR/dU) r(X)`` plus the regularizers' gradients, in one pass over the
+        samples (:func:`_data_gradient`; ``tests/align/test_color.py`` checks it against the
+        product with the sparse S and S^T)."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        g = np.zeros_like(X)
+        _data_gradient(self._idx[0], self._wts[0], self._idx[1], self._wts[1], self.t_i, self.t_j, self.a,
+                       bool(with_constant), self._w2, X, g)
         g += 2 * self.w_lap * (self.lap @ X) + 2 * self.w_fid * X
         g[~self.active] = 0.0
         return g
 
     def gradient(self, X: np.ndarray) -> np.ndarray:
-        return self._grad_from_residual(self.residual(X), X)
+        return self._gradient(X, True)
 
     def hessian_vec(self, X: np.ndarray) -> np.ndarray:
-        return self._grad_from_residual(self.residual(X, with_constant=False), X)
+        return self._gradient(X, False)
 
     def objective(self, X: np.ndarray) -> np.ndarray:
         """(3,) per channel."""
@@ -495,6 +497,46 @@ class _Operator:
         fid = (X ** 2).sum(axis=0)
         reg = self.w_lap * lap + self.w_fid * fid
         return data + reg[:3] + reg[3:]
+
+
+@njit(cache=True)
+def _data_gradient(idx_i, w_i, idx_j, w_j, t_i, t_j, a, with_constant, w2, X, g):  # pragma: no cover (numba)
+    """Per sample n: the lattice lookups U = S X of its two views, the residual of
+    :meth:`_Operator.residual` (with ``a`` when ``with_constant``), and its gradient scattered back
+    through the same 16 + 16 weights (S^T), added into ``g``."""
+    N, K = idx_i.shape
+    ui = np.empty(6)
+    uj = np.empty(6)
+    Ri = np.empty(6)
+    Rj = np.empty(6)
+    for n in range(N):
+        ui[:] = 0.0
+        uj[:] = 0.0
+        for k in range(K):
+            ci = idx_i[n, k]
+            wi = w_i[n, k]
+            cj = idx_j[n, k]
+            wj = w_j[n, k]
+            for c in range(6):
+                ui[c] += wi * X[ci, c]
+                uj[c] += wj * X[cj, c]
+        for c in range(3):
+            r = ui[3 + c] - t_i[n, c] * (ui[3 + c] + ui[c]) - uj[3 + c] + t_j[n, c] * (uj[3 + c] + uj[c])
+            if with_constant:
+                r += a[n, c]
+            r *= w2[n]
+            Ri[c] = -t_i[n, c] * r
+            Ri[3 + c] = r - t_i[n, c] * r
+            Rj[c] = t_j[n, c] * r
+            Rj[3 + c] = t_j[n, c] * r - r
+        for k in range(K):
+            ci = idx_i[n, k]
+            wi = w_i[n, k]
+            cj = idx_j[n, k]
+            wj = w_j[n, k]
+            for c in range(6):
+                g[ci, c] += wi * Ri[c]
+                g[cj, c] += wj * Rj[c]
 
 
 def _project(Y: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:

@@ -104,6 +104,28 @@ def _scipy_weights(pts, size, L):
     return out
 
 
+def test_fused_gradient_equals_the_sparse_matrix_products(ring, relit):
+    """The one-pass gradient kernel against S^T (w * dR/dU) r with the operator's sparse S."""
+    from consistentex.align.color import _Operator
+
+    mesh, cams, gb, _ = ring
+    views = [0, 1, 2]
+    cfg = ColorConfig(L=6, stride=3)
+    prob = color_problem(mesh, subset_gbuffers(gb, views), [cams[v] for v in views], relit[views], config=cfg)
+    op = _Operator(prob, cfg)
+    X = np.random.default_rng(1).uniform(0, 0.3, (3 * cfg.L * cfg.L, 6))
+    N = op.N
+    for const in (True, False):
+        r = (2.0 * op.w) * op.residual(X, with_constant=const)
+        Ri = np.hstack([-op.t_i * r, r - op.t_i * r])
+        Rj = np.hstack([op.t_j * r, op.t_j * r - r])
+        ref = op.S.T @ np.vstack([Ri, Rj]) + 2 * op.w_lap * (op.lap @ X) + 2 * op.w_fid * X
+        ref[~op.active] = 0.0
+        got = op.gradient(X) if const else op.hessian_vec(X)
+        assert N > 100 and np.abs(ref).max() > 0
+        np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-13)
+
+
 def test_solver_matches_cvxpy_clarabel(ring, relit):
     """The documented objective, rebuilt here from the samples with scipy's B-splines and solved by
     Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA."""

@@ -19,6 +19,24 @@ def test_stage_round_trip_and_marker(tmp_path):
     assert s.root["views/labels"].chunks == (7,)  # per-face arrays: one chunk
 
 
+def test_read_of_an_index_array_equals_zarrs_orthogonal_selection(tmp_path):
+    s = RunStore.open(tmp_path / "run.zarr", "meshA", "cfg1")
+    a = np.random.default_rng(0).integers(0, 255, (24, 6, 5, 3)).astype(np.uint8)
+    s.write_stage("views", {"images": a}, "h1", per_view=("images",))
+    arr = s.root["views/images"]
+    for idx in ([2, 16, 0, 5, 21, 19, 6, 3, 1, 7, 22, 4], [0, 16], [23], [5, 5, 4], [-1, 0],
+                np.array([3, 1, 2]), np.zeros(24, bool) | (np.arange(24) % 5 == 0)):
+        got = s.read("views", "images", idx)
+        ref = arr.get_orthogonal_selection((np.flatnonzero(idx) if np.asarray(idx).dtype == bool
+                                            else np.asarray(idx) % 24,))
+        np.testing.assert_array_equal(got, ref)
+        np.testing.assert_array_equal(got, a[np.asarray(idx)])
+    assert s.read("views", "images", []).shape == (0, 6, 5, 3)
+    np.testing.assert_array_equal(s.read("views", "images", np.int64(4)), a[4])
+    with pytest.raises(IndexError, match="out of range"):
+        s.read("views", "images", [3, 24])
+
+
 def test_reopen_checks_the_mesh_and_accepts_another_config(tmp_path):
     """The per-stage markers are the only cache key: another config opens the store and its
     stages stay as they are (each one is judged by its own marker); another mesh is refused."""
