@@ -39,6 +39,8 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--size", type=int, default=192)
     ap.add_argument("--kinds", nargs="+", default=list(LEVELS), choices=list(LEVELS))
+    ap.add_argument("--levels", nargs="+", type=int, default=[0, 1, 2], choices=[0, 1, 2],
+                    help="which severities of each kind: 0 milder, 1 the default, 2 harsher")
     ap.add_argument("--methods", nargs="+", default=["full", "average", "mvs"], choices=list(METHODS))
     ap.add_argument("--work", default=None, help="folder for the run folders (default: a temporary one)")
     ap.add_argument("--name", default="severity")
@@ -48,7 +50,7 @@ def main() -> None:
     for mesh in a.meshes:
         for seed in a.seeds:
             for kind in a.kinds:
-                for level in LEVELS[kind]:
+                for level in [LEVELS[kind][k] for k in a.levels]:
                     sub = work / "".join(c if c.isalnum() else "_" for c in level)
                     sub.mkdir(parents=True, exist_ok=True)
                     for method in a.methods:
