@@ -470,8 +470,9 @@ def sweep(
 #: method) within about 2 minutes on 2 cores.
 # Each view is aligned with its 4 largest overlaps (align.max_neighbours; the default 8): the
 # demo selects 21 of its 26 candidates, and on 2 cores without a kept Prefect server it took 138 s
-# with 8, 120 s with 6 and 106 s with 4, its PSNR within 0.02 dB.
-DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4"]
+# with 8, 120 s with 6 and 106 s with 4, its PSNR within 0.02 dB. The warp samples every third
+# pixel (warp.stride=3; the default at 256 px is 2): 112 -> 97 s, 23.31 -> 23.30 dB back to back.
+DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3"]
 
 
 @app.command()
