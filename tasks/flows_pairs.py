@@ -184,7 +184,7 @@ def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     return _pair_flows(store_path, t, [(i, j)])[0]
 
 
-@task(name="pair-flows", task_run_name="pairs-{pairs[0][0]}-{pairs[0][1]}-and-more", tags=["consistentex-pairs"],
+@task(name="pair-flows", task_run_name="pair-batch-from-{pairs[0][0]}-{pairs[0][1]}", tags=["consistentex-pairs"],
       **TASK_OPTS)
 def pair_flows_task(store_path: str, t: int, pairs: list) -> list[str]:
     """:func:`pair_flow_task` for a batch of pairs in one task (``runtime.pairs_per_task``): the
