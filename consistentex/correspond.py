@@ -65,7 +65,7 @@ def correspondence(mesh: Mesh, gb: GBuffers, cameras: list[Camera], i: int, j: i
 
     The surface point of each foreground pixel of view ``i`` (:func:`surface_points`) tested for
     visibility in view ``j`` (:func:`visible_in`), fused into one numba pass over the pixels
-    (about 1 ms instead of 30 at 512 x 512; the alignment stages call it for every ordered pair
+    (about 3.4 ms instead of 30 at 512 x 512; the alignment stages call it for every ordered pair
     of every iteration). ``tests/test_render.py`` checks it against that composition.
 
     Returns

@@ -306,13 +306,14 @@ class RunStore:
                                                           "arrays": manifest}
 
     def read(self, stage: str, name: str, index: Any = ...) -> np.ndarray:
-        """The array ``stage/name``, or ``[index]`` of it (an int, a slice, or an integer array
-        of positions along the first axis)."""
+        """The array ``stage/name``, or ``[index]`` of it: a 1-D list or array of positions (or a
+        boolean mask) along the first axis goes through :func:`_take_first_axis`, anything else
+        (an int, a slice, a tuple of them) to zarr as it is."""
         try:
             arr = self.root[f"{stage}/{name}"]
         except KeyError:
             raise StoreError(f"run store {self.path} has no array {stage}/{name} (has the stage run?)") from None
-        if isinstance(index, (list, tuple, np.ndarray)):
+        if isinstance(index, (list, np.ndarray)) and np.ndim(index) == 1:
             return _take_first_axis(arr, np.asarray(index))
         return np.asarray(arr[index])
 

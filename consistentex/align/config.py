@@ -227,7 +227,7 @@ class RuntimeConfig(BaseModel):
         None, description="Scheduler address of an existing Dask cluster (tcp://host:8786); None starts a local cluster.")
     pairs_per_task: int = Field(
         4, ge=1, le=64, description="Pairwise flows computed by one Prefect task (Stage III b): each Prefect task "
-        "costs about 0.4 s of orchestration on a Dask worker (benchmarks/bench_pairwise_flows.py --batching), "
+        "costs about 0.4 s of orchestration on a Dask worker (benchmarks/bench_pairwise_flows.py, its prefect_batched mode), "
         "a 512 x 512 pair about 1 s; each pair still completes, and is redone after a kill, on its own.")
 
     @field_validator("dask_address")

@@ -33,6 +33,7 @@ def test_read_of_an_index_array_equals_zarrs_orthogonal_selection(tmp_path):
         np.testing.assert_array_equal(got, a[np.asarray(idx)])
     assert s.read("views", "images", []).shape == (0, 6, 5, 3)
     np.testing.assert_array_equal(s.read("views", "images", np.int64(4)), a[4])
+    np.testing.assert_array_equal(s.read("views", "images", (4, slice(1, 3))), a[4, 1:3])  # per-axis
     with pytest.raises(IndexError, match="out of range"):
         s.read("views", "images", [3, 24])
 
