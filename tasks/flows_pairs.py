@@ -1,14 +1,16 @@
-"""Prefect tasks of Stage III b: the pairwise flows f_ij / f_ji, one task per batch of pairs (each pair its own slot).
+"""Stage III b, the pairwise flows f_ij / f_ji: the run's one fan-out stage (each pair an item).
 
-``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is filled one pair at a time:
-every array is chunked one pair per chunk, so pair tasks in different processes write disjoint
-chunks.
+``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is the stage spec :data:`FLOW`
+with a pairs :class:`~consistentex.tasks.runner.FanOut`: the runner plans the pairs and creates
+every array (one pair per chunk, so pair tasks in different processes write disjoint chunks),
+the pair tasks fill one slot per pair and set its ``done`` flag, and the marker comes last
+(:func:`~consistentex.tasks.runner.fan_prepare`, :func:`~consistentex.tasks.runner.fan_items`,
+:func:`~consistentex.tasks.runner.fan_finish`). A run killed half-way keeps its finished pairs.
 
-``prepare_pairs_task`` (in the parent process) creates every array, the pair tasks (submitted
-largest overlap first, ``runtime.pairs_per_task`` pairs each: a Prefect task on a Dask worker
-costs about 0.4 s of orchestration) fill one slot per pair, ``finish_pairs_task`` checks every ``done`` flag and writes the completion marker. A run
-killed half-way keeps its finished pairs: when the stage's ``pending`` attribute still matches
-the config and inputs, prepare keeps the arrays and only the pairs not yet done run again.
+The Prefect tasks here wrap those three steps: ``prepare_pairs_task`` (in the parent process),
+``pair_flows_task`` for a batch of ``runtime.pairs_per_task`` pairs (a Prefect task on a Dask
+worker costs about 0.4 s of orchestration; submitted largest overlap first) and
+``finish_pairs_task``; ``run_stage(store, FLOW, t)`` runs all three in one process.
 
 Focus masks (later alternations, written by Stage IV of alternation t-1): when the store holds
 ``iter/<t>/focus/`` with ``pairs (P', 2)``, ``focus_i (P', H, W) bool`` and ``focus_j``, the
@@ -16,8 +18,6 @@ flows of a pair listed there are restricted to those masks; other pairs use the 
 """
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 from prefect import task
@@ -27,11 +27,12 @@ from consistentex.errors import StoreError
 from consistentex.fileio import atomic_write, png_bytes
 from consistentex.render import subset_gbuffers
 
-from .context import RunContext, as_index, thread_limits
+from .context import RunContext, as_index
+from .runner import FanOut, FanPlan, StageSpec, fan_finish, fan_items, fan_prepare, is_done
 from .stages import TASK_OPTS, load_gbuffers
-from .store import config_hash
 
-FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j", "seconds", "task_span", "done")
+#: the per-pair arrays the flows fill (the runner adds ``seconds``, ``task_span`` and ``done``)
+FLOW_ARRAYS = ("f_ij", "f_ji", "mask_i", "mask_j")
 
 
 def flow_stage(t: int) -> str:
@@ -46,10 +47,6 @@ def flow_source(ctx: RunContext, t: int) -> str:
     """The flow group alternation ``t`` aligns with: its own ``iter/<t>/flow`` with
     ``alternation.reflow``, else ``iter/0/flow`` (the focus then restricts it in the warp)."""
     return flow_stage(t if ctx.config.alternation.reflow else 0)
-
-
-def _stage_hash(ctx: RunContext) -> str:
-    return ctx.config.stage_hash("align")
 
 
 #: Stage III a's group (method 'full'): the colour-adjusted selected views the flows align.
@@ -71,85 +68,23 @@ def source_images(ctx: RunContext, views) -> np.ndarray:
     return s.read("views", "images", idx)
 
 
-def _inputs(ctx: RunContext, t: int) -> str:
+def _plan(ctx: RunContext, t: int) -> FanPlan:
+    """The overlapping pairs of the selected views (each view with its ``align.max_neighbours``
+    largest overlaps), largest estimated overlap first."""
     s = ctx.store
-    parts = [s.fingerprint(k) for k in ("render", "views", "select")]
-    if s.has(COLOR_STAGE):
-        parts.append(s.fingerprint(COLOR_STAGE))
-    if s.has(focus_stage(t)):
-        parts.append(s.fingerprint(focus_stage(t)))
-    return config_hash(parts)  # short: the fingerprint travels as the flow's return value
-
-
-def flow_stage_complete(ctx: RunContext, t: int) -> bool:
-    """Whether ``iter/<t>/flow`` is complete for the run's current config and inputs."""
-    return ctx.store.is_complete(flow_stage(t), _stage_hash(ctx), _inputs(ctx, t))
-
-
-def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
-    return as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2).tolist()
-
-
-def _slot(pairs: np.ndarray, i: int, j: int, where: str) -> int:
-    hit = np.flatnonzero((pairs[:, 0] == i) & (pairs[:, 1] == j))
-    if not hit.size:
-        raise StoreError(f"pair ({i}, {j}) is not among the {len(pairs)} pairs of {where}; expected one of {pairs.tolist()}")
-    return int(hit[0])
-
-
-def create_flow_arrays(s, stage: str, pairs, H: int, W: int) -> None:
-    """``pairs`` and the empty per-pair arrays of ``stage`` (one pair per chunk), replacing any."""
-    P = len(pairs)
-    s.write_array(stage, "pairs", np.asarray(pairs, dtype=np.int64).reshape(P, 2), chunk_first=max(P, 1))
-    for name, shape, dtype in (("f_ij", (P, H, W, 2), np.float32), ("f_ji", (P, H, W, 2), np.float32),
-                               ("mask_i", (P, H, W), bool), ("mask_j", (P, H, W), bool),
-                               ("seconds", (P,), np.float64), ("task_span", (P, 2), np.float64),
-                               ("done", (P,), bool)):
-        s.create_array(stage, name, shape, dtype, chunk_first=1)
-
-
-@task(name="prepare-pairs", **TASK_OPTS)
-def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
-    """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``.
-
-    Returns a small dict: ``{"stage", "complete", "pairs": [[i, j], ...], "todo": [[i, j], ...]}``
-    (``todo``: the pairs not yet computed, largest estimated overlap first; empty when the stage
-    is complete).
-    """
-    ctx = RunContext.load(store_path)
-    s = ctx.store
-    stage = flow_stage(t)
-    h, inputs = _stage_hash(ctx), _inputs(ctx, t)
-    if s.is_complete(stage, h, inputs):
-        return {"stage": stage, "complete": True, "pairs": _pairs(ctx, t), "todo": []}
-    pending = s.attrs(stage).get("pending") or {}
-    if pending == {"config_hash": h, "inputs": inputs} and all(s.has(stage, k) for k in ("pairs",) + FLOW_ARRAYS):
-        pairs = _pairs(ctx, t)
-        done = np.asarray(s.read(stage, "done"), dtype=bool)
-        todo = [pairs[k] for k in _largest_first(_overlap_px(ctx, t, len(pairs))) if not done[k]]
-        return {"stage": stage, "complete": False, "pairs": pairs, "todo": todo}
-    t0 = time.perf_counter()
-    thread_limits()
     sel = as_index(s.read("select", "indices"))
     gb = load_gbuffers(ctx)
     acfg = ctx.config.align
     pairs, area = pair_overlaps(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=acfg.min_overlap,
                                 max_neighbours=acfg.max_neighbours)
-    s.begin_stage(stage)
     n, H, W = gb.mask.shape
-    create_flow_arrays(s, stage, pairs, H, W)
-    s.write_array(stage, "overlap_px", area, chunk_first=max(len(pairs), 1))
-    s.root[stage].attrs.update({"pending": {"config_hash": h, "inputs": inputs}, "n_pairs": len(pairs),
-                                "selected": sel.tolist(), "min_overlap": acfg.min_overlap, "erode_px": acfg.erode_px,
-                                "prepare_seconds": round(time.perf_counter() - t0, 4)})
-    return {"stage": stage, "complete": False, "pairs": [list(p) for p in pairs],
-            "todo": [[int(pairs[k][0]), int(pairs[k][1])] for k in _largest_first(area)]}
-
-
-def _overlap_px(ctx: RunContext, t: int, n: int) -> np.ndarray:
-    """The stage's per-pair overlap estimates (zeros for a stage prepared before they existed)."""
-    s, stage = ctx.store, flow_stage(t)
-    return np.asarray(s.read(stage, "overlap_px")) if s.has(stage, "overlap_px") else np.zeros(n)
+    P = len(pairs)
+    arrays = {"f_ij": ((H, W, 2), np.float32), "f_ji": ((H, W, 2), np.float32),
+              "mask_i": ((H, W), np.bool_), "mask_j": ((H, W), np.bool_)}
+    return FanPlan(items=np.asarray(pairs, dtype=np.int64).reshape(P, 2), arrays=arrays, order=_largest_first(area),
+                   extra={"overlap_px": np.asarray(area, dtype=np.float64).reshape(P)},
+                   attrs={"n_pairs": P, "selected": sel.tolist(), "min_overlap": acfg.min_overlap,
+                          "erode_px": acfg.erode_px})
 
 
 def _largest_first(area: np.ndarray) -> list[int]:
@@ -159,29 +94,78 @@ def _largest_first(area: np.ndarray) -> list[int]:
     return [int(k) for k in np.argsort(-np.asarray(area, dtype=np.float64), kind="stable")]
 
 
-def _read_views(ctx: RunContext, views) -> tuple:
-    """G-buffers, cameras and images of candidate ``views`` only (their chunks of each array)."""
-    cams = ctx.cameras()
-    return load_gbuffers(ctx, views), [cams[v] for v in as_index(views)], source_images(ctx, views)
-
-
-def _focus(ctx: RunContext, t: int, i: int, j: int):
-    s = ctx.store
-    g = focus_stage(t)
+def _focus_masks(ctx: RunContext, t: int) -> dict:
+    """``{(i, j): slot}`` of the focus group of alternation ``t`` (empty when it has none)."""
+    s, g = ctx.store, focus_stage(t)
     if not s.has(g, "pairs"):
-        return None, None
+        return {}
     fp = as_index(s.read(g, "pairs")).reshape(-1, 2)
-    hit = np.flatnonzero((fp[:, 0] == i) & (fp[:, 1] == j))
-    if not hit.size:
-        return None, None
-    k = int(hit[0])
-    return np.asarray(s.read(g, "focus_i", k), dtype=bool), np.asarray(s.read(g, "focus_j", k), dtype=bool)
+    return {(int(i), int(j)): k for k, (i, j) in enumerate(fp.tolist())}
+
+
+def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
+    """The flows of ``pairs``, one pair at a time; the views' G-buffers, cameras and images are
+    read once for the batch."""
+    s = ctx.store
+    views = sorted({int(v) for p in pairs for v in p})
+    at = {v: k for k, v in enumerate(views)}
+    cams = ctx.cameras()
+    gb_all, cams_all, images_all = load_gbuffers(ctx, views), [cams[v] for v in views], source_images(ctx, views)
+    acfg = ctx.config.align
+    focus = _focus_masks(ctx, t)
+    for i, j in ((int(a), int(b)) for a, b in pairs):
+        sub = [at[i], at[j]]
+        k = focus.get((i, j))
+        fi = fj = None
+        if k is not None:
+            fi = np.asarray(s.read(focus_stage(t), "focus_i", k), dtype=bool)
+            fj = np.asarray(s.read(focus_stage(t), "focus_j", k), dtype=bool)
+        pf = pair_flow(ctx.mesh, subset_gbuffers(gb_all, sub), [cams_all[at[i]], cams_all[at[j]]], images_all[sub], 0, 1,
+                       focus_i=fi, focus_j=fj, config=acfg.sift_flow, erode_px=acfg.erode_px,
+                       reduce=flow_reduction(*gb_all.mask.shape[1:], acfg.flow_max_side))
+        yield ({"f_ij": pf.f_ij, "f_ji": pf.f_ji, "mask_i": pf.mask_i, "mask_j": pf.mask_j},
+               f"({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px")
+
+
+#: Stage III b as a fan-out stage spec: one item per overlapping pair of selected views.
+FLOW = StageSpec(
+    name="iter/{t}/flow",
+    sections=("align",),
+    upstream=lambda t: ["render", "views", "select", COLOR_STAGE, focus_stage(t)],
+    fanout=FanOut(key="pairs", plan=_plan, compute=_compute),
+)
+
+
+def flow_stage_complete(ctx: RunContext, t: int) -> bool:
+    """Whether ``iter/<t>/flow`` is complete for the run's current config and inputs."""
+    return is_done(ctx, FLOW, t)
+
+
+def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
+    return as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2).tolist()
+
+
+def _overlap_px(ctx: RunContext, t: int, n: int) -> np.ndarray:
+    """The stage's per-pair overlap estimates."""
+    return np.asarray(ctx.store.read(flow_stage(t), "overlap_px"))
+
+
+@task(name="prepare-pairs", **TASK_OPTS)
+def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
+    """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``
+    (:func:`~consistentex.tasks.runner.fan_prepare` of :data:`FLOW`).
+
+    Returns a small dict: ``{"stage", "complete", "pairs": [[i, j], ...], "todo": [[i, j], ...]}``
+    (``todo``: the pairs not yet computed, largest estimated overlap first; empty when the stage
+    is complete).
+    """
+    return fan_prepare(store_path, FLOW, t)
 
 
 @task(name="pair-flow", task_run_name="pair-{i}-{j}", tags=["consistentex-pairs"], **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
-    return _pair_flows(store_path, t, [(i, j)])[0]
+    return fan_items(store_path, FLOW, t, [[i, j]])[0]
 
 
 @task(name="pair-flows", task_run_name="pair-batch-from-{pairs[0][0]}-{pairs[0][1]}", tags=["consistentex-pairs"],
@@ -190,49 +174,7 @@ def pair_flows_task(store_path: str, t: int, pairs: list) -> list[str]:
     """:func:`pair_flow_task` for a batch of pairs in one task (``runtime.pairs_per_task``): the
     store opened and the views' inputs read once; each pair written, and marked done, as soon as
     it is computed. Returns one line per pair."""
-    return _pair_flows(store_path, t, pairs)
-
-
-def _pair_flows(store_path: str, t: int, pairs) -> list[str]:
-    started = time.time()
-    ctx = RunContext.load(store_path)
-    s = ctx.store
-    stage = flow_stage(t)
-    if not s.has(stage, "pairs"):
-        raise StoreError(f"run store {s.path} has no {stage}/pairs: run prepare_pairs_task(store, {t}) first")
-    listed = as_index(s.read(stage, "pairs")).reshape(-1, 2)
-    done = np.asarray(s.read(stage, "done"), dtype=bool)
-    pairs = [(int(i), int(j)) for i, j in pairs]
-    slots = [_slot(listed, i, j, f"{s.path}/{stage}") for i, j in pairs]
-    out = [f"{stage}[{p}] ({i},{j}) already done" for (i, j), p in zip(pairs, slots)]
-    todo = [k for k, p in enumerate(slots) if not done[p]]
-    if not todo:
-        return out
-    thread_limits()
-    views = sorted({v for k in todo for v in pairs[k]})
-    at = {v: k for k, v in enumerate(views)}
-    gb_all, cams_all, images_all = _read_views(ctx, views)
-    acfg = ctx.config.align
-    g = s.root[stage]
-    for k in todo:
-        (i, j), p = pairs[k], slots[k]
-        sub = [at[i], at[j]]
-        gb = subset_gbuffers(gb_all, sub)
-        focus_i, focus_j = _focus(ctx, t, i, j)
-        pf = pair_flow(ctx.mesh, gb, [cams_all[at[i]], cams_all[at[j]]], images_all[sub], 0, 1, focus_i=focus_i,
-                       focus_j=focus_j, config=acfg.sift_flow, erode_px=acfg.erode_px,
-                       reduce=flow_reduction(*gb.mask.shape[1:], acfg.flow_max_side))
-        # Whole-chunk writes only (one pair per chunk): safe from several processes at once.
-        g["f_ij"][p] = pf.f_ij
-        g["f_ji"][p] = pf.f_ji
-        g["mask_i"][p] = pf.mask_i
-        g["mask_j"][p] = pf.mask_j
-        g["seconds"][p] = pf.seconds
-        g["task_span"][p] = [started, time.time()]
-        g["done"][p] = True  # last: a pair killed before this line is recomputed
-        out[k] = f"{stage}[{p}] ({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px"
-        started = time.time()
-    return out
+    return fan_items(store_path, FLOW, t, pairs)
 
 
 def batches(todo: list, size: int) -> list[list]:
@@ -245,35 +187,7 @@ def batches(todo: list, size: int) -> list[list]:
 @task(name="finish-pairs", **TASK_OPTS)
 def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = None) -> str:
     """Check every pair of ``iter/<t>/flow/`` is done, then write the completion marker."""
-    ctx = RunContext.load(store_path)
-    s = ctx.store
-    stage = flow_stage(t)
-    h, inputs = _stage_hash(ctx), _inputs(ctx, t)
-    if s.is_complete(stage, h, inputs):
-        return s.fingerprint(stage)
-    pending = s.attrs(stage).get("pending") or {}
-    if pending != {"config_hash": h, "inputs": inputs}:
-        raise StoreError(f"{s.path}/{stage} was prepared for other inputs or config; run prepare_pairs_task again")
-    done = np.asarray(s.read(stage, "done"), dtype=bool)
-    if not done.all():
-        missing = np.asarray(s.read(stage, "pairs")).reshape(-1, 2)[~done].tolist()
-        raise StoreError(f"{s.path}/{stage}: {len(missing)} of {len(done)} pairs have no flow yet: {missing}")
-    secs = np.asarray(s.read(stage, "seconds"), dtype=np.float64)
-    span = np.asarray(s.read(stage, "task_span"), dtype=np.float64).reshape(-1, 2)
-    # the stage's time is its wall time (the pairs run side by side), not the sum of its pairs':
-    # the length of the union of the pairs' spans (a stage resumed later leaves out the pause)
-    wall = float(s.attrs(stage).get("prepare_seconds", 0.0))
-    end = -np.inf
-    for a, b in span[np.argsort(span[:, 0], kind="stable")]:
-        if b > end:
-            wall += b - max(a, end)
-            end = b
-    s.root[stage].attrs.update({"pair_seconds_sum": round(float(secs.sum()), 4),
-                                "pair_seconds_max": round(float(secs.max()) if secs.size else 0.0, 4),
-                                "wall_seconds": round(wall, 4)})
-    s.mark_complete(stage, h, inputs)
-    s.root.require_group("timings").attrs[stage] = round(wall, 4)
-    return s.fingerprint(stage)
+    return fan_finish(store_path, FLOW, t)
 
 
 @task(name="flows-picture", **TASK_OPTS)

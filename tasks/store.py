@@ -19,11 +19,14 @@ place it is written down)::
                                    pairs (P,2) int64 (i, j), i < j, candidate indices;
                                    f_ij, f_ji (P,H,W,2) f32 flows in view i's / j's frame
                                    (consistentex.align.pairs); mask_i, mask_j (P,H,W) bool O_ij,
-                                   O_ji; seconds (P,) of each pair's two flows; task_span (P,2)
-                                   epoch start/end of each pair task; done (P,) bool, set by a
-                                   pair task after its other arrays; overlap_px (P,) estimated
-                                   overlap (its cost); attrs: pending (the config hash and
-                                   inputs the arrays were prepared for), n_pairs, selected
+                                   O_ji; overlap_px (P,) estimated overlap (its cost); the
+                                   fan-out arrays every fan-out stage has (tasks.runner):
+                                   seconds (P,) of each pair in its task, task_span (P,2) its
+                                   epoch start/end, done (P,) bool, set after its other arrays;
+                                   attrs: pending (the config hash and inputs the arrays were
+                                   prepared for), order (the pairs' computing order, largest
+                                   first), item_arrays, n_items, prepare_seconds,
+                                   item_seconds_sum/max, wall_seconds, n_pairs, selected
       iter/<t>/warp/               Stage III c: images (k,H,W,3) u8, masks (k,H,W), displacement
                                    (k,H,W,2) f32, controls (k,2,L,L) f64 (start of iteration t+1's
                                    warp); attrs: residuals, Gauss-Newton objective, warm_start
