@@ -6,8 +6,22 @@ B-spline (FFD) weights of pixel ``p`` on an ``L x L`` control lattice spanning t
     Î_i(p) = B(p) c1 + I_i(p) B(p) (1 - c0 - c1)  =  I_i(p) + (1 - I_i(p)) B(p) c1 - I_i(p) B(p) c0
 
 ``c1`` pulls the colour towards white and ``c0`` towards black; ``c0 = c1 = 0`` is the identity.
-Constraints: ``0 <= c0``, ``0 <= c1``, ``c0 + c1 <= 1`` (so ``Î`` stays in [0, 1]) and the
+Constraints (paper): ``0 <= c0``, ``0 <= c1``, ``c0 + c1 <= 1`` (so ``Î`` stays in [0, 1]) and the
 controls whose support holds no foreground pixel (the paper's ``M_i``) fixed at 0.
+
+**Substitution: expanded bounds** (``ColorConfig.expand``, default 0.5; 0 is the paper's).
+Per pixel the model is the affine map ``Î = gain I + offset`` with ``gain = 1 - B(c0 + c1)``
+and ``offset = B c1``; the paper's bounds make ``gain <= 1`` and ``offset >= 0``, so the model can
+only compress contrast: a view lit darker than its neighbours is brightened towards white, never
+by a gain, and the fidelity term prices darkening (``c0``) and brightening (``c1 / (1 - I)``)
+unequally, which tilts the consensus dark. Here the bounds are ``c0, c1 >= -expand``,
+``c0 + c1 <= 1``: gains up to ``1 + 2 expand``, negative offsets, the same price for a gain
+``1 + e`` as for ``1 - e``, and the adjusted colour clipped to [0, 1]. Still a convex QP over a
+triangle per control (shifted and scaled), solved and tested against cvxpy as before. Measured
+(per-view PSNR of the adjusted views against their clean renders, spot at 512 px, illumination
+alone, 24 views): 29.63 dB with the paper's bounds, 31.99 with ``expand`` 0.25 or 0.5 (the bound
+is never reached), overlap residual 8.9 -> 5.8; the duck 32.48 -> 33.98; end to end in
+``ColorConfig.expand``'s description.
 
 Objective, per channel (the channels are independent problems, solved together)::
 
@@ -25,7 +39,7 @@ before solving, so the problem stays a QP): see below.
 
 **The trivial minimiser and the fidelity term.** As printed, the QP is minimised by
 ``c0 + c1 = 1`` with a constant ``c1``: every view becomes one flat colour and both printed
-terms vanish. The paper's model also can only *compress* contrast (it maps ``[0, 1]`` onto
+terms vanish. With its bounds the paper's model also can only *compress* contrast (it maps ``[0, 1]`` onto
 ``[B c1, 1 - B c0]``), so any pull towards agreement is a pull towards grey. We exclude it the
 way the paper's own warp objective (its Eq. with ``mu1 |c - c^(0)|^2``) does: a fidelity term
 ``mu1 |c|^2`` towards the identity ``c = 0``. It makes the problem strictly convex (one
@@ -62,7 +76,7 @@ deviation of the adjusted foreground over that of the input and of the clean vie
 **Solver.** A Jacobi-preconditioned accelerated projected gradient (FISTA with
 gradient-based adaptive restart). The Hessian is never formed: the data term is applied through
 one sparse matrix of the samples' B-spline weights (16 per end of each residual), shared by the
-three channels and by ``c0``/``c1``; the projection onto ``{c0, c1 >= 0, c0 + c1 <= 1}`` is the
+three channels and by ``c0``/``c1``; the projection onto ``{c0, c1 >= -expand, c0 + c1 <= 1}`` is the
 closed-form projection onto a triangle, per control. Checked against cvxpy/Clarabel in the tests.
 
 Units: the images are ``uint8`` sRGB; inside, float ``[0, 1]``; ``residual_before`` /
@@ -539,20 +553,25 @@ def _data_gradient(idx_i, w_i, idx_j, w_j, t_i, t_j, a, with_constant, w2, X, g)
                 g[cj, c] += wj * Rj[c]
 
 
-def _project(Y: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
-    """Euclidean projection of (y0, y1) = (Y[:, :3], Y[:, 3:]) onto {y >= 0, y0 / s0 + y1 / s1 <= 1}."""
-    y0, y1 = Y[:, :3], Y[:, 3:]
-    a0, a1 = 1.0 / s0, 1.0 / s1
+def _project(Y: np.ndarray, s0: np.ndarray, s1: np.ndarray, b: float = 0.0) -> np.ndarray:
+    """Euclidean projection of (y0, y1) = (Y[:, :3], Y[:, 3:]) onto
+    {y0 >= -b s0, y1 >= -b s1, y0 / s0 + y1 / s1 <= 1} (the controls' set {c >= -b, c0 + c1 <= 1}
+    in the preconditioned coordinates y = s c): the triangle {u >= 0, u0 / s0 + u1 / s1 <= 1 + 2 b}
+    shifted by u = y + b s."""
+    r = 1.0 + 2.0 * b
+    y0, y1 = Y[:, :3] + b * s0, Y[:, 3:] + b * s1
+    t0, t1 = r * s0, r * s1
+    a0, a1 = 1.0 / t0, 1.0 / t1
     z0, z1 = np.maximum(y0, 0.0), np.maximum(y1, 0.0)
     bad = a0 * z0 + a1 * z1 > 1.0
     if bad.any():
-        # on the facet a . y = 1: project onto the segment from (s0, 0) to (0, s1)
-        e0, e1 = -s0[bad], s1[bad]
-        lam = ((y0[bad] - s0[bad]) * e0 + y1[bad] * e1) / (e0 * e0 + e1 * e1)
+        # on the facet a . u = 1: project onto the segment from (t0, 0) to (0, t1)
+        e0, e1 = -t0[bad], t1[bad]
+        lam = ((y0[bad] - t0[bad]) * e0 + y1[bad] * e1) / (e0 * e0 + e1 * e1)
         lam = np.clip(lam, 0.0, 1.0)
-        z0[bad] = s0[bad] + lam * e0
+        z0[bad] = t0[bad] + lam * e0
         z1[bad] = lam * e1
-    return np.hstack([z0, z1])
+    return np.hstack([z0 - b * s0, z1 - b * s1])
 
 
 def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -588,14 +607,15 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
     s0, s1 = sq[:, :3], sq[:, 3:]
     X = np.zeros((nv, 6)) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(nv, 6).copy()
     X[~act] = 0.0
-    Y = _project(X * sq, s0, s1)
+    b = float(config.expand)
+    Y = _project(X * sq, s0, s1, b)
     Z = Y.copy()
     theta = 1.0
     converged = False
     it = 0
     for it in range(1, config.max_iter + 1):
         g = op.gradient(Z / sq) / sq
-        Y_new = _project(Z - g / lip, s0, s1)
+        Y_new = _project(Z - g / lip, s0, s1, b)
         Y_new[~act] = 0.0
         step = Y_new - Y
         delta = float(np.abs(step / sq).max())
@@ -612,7 +632,7 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
             break
     X = Y / sq
     X[~act] = 0.0
-    X = _feasible(X)
+    X = _feasible(X, b)
     obj0 = float(op.objective(np.zeros((nv, 6))).sum())
     obj1 = float(op.objective(X).sum())
     if not np.isfinite(obj1) or obj1 > obj0 * (1 + 1e-9):
@@ -622,16 +642,16 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
         "iterations": it, "converged": converged, "objective_before": obj0, "objective_after": obj1, "lipschitz": lip}
 
 
-def _feasible(X: np.ndarray) -> np.ndarray:
-    """Remove float round-off outside the constraint set (c >= 0, c0 + c1 <= 1)."""
-    X = np.maximum(X, 0.0)
-    s = X[:, :3] + X[:, 3:]
-    over = s > 1.0
+def _feasible(X: np.ndarray, b: float = 0.0) -> np.ndarray:
+    """Remove float round-off outside the constraint set (c >= -b, c0 + c1 <= 1)."""
+    U = np.maximum(X, -b) + b          # u = c + b >= 0, u0 + u1 <= 1 + 2 b
+    s = U[:, :3] + U[:, 3:]
+    over = s > 1.0 + 2.0 * b
     if over.any():
-        scale = np.where(over, 1.0 / np.where(over, s, 1.0), 1.0)
-        X[:, :3] *= scale
-        X[:, 3:] *= scale
-    return X
+        scale = np.where(over, (1.0 + 2.0 * b) / np.where(over, s, 1.0), 1.0)
+        U[:, :3] *= scale
+        U[:, 3:] *= scale
+    return U - b
 
 
 def color_objective(prob: ColorProblem, c0: np.ndarray, c1: np.ndarray, config: ColorConfig | None = None) -> np.ndarray:

@@ -126,13 +126,15 @@ def test_fused_gradient_equals_the_sparse_matrix_products(ring, relit):
         np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-13)
 
 
-def test_solver_matches_cvxpy_clarabel(ring, relit):
+@pytest.mark.parametrize("expand", [0.0, 0.5])
+def test_solver_matches_cvxpy_clarabel(ring, relit, expand):
     """The documented objective, rebuilt here from the samples with scipy's B-splines and solved by
-    Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA."""
+    Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA, with the
+    paper's bounds c >= 0 and with the expanded ones c >= -expand."""
     cp = pytest.importorskip("cvxpy")
     mesh, cams, gb, _ = ring
     views = [0, 1, 2]
-    cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000)
+    cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000, expand=expand)
     gbs = subset_gbuffers(gb, views)
     prob = color_problem(mesh, gbs, [cams[v] for v in views], relit[views], config=cfg)
     c0, c1, info = solve_color_problem(prob, cfg)
@@ -176,7 +178,7 @@ def test_solver_matches_cvxpy_clarabel(ring, relit):
         obj = (cp.sum(cp.multiply(wn, cp.square(res)))
                + cfg.mu / n_a * (cp.sum_squares(D @ v0) + cp.sum_squares(D @ v1))
                + cfg.mu1 / n_a * (cp.sum_squares(v0) + cp.sum_squares(v1)))
-        cons = [v0 >= 0, v1 >= 0, v0 + v1 <= 1, v0[~act] == 0, v1[~act] == 0]
+        cons = [v0 >= -expand, v1 >= -expand, v0 + v1 <= 1, v0[~act] == 0, v1[~act] == 0]
         P = cp.Problem(cp.Minimize(obj), cons)
         P.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
         assert P.status == "optimal"
@@ -192,6 +194,9 @@ def test_solver_matches_cvxpy_clarabel(ring, relit):
     np.testing.assert_allclose(info["objective_after"], ours, rtol=1e-12)
     assert np.abs(c0 - ref_c[0]).max() < 1e-3 and np.abs(c1 - ref_c[1]).max() < 1e-3
     assert max(c0.max(), c1.max()) > 0.02  # a non-trivial solution was compared
+    if expand:
+        assert min(c0.min(), c1.min()) < -0.02  # ... that uses the expanded bounds
+        assert min(c0.min(), c1.min()) >= -expand - 1e-12 and (c0 + c1).max() <= 1 + 1e-12
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,13 +221,30 @@ def test_known_illumination_fields_are_reduced(ring, relit, space):
     assert after < 0.85 * before, (before, after)
     assert res.residual_after < 0.5 * res.residual_before
     assert res.converged
-    # contrast kept. The paper's model can only compress contrast (it maps [0, 1] onto
-    # [B c1, 1 - B c0]), so agreement costs some; measured on this case: srgb 0.84-0.88 of the
-    # clean views' std, linear 0.72-0.83 (the fields are gains in sRGB)
+    # contrast kept: agreement costs some (with the paper's bounds the model can only compress);
+    # measured on this case with the default expanded bounds: srgb 0.93-0.97 of the clean views'
+    # std, linear 0.92-1.01 (the fields are gains in sRGB)
     floor = {"srgb": 0.8, "linear": 0.68}[space]
     ratio = _contrast(res.images, clean, m)
     assert ratio.min() > floor and ratio.max() < 1.05, ratio
     assert _contrast(res.images, relit, m).min() > floor - 0.05
+
+
+@pytest.mark.parametrize("space", ["srgb", "linear"])
+def test_expanded_bounds_come_closer_to_the_clean_views_than_the_papers(ring, relit, space):
+    """The known fields are gains and offsets either way; the paper's bounds (expand=0) can undo
+    a darkening only by pulling towards white. Measured: RMSE to the clean views (0-255) srgb
+    13.59 -> 13.03, linear 15.33 -> 14.14 (19.10 before any adjustment); overlap residual
+    8.23 -> 7.16 and 10.49 -> 8.94."""
+    mesh, cams, gb, clean = ring
+    m = gb.mask
+
+    def run(expand):
+        res = adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=2, color_space=space, expand=expand))
+        return np.sqrt(((res.images.astype(float) - clean) ** 2)[m].mean()), res.residual_after
+
+    (paper, paper_res), (ours, ours_res) = run(0.0), run(ColorConfig().expand)
+    assert ours < 0.97 * paper and ours_res < 0.9 * paper_res, (paper, ours, paper_res, ours_res)
 
 
 def test_background_untouched_and_constraints(ring, relit):
@@ -235,7 +257,11 @@ def test_background_untouched_and_constraints(ring, relit):
     assert (res.images[fg] != relit[fg]).any()
     L = ColorConfig().L
     assert res.c0.shape == res.c1.shape == (len(RING), 3, L, L)
-    assert res.c0.min() >= 0 and res.c1.min() >= 0 and (res.c0 + res.c1).max() <= 1 + 1e-12
+    b = ColorConfig().expand
+    assert min(res.c0.min(), res.c1.min()) >= -b - 1e-12 and (res.c0 + res.c1).max() <= 1 + 1e-12
+    assert min(res.c0.min(), res.c1.min()) < 0  # the default's expanded bounds are used
+    paper = adjust_colors(mesh, gb, cams, relit, masks=user, config=ColorConfig(stride=2, expand=0.0))
+    assert paper.c0.min() >= 0 and paper.c1.min() >= 0 and (paper.c0 + paper.c1).max() <= 1 + 1e-12
     inactive = ~np.broadcast_to(res.active[:, None], res.c0.shape)
     assert inactive.any() and (res.c0[inactive] == 0).all() and (res.c1[inactive] == 0).all()
     np.testing.assert_array_equal(res.active, active_controls(fg, L))
