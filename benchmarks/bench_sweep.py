@@ -135,6 +135,7 @@ def main() -> None:
     ap.add_argument("--method", default="average")
     ap.add_argument("--fanout", action="store_true")
     ap.add_argument("--fanout-cases", type=int, default=2)
+    ap.add_argument("--fanout-size", type=int, default=48, help="view size of the fan-out cases")
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     a = ap.parse_args()
@@ -154,7 +155,7 @@ def main() -> None:
         results["throughput"] = throughput(manifest, a.cases, a.method, sets, work, env)
         print(json.dumps(results["throughput"], indent=1), flush=True)
     if a.fanout:
-        results["fanout"] = fanout(manifest, a.fanout_cases, small(48, 1), work)
+        results["fanout"] = fanout(manifest, a.fanout_cases, small(a.fanout_size, 1), work)
         print(json.dumps(results["fanout"], indent=1), flush=True)
     if a.table:
         six = write_evalset(work / "ci", 6, MESHES if MESHES.is_dir() else None, texture_size=256)
