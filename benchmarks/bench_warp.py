@@ -24,7 +24,9 @@ from ``pair_flow`` (SIFT Flow, what the pipeline uses) and, as a control, the ex
 Speed. spot, 10 ring views at 512 px, L = 40, exact flows (SIFT Flow would dominate):
 objective per Gauss-Newton iteration, iterations, wall and CPU seconds of assembly and solve
 (flows and correspondences not included; ``prepare`` separately), serial and with the per-view
-blocks on 2 processes (``concurrent.futures.ProcessPoolExecutor.map`` as ``map_fn``).
+blocks on 2 processes (``concurrent.futures.ProcessPoolExecutor.map`` as ``map_fn``: the terms
+pickled with every call) and on 2 Dask workers (``tasks.blocks.DaskViewBlocks``, what
+``runtime.warp_blocks="dask"`` runs: each view's terms sent once per solve).
 Also mu1/mu2 scaled by 0.1 and 10 on one case, to show the data-term normalization.
 
 Writes ``benchmarks/results/warp.json``. The machine is shared: wall times are noisy, CPU times
@@ -197,12 +199,28 @@ def timing(size: int, n_views: int) -> dict:
     flows = exact_flows(mesh, gb, cams, drift, pairs)
     cfg = WarpConfig()
     out = {"size": size, "views": n_views, "pairs": len(pairs), "L": cfg.L}
-    for mode in ("serial", "2 processes", "serial again"):
+    from contextlib import ExitStack
+
+    from distributed import Client, LocalCluster
+
+    from consistentex.tasks.blocks import DaskViewBlocks
+
+    stack = ExitStack()
+    env = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+    cl = stack.enter_context(LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                          env=env))
+    client = stack.enter_context(Client(cl, set_as_default=False))
+    # "2 dask workers" is what runtime.warp_blocks="dask" runs (each view's terms sent once per
+    # solve, the deltas once per iteration); its first run also loads the kernels in the workers
+    for mode in ("serial", "2 processes", "2 dask workers (cold)", "2 dask workers", "serial again"):
         if mode == "2 processes":
             with ProcessPoolExecutor(2) as ex:
                 list(ex.map(abs, [1, 2]))  # workers started outside the timing
                 c0, t0 = time.process_time(), time.perf_counter()
                 res = align_views(mesh, gb, cams, images, flows=flows, config=cfg, map_fn=ex.map)
+        elif mode.startswith("2 dask"):
+            c0, t0 = time.process_time(), time.perf_counter()
+            res = align_views(mesh, gb, cams, images, flows=flows, config=cfg, map_fn=DaskViewBlocks(client))
         else:
             c0, t0 = time.process_time(), time.perf_counter()
             res = align_views(mesh, gb, cams, images, flows=flows, config=cfg)
@@ -216,6 +234,7 @@ def timing(size: int, n_views: int) -> dict:
         print(f"  {mode:13s}: assembly {s['assembly']:.2f} s (CPU {s['assembly_cpu']:.2f}), solve {s['solve']:.2f} s "
               f"(CPU {s['solve_cpu']:.2f}), prepare {s['prepare']:.2f} s, {res.iterations} GN it, objective "
               f"{[round(o) for o in res.objective]}, CG its {res.solver.get('cg_iterations')}", flush=True)
+    stack.close()
     return out
 
 

@@ -26,6 +26,7 @@ from prefect import task
 
 from consistentex.align.pairs import PairFlow
 
+from .blocks import view_blocks
 from .context import RunContext, as_index
 from .flows_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
 from .runner import StageOutput, StageSpec, run_stage
@@ -124,8 +125,9 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
     prior = None
     if t > 0 and ctx.config.warp.warm_start and ctx.store.has(warp_stage(t - 1), "controls"):
         prior = np.asarray(ctx.store.read(warp_stage(t - 1), "controls"))
-    res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
-                      focus=focus or None, config=ctx.config.warp, prior=prior)
+    with view_blocks(ctx.config.runtime) as map_fn:
+        res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
+                          focus=focus or None, config=ctx.config.warp, prior=prior, map_fn=map_fn)
     attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after}
     for k in ("objective", "iterations", "seconds"):
         if hasattr(res, k):

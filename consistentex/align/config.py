@@ -239,6 +239,12 @@ class RuntimeConfig(BaseModel):
         "costs about 0.4 s of orchestration on a Dask worker (benchmarks/bench_pairwise_flows.py, its prefect_batched mode), "
         "a 512 x 512 pair about 1 s; each pair still completes, and is redone after a kill, on its own.")
 
+    warp_blocks: Literal["serial", "dask"] = Field(
+        "serial", description="Where the joint warp (Stage III c) assembles its per-view normal-equation blocks: "
+        "'serial' in the stage's process, 'dask' one Dask task per view and Gauss-Newton iteration on the run's "
+        "cluster (consistentex.tasks.blocks; each view's terms sent once per solve). Serial by default: on 2 cores "
+        "the assembly gets no faster on 2 workers (benchmarks/bench_warp.py --timing-only).")
+
     @field_validator("dask_address")
     @classmethod
     def _address(cls, v: str | None) -> str | None:

@@ -375,3 +375,34 @@ def test_bad_input_raises_one_line(triple):
     assert "\n" not in str(e.value)
     with pytest.raises(InputError):
         apply_deformation(images, None, np.zeros((3, 2, 5, 5)), WarpConfig())
+
+
+# ---------------------------------------------------------------------------------------------
+# the per-view blocks on a Dask cluster (tasks.blocks)
+
+
+@pytest.mark.slow
+def test_dask_view_blocks_equal_the_serial_assembly_and_send_each_views_terms_once(triple):
+    """One Dask task per view and Gauss-Newton iteration on 2 worker processes: the same
+    deformation as the builtin map, bit for bit (each block is computed by the same pure
+    function), and each view's terms cross to the cluster once for all iterations."""
+    from distributed import LocalCluster
+
+    from consistentex.config import RuntimeConfig
+    from consistentex.tasks.blocks import DaskViewBlocks, view_blocks
+
+    mesh, g, cs, images, drift, flows, solid = triple
+    cfg = WarpConfig(confidence="none", gn_iterations=3)
+    ref = align_views(mesh, g, cs, solid, flows=flows, config=cfg)
+    with view_blocks(RuntimeConfig()) as m:
+        assert m is map                                      # the default: serial
+    with view_blocks(RuntimeConfig(warp_blocks="dask")) as m:
+        assert m is map                                      # no cluster to run on: serial
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        with view_blocks(RuntimeConfig(warp_blocks="dask", dask_address=cl.scheduler_address)) as blocks:
+            assert isinstance(blocks, DaskViewBlocks)
+            got = align_views(mesh, g, cs, solid, flows=flows, config=cfg, map_fn=blocks)
+    assert got.iterations == ref.iterations >= 2
+    np.testing.assert_array_equal(got.displacement, ref.displacement)
+    np.testing.assert_array_equal(got.images, ref.images)
+    assert blocks.scattered == len(cs)
