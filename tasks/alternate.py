@@ -128,7 +128,8 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
     with view_blocks(ctx.config.runtime) as map_fn:
         res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
                           focus=focus or None, config=ctx.config.warp, prior=prior, map_fn=map_fn)
-    attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after}
+    attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after,
+             "blocks_on": "serial" if map_fn is map else "dask"}
     for k in ("objective", "iterations", "seconds"):
         if hasattr(res, k):
             attrs[k] = getattr(res, k)
