@@ -8,7 +8,8 @@
 2. fan-out (``--fanout``): ``--fanout-cases`` cases with method ``full`` on one 2-worker Dask
    cluster, (a) cases in parallel, each case's pair flows serially in its worker (what
    ``texture_sweep`` does), (b) cases one after another, each case's pair flows fanned out on the
-   same cluster (``runtime.dask_address``).
+   same cluster (``runtime.dask_address``), by hand, and (c) the sweep itself with ``fanout="pairs"``
+   (what its default ``"auto"`` does on 2 local workers: (b) inside ``texture_sweep``).
 3. table (``--table``): the 6-case manifest with every method of the paper's table: the table
    and seconds per case and method, extrapolated to the 300-case set.
 
@@ -96,9 +97,15 @@ def fanout(manifest: Path, n: int, sets: list[str], work: Path) -> dict:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, env=env) as cl, \
                 Client(cl):
             t0 = time.perf_counter()
-            r = run_sweep(str(sub), str(work / "fan_cases"), ["full"], sets, dask_address=cl.scheduler_address)
+            r = run_sweep(str(sub), str(work / "fan_cases"), ["full"], sets, dask_address=cl.scheduler_address,
+                          fanout="cases")
             res["cases_parallel_pairs_serial_s"] = round(time.perf_counter() - t0, 1)
             res["cases_parallel_counts"] = r["counts"]
+            t0 = time.perf_counter()
+            r = run_sweep(str(sub), str(work / "fan_turn"), ["full"], sets, dask_address=cl.scheduler_address,
+                          fanout="pairs")
+            res["sweep_in_turn_pairs_on_cluster_s"] = round(time.perf_counter() - t0, 1)
+            res["sweep_in_turn_counts"] = r["counts"]
             t0 = time.perf_counter()
             for c in cases:
                 cfg = load_config(None, [*sets, *c.overrides, f"runtime.dask_address={cl.scheduler_address}"],
@@ -107,6 +114,8 @@ def fanout(manifest: Path, n: int, sets: list[str], work: Path) -> dict:
                              config=cfg.model_dump(mode="json"))
             res["cases_serial_pairs_on_cluster_s"] = round(time.perf_counter() - t0, 1)
     res["speedup_cases_parallel"] = round(res["cases_serial_pairs_on_cluster_s"] / res["cases_parallel_pairs_serial_s"], 3)
+    res["speedup_sweep_in_turn_over_cases_parallel"] = round(
+        res["cases_parallel_pairs_serial_s"] / res["sweep_in_turn_pairs_on_cluster_s"], 3)
     return res
 
 

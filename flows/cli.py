@@ -379,6 +379,10 @@ def flows(
         store = Path(run_dir) / "run.zarr"
         if not store.is_dir():
             _fail(f"no run store at {store}: give the --out folder of a `consistentex texture` run")
+        from consistentex.flows.sweep import FANOUTS
+
+        if fanout not in FANOUTS:
+            _fail(f"--fanout {fanout!r} is not one of {', '.join(FANOUTS)}")
         if dask_address is not None and "://" not in dask_address:
             _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
         with run_lock(run_dir, wait=wait, on_wait=_say):
@@ -426,6 +430,7 @@ def sweep(
     dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),
     method: List[str] = typer.Option([], "--method", metavar="M", show_default="full", help="Method for rows without a method cell, repeatable: average, best-view, mvs, full, full-no-select, full-no-align, full-1-iter, or all."),
     overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Config override for every case (repeatable; `consistentex config` lists them)."),
+    fanout: str = typer.Option("cases", "--fanout", metavar="cases|pairs", show_default=True, help="cases: cases side by side, each case's pair flows serially in its worker (measured faster on 2 cores); pairs: the full-method cases one at a time, their pair flows on the cluster (the baselines still side by side)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Texture every case of MANIFEST with every method into DIR (resumable), then summarize."""
@@ -435,6 +440,10 @@ def sweep(
         from consistentex.manifest import load_manifest, parse_methods
 
         _check_out(out)
+        from consistentex.flows.sweep import FANOUTS
+
+        if fanout not in FANOUTS:
+            _fail(f"--fanout {fanout!r} is not one of {', '.join(FANOUTS)}")
         if dask_address is not None and "://" not in dask_address:
             _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
         for ov in overrides:
@@ -453,7 +462,8 @@ def sweep(
         with run_lock(out):
             pass  # busy now: say so before Prefect starts (texture_sweep holds it for the run)
         _say(f"{len(cases)} cases from {manifest} into {out}")
-        result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address, progress=not quiet)
+        result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address, progress=not quiet,
+                           fanout=fanout)
     except ConsistentexError as exc:
         _fail(str(exc))
     c = result["counts"]

@@ -16,9 +16,18 @@ other case runs, and inside it the run store's markers skip every stage already 
 case killed half-way resumes at its first unfinished stage. Failed cases are tried again on a
 rerun (bad input fails again at once, before any stage).
 
-Per-case fan-out runs serially inside the case's worker (``runtime.workers=1``): with cases in
-parallel every core is already busy, and the stages outside the pairwise flows (render, colour
-adjustment, warp, TRW-S, bake) are serial anyway; ``benchmarks/bench_sweep.py`` measures both.
+Per-case fan-out (``fanout``): ``"cases"`` (the default) runs the cases side by side on the
+cluster, each case's pair flows serially inside its worker (``runtime.workers=1``); ``"pairs"``
+runs the cases of method ``full`` (the only ones with a fan-out) one at a time in the sweep's
+process, each with its pair tasks on the sweep's cluster, while the baselines still run side by
+side. Measured on 2 cores, 4 cases of ``full`` at 128 px on 2 workers, back to back in one
+process: ``"cases"`` 50.5 s, ``"pairs"`` 65.7 and 62.3 s (``benchmarks/bench_sweep.py --fanout``
+gives 68.5 against 80.1 s). Two cases side by side slow every stage of each (their stage times
+add up to 69 s against 37-42 s in turn: the warp and TRW-S lose the second core and share the
+memory bandwidth), but in turn each case's 5-6 s outside its stages (the case's flow and
+subflows, its checks, connecting to the cluster and warming its workers) is paid serially, and
+at this size that costs more. Cases whose stages dominate (larger views) may favour ``"pairs"``;
+that is not measured.
 
 Composition only: the case logic is :func:`consistentex.flows.texture.texture_mesh`, the table
 :mod:`consistentex.sweep_summary`, the manifest :mod:`consistentex.manifest`.
@@ -46,6 +55,8 @@ from consistentex.sweep_summary import case_row, method_table, table_records, wr
 CASE_FILE = "case.json"
 #: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
 DEFAULT_METHODS = ("full",)
+#: texture_sweep's ways of spreading a sweep over the cluster (module doc).
+FANOUTS = ("cases", "pairs")
 #: Retries of a case after a transient failure (a lost worker, a killed process, an OS error);
 #: the delays grow 2 s, 4 s, ... Bad input is never retried (:func:`transient`).
 CASE_RETRIES = 2
@@ -277,23 +288,60 @@ def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int) 
                 value = fut.result(raise_on_failure=False)
             except (Exception, asyncio.CancelledError) as exc:  # a lost future (KilledWorker, cancelled) raises here
                 value = exc
-            if isinstance(value, dict):
-                rows[u.name] = value
-            else:
-                err = (f"{type(value).__name__}: {_one_line(value)}" if isinstance(value, BaseException)
-                       else f"no result ({type(value).__name__})")
-                row = case_row(u.case.id, u.method, "failed", error=err)
-                _write_marker(u, row)
-                rows[u.name] = row
+            rows[u.name] = value if isinstance(value, dict) else _failed_row(u, value)
             bar.update(1)
             bar.set_postfix_str(f"{u.name} {rows[u.name]['status']}")
             _progress_artifact(done_before + n, total, art)
     return rows
 
 
+def _failed_row(u: Unit, value) -> dict:
+    err = (f"{type(value).__name__}: {_one_line(value)}" if isinstance(value, BaseException)
+           else f"no result ({type(value).__name__})")
+    row = case_row(u.case.id, u.method, "failed", error=err)
+    _write_marker(u, row)
+    return row
+
+
+@flow(name="sweep-cases-in-turn", validate_parameters=False)
+def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, total: int) -> dict:
+    """Run the units one at a time in this process (``case_task`` called directly: its retries
+    apply), each case's pair tasks on this flow's Dask cluster (``runtime.dask_address``)."""
+    from prefect.context import FlowRunContext
+    from tqdm import tqdm
+
+    address = FlowRunContext.get().task_runner.client.scheduler.address
+    rows: dict[str, dict] = {}
+    art = _progress_artifact(done_before, total)
+    with tqdm(total=total, initial=done_before, desc="sweep (in turn)", unit="run", disable=not progress) as bar:
+        for n, u in enumerate(units, 1):
+            cfg = json.loads(json.dumps(u.config))
+            cfg.setdefault("runtime", {}).update(dask_address=address)   # where, not what: the key stays
+            try:
+                rows[u.name] = case_task(u.name, u.case, u.method, str(u.out), cfg, u.key)
+            except Exception as exc:  # after its retries: recorded, the others go on
+                rows[u.name] = _failed_row(u, exc)
+            bar.update(1)
+            bar.set_postfix_str(f"{u.name} {rows[u.name]['status']}")
+            _progress_artifact(done_before + n, total, art)
+    return rows
+
+
+def in_turn(unit: Unit, fanout: str, workers: int, dask_address: str | None) -> bool:
+    """Whether ``unit`` runs in turn with its pair tasks on the sweep's cluster (``fanout``,
+    module doc) rather than beside the other cases."""
+    if fanout not in FANOUTS:
+        raise InputError(f"fanout must be one of {', '.join(FANOUTS)}, got {fanout!r}")
+    if fanout != "pairs" or unit.config is None or dask_address is None and int(workers) <= 1:
+        return False   # bad input fails in the plan; one worker: everything runs in this process anyway
+    cfg = unit.config
+    return cfg.get("method") == "full" and bool(cfg.get("alternation", {}).get("align", True))
+
+
 @flow(name="texture-sweep", validate_parameters=False)
 def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, sets: list[str] | None = None,
-                  workers: int = 2, dask_address: str | None = None, progress: bool = False) -> dict:
+                  workers: int = 2, dask_address: str | None = None, progress: bool = False,
+                  fanout: str = "cases") -> dict:
     """Texture every case of ``manifest`` with every method into ``out`` and summarize.
 
     Parameters
@@ -306,6 +354,8 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     sets : ``key=value`` config overrides applied to every case
     workers : local Dask cluster of this many one-thread workers (1: this process, no cluster)
     dask_address : an existing cluster's scheduler instead (``tcp://host:8786``)
+    fanout : ``"cases"`` (cases side by side) or ``"pairs"`` (the ``full`` cases in turn, their
+        pair tasks on the cluster; module doc)
 
     Cases run in Dask workers, which need a shared Prefect API server: run it inside
     :func:`consistentex.flows.runtime.ensure_prefect_server` or with ``PREFECT_API_URL`` set
@@ -314,6 +364,8 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     """
     from consistentex.tasks.store import run_lock
 
+    if fanout not in FANOUTS:
+        raise InputError(f"fanout must be one of {', '.join(FANOUTS)}, got {fanout!r}")
     cases = load_manifest(manifest)
     out_dir = Path(out)
     units = plan(cases, out_dir, methods, sets)
@@ -335,8 +387,15 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
             else:
                 todo.append(u)
         if todo:
-            sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))
-            rows.update(sub(todo, progress, len(units) - len(todo), len(units)))
+            turn = [u for u in todo if in_turn(u, fanout, workers, dask_address)]
+            side = [u for u in todo if u not in turn]
+            done_before = len(units) - len(todo)
+            if side:
+                sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))
+                rows.update(sub(side, progress, done_before, len(units)))
+            if turn:
+                sub = _run_cases_in_turn.with_options(task_runner=_runner(workers, dask_address))
+                rows.update(sub(turn, progress, done_before + len(side), len(units)))
         else:
             _progress_artifact(len(units), len(units))
         ordered = [rows[u.name] for u in units]
@@ -356,7 +415,8 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
 
 
 def run_sweep(manifest: str, out: str, methods: list[str] | None = None, sets: list[str] | None = None,
-              workers: int = 2, dask_address: str | None = None, progress: bool = False) -> dict:
+              workers: int = 2, dask_address: str | None = None, progress: bool = False,
+              fanout: str = "cases") -> dict:
     """:func:`texture_sweep`, inside a loopback Prefect server when its cases run on Dask workers
     and no ``PREFECT_API_URL`` is configured."""
     from contextlib import nullcontext
@@ -365,4 +425,4 @@ def run_sweep(manifest: str, out: str, methods: list[str] | None = None, sets: l
 
     dask = dask_address is not None or int(workers) > 1
     with ensure_prefect_server() if dask else nullcontext():
-        return texture_sweep(manifest, out, methods, sets, workers, dask_address, progress)
+        return texture_sweep(manifest, out, methods, sets, workers, dask_address, progress, fanout)

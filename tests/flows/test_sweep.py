@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from consistentex.sweep_summary import DETERMINISTIC_FIELDS, read_summary_csv
 
@@ -346,3 +347,42 @@ def test_ci_evaluation_set_through_the_sweep(tmp_path):
     assert all(e["done"] == 6 and e["failed"] == 0 for e in table.values())
     html = (out / "summary.html").read_text()
     assert all(f">{m}<" in html for m in table)
+
+
+def test_fanout_choice(tmp_path):
+    """"pairs": the full cases in turn whenever there is a cluster; baselines and full
+    --no-align (no pair flows) always side by side; "cases" (the default): all side by side; one
+    worker: nothing to spread. A bad choice is refused in one line."""
+    from consistentex.errors import InputError
+    from consistentex.flows.sweep import in_turn, plan
+    from consistentex.manifest import load_manifest
+
+    p = _manifest(tmp_path / "m", n=1)
+    full, avg, noalign = plan(load_manifest(p), tmp_path / "out", ["full", "average", "full-no-align"], TINY)
+    assert [in_turn(full, "pairs", w, None) for w in (1, 2, 4)] == [False, True, True]
+    assert in_turn(full, "pairs", 1, "tcp://127.0.0.1:8786")
+    assert not any(in_turn(u, f, 2, None) for u in (avg, noalign) for f in ("pairs", "cases"))
+    assert not in_turn(full, "cases", 2, None)
+    with pytest.raises(InputError, match="fanout must be one of cases, pairs"):
+        in_turn(full, "auto", 2, None)
+
+
+def test_pairs_fanout_runs_the_full_cases_in_turn_on_the_cluster(tmp_path):
+    """fanout "pairs" on 2 local workers: every row done, the full cases ran in this process with
+    their pair tasks on the sweep's cluster (the config each ran with names its scheduler; the
+    plan's key does not, so a rerun with the default fanout skips them), the baseline in a worker."""
+    from consistentex.flows.sweep import run_sweep
+
+    p = _manifest(tmp_path / "m", n=2)
+    out = tmp_path / "out"
+    res = run_sweep(str(p), str(out), ["full", "average"], TINY, workers=2, fanout="pairs")
+    assert res["counts"] == {"done": 4, "failed": 0}
+    for r in res["rows"]:
+        ran = yaml.safe_load((out / r["case"] / r["method"] / "config.yaml").read_text())["runtime"]
+        if r["method"] == "full":
+            assert str(ran["dask_address"]).startswith("tcp://127.0.0.1:"), ran
+            assert (out / r["case"] / "full" / "run.zarr" / "iter" / "0" / "flow").is_dir()
+        else:
+            assert ran["dask_address"] is None and ran["workers"] == 1, ran
+    again = run_sweep(str(p), str(out), ["full", "average"], TINY, workers=1)
+    assert again["ran"] == 0 and again["counts"] == res["counts"]
