@@ -379,10 +379,6 @@ def flows(
         store = Path(run_dir) / "run.zarr"
         if not store.is_dir():
             _fail(f"no run store at {store}: give the --out folder of a `consistentex texture` run")
-        from consistentex.flows.sweep import FANOUTS
-
-        if fanout not in FANOUTS:
-            _fail(f"--fanout {fanout!r} is not one of {', '.join(FANOUTS)}")
         if dask_address is not None and "://" not in dask_address:
             _fail(f"--dask-address {dask_address!r} is not a scheduler address; expected e.g. tcp://host:8786")
         with run_lock(run_dir, wait=wait, on_wait=_say):

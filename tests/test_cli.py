@@ -407,3 +407,9 @@ def test_prefect_files_live_in_a_bounded_home(tmp_path, monkeypatch):
     monkeypatch.setenv("PREFECT_HOME", str(mine))
     cli._prefect_env()
     assert os.environ["PREFECT_HOME"] == str(mine) and (mine / "storage").exists()
+
+
+def test_sweep_refuses_an_unknown_fanout_in_one_line(tmp_path):
+    code, err = _run(["sweep", str(tmp_path / "cases.csv"), "--out", str(tmp_path / "out"), "--fanout", "threads"])
+    assert code == 2 and "--fanout 'threads' is not one of cases, pairs" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
