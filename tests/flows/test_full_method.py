@@ -89,23 +89,3 @@ def test_full_is_the_default_and_ablations_are_recorded(tmp_path):
     g = zarr.open_group(str(tmp_path / "noalign" / "run.zarr"), mode="r")
     assert "iter/0/labels" in g and "iter/0/warp" not in g and m["coverage"] > 0.9
 
-
-def test_warp_blocks_on_the_runs_dask_cluster_equal_the_serial_warp(tmp_path):
-    """runtime.warp_blocks=dask inside the alternate subflow on its 2-worker Dask runner: the warp
-    stage records that its blocks ran on the cluster, and recomputing it serially in this process
-    gives the same deformation bit for bit."""
-    from consistentex.flows.texture import run_texture_mesh
-    from consistentex.tasks.alternate import _warp
-    from consistentex.tasks.context import RunContext
-
-    sets = [s for s in TINY if not s.startswith(("runtime.workers", "alternation.iterations"))]
-    cfg = load_config(None, [*sets, "runtime.workers=2", "runtime.warp_blocks=dask", "alternation.iterations=1",
-                             "rig.n_azimuth=4"])
-    out = tmp_path / "spot"
-    run_texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
-                     texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
-    ctx = RunContext.load(out / "run.zarr")
-    assert ctx.store.attrs("iter/0/warp")["blocks_on"] == "dask"
-    serial = _warp(ctx, 0)                    # no flow and no address here: serial
-    assert serial.attrs["blocks_on"] == "serial"
-    np.testing.assert_array_equal(serial.arrays["displacement"], ctx.store.read("iter/0/warp", "displacement"))

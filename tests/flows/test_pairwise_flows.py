@@ -221,6 +221,41 @@ def test_workers_get_one_thread_and_the_harness_api():
         assert rep.get("numba_threads", 1) == 1
 
 
+def _sum3(a, b, c):
+    return a + b + c
+
+
+@task(cache_policy=NO_CACHE)
+def _blocks_probe() -> dict:
+    """What the warp stage does inside the alternate subflow: a task called directly in a flow on
+    a Dask runner opens view_blocks for runtime.warp_blocks='dask'."""
+    from consistentex.config import RuntimeConfig
+    from consistentex.tasks.blocks import view_blocks
+
+    with view_blocks(RuntimeConfig(warp_blocks="dask")) as blocks:
+        return {"kind": type(blocks).__name__, "address": blocks.client.scheduler.address,
+                "values": blocks(_sum3, [1, 2], [10, 10], [100, 100]), "scattered": blocks.scattered}
+
+
+@flow(validate_parameters=False)
+def _blocks_flow() -> dict:
+    return _blocks_probe()
+
+
+def test_warp_blocks_find_the_flows_dask_cluster():
+    """runtime.warp_blocks='dask' with no address: the blocks go to the cluster of the Dask
+    runner of the flow the stage runs in (the alternate subflow's), one task per view, results
+    in view order, each view's terms sent once."""
+    from distributed import LocalCluster
+
+    from consistentex.flows.runtime import dask_task_runner
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        got = _blocks_flow.with_options(task_runner=dask_task_runner(address=cluster.scheduler_address))()
+        address = cluster.scheduler_address
+    assert got == {"kind": "DaskViewBlocks", "address": address, "values": [111, 112], "scattered": 2}
+
+
 def test_cli_flows_on_a_finished_run(store):
     """`consistentex flows RUN_DIR`: the flows of another alternation index, the one-line summary
     and the picture (one row of 4 tiles per pair shown)."""

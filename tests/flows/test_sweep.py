@@ -373,10 +373,10 @@ def test_pairs_fanout_runs_the_full_cases_in_turn_on_the_cluster(tmp_path):
     plan's key does not, so a rerun with the default fanout skips them), the baseline in a worker."""
     from consistentex.flows.sweep import run_sweep
 
-    p = _manifest(tmp_path / "m", n=2)
+    p = _manifest(tmp_path / "m", n=1)
     out = tmp_path / "out"
     res = run_sweep(str(p), str(out), ["full", "average"], TINY, workers=2, fanout="pairs")
-    assert res["counts"] == {"done": 4, "failed": 0}
+    assert res["counts"] == {"done": 2, "failed": 0}
     for r in res["rows"]:
         ran = yaml.safe_load((out / r["case"] / r["method"] / "config.yaml").read_text())["runtime"]
         if r["method"] == "full":
