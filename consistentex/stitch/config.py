@@ -34,13 +34,21 @@ class MvsConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     data_term: Literal["gmi", "area"] = Field(
-        "gmi", description="Face quality per view: 'gmi' = integral of the Sobel gradient magnitude of the grayscale view over the face's pixels; 'area' = the face's pixel count.")
+        "area", description="Face quality per view: 'gmi' = integral of the Sobel gradient magnitude of the grayscale view over the face's pixels "
+                            "(the MVS-Texturing paper's term and texrecon's default); 'area' = the face's pixel count (texrecon -d area). "
+                            "'area' by default, measured: at 192 px, spot and duck, all perturbations, held-out PSNR 17.34 / 15.85 dB with 'gmi' "
+                            "against 19.25 / 24.26 with 'area'; clean views 31.48 / 30.19 against 32.69 / 35.67 "
+                            "(benchmarks/results/mvs_*.json). GMI rewards the sharpest view of a face, and with drifted or changed "
+                            "content that is often the wrong one; on flat colour it rewards noise and silhouette texels.")
     smoothness: float = Field(
         1.0, ge=0.0, le=100.0, description="Potts weight w per pair of adjacent faces with different labels, relative to the data cost in [0, 1].")
     quality_percentile: float = Field(
         0.995, gt=0.0, le=1.0, description="Qualities are clamped to this quantile over all feasible (face, view) pairs before normalizing to [0, 1].")
     outlier_removal: Literal["none", "gauss_clamping", "gauss_damping"] = Field(
-        "gauss_clamping", description="Photo-consistency check (Sec. 3.1). 'gauss_clamping' makes rejected views infeasible; 'gauss_damping' scales qualities by the Gaussian of a 5x wider covariance. (The authors' CLI defaults to 'none'; the paper's method uses it.)")
+        "gauss_damping", description="Photo-consistency check (Sec. 3.1). 'gauss_clamping' makes rejected views infeasible; 'gauss_damping' scales qualities by the Gaussian of a 5x wider covariance. (The authors' CLI defaults to 'none'; texrecon -o gauss_damping is the reference setting of the comparison.) "
+                                     "'gauss_damping' by default, measured (192 px, spot and duck, all perturbations): with 'gmi' 17.34 / 15.85 dB "
+                                     "('gauss_clamping', which rejects nothing here: see outlier_init) against 19.28 / 17.23; with 'area' "
+                                     "19.25 / 24.26 against 19.77 / 24.84.")
     outlier_threshold: float = Field(
         6e-3, gt=0.0, lt=1.0, description="Views whose unnormalized Gaussian value exp(-d^2/2) of the Mahalanobis distance d is below this are outliers (6e-3 <=> d > 3.2).")
     outlier_min_covariance: float = Field(

@@ -127,7 +127,7 @@ def _rgb_to_ycbcr(c: np.ndarray) -> np.ndarray:
     return c @ M.T + np.array([0.0, 0.5, 0.5])
 
 
-def face_view_stats(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str = "gmi",
+def face_view_stats(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str = "area",
                     cameras: list[Camera] | None = None, subpixel_faces: bool = True,
                     erode_silhouette: bool = True) -> FaceViewStats:
     """Quality, mean colour and visibility of every face in every view (see :class:`FaceViewStats`).
@@ -308,7 +308,7 @@ def normalize_quality(quality: np.ndarray, feasible: np.ndarray, percentile: flo
     return cost
 
 
-def mvs_data_terms(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str = "gmi", *,
+def mvs_data_terms(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str = "area", *,
                    cameras: list[Camera] | None = None, infeasible: np.ndarray | None = None,
                    percentile: float = 0.995, subpixel_faces: bool = True,
                    erode_silhouette: bool = True) -> np.ndarray:
