@@ -327,11 +327,16 @@ def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, tota
     return rows
 
 
+def check_fanout(fanout: str) -> None:
+    """Raise :class:`InputError` (one line) unless ``fanout`` is one of :data:`FANOUTS`."""
+    if fanout not in FANOUTS:
+        raise InputError(f"fanout must be one of {', '.join(FANOUTS)}, got {fanout!r}")
+
+
 def in_turn(unit: Unit, fanout: str, workers: int, dask_address: str | None) -> bool:
     """Whether ``unit`` runs in turn with its pair tasks on the sweep's cluster (``fanout``,
     module doc) rather than beside the other cases."""
-    if fanout not in FANOUTS:
-        raise InputError(f"fanout must be one of {', '.join(FANOUTS)}, got {fanout!r}")
+    check_fanout(fanout)
     if fanout != "pairs" or unit.config is None or dask_address is None and int(workers) <= 1:
         return False   # bad input fails in the plan; one worker: everything runs in this process anyway
     cfg = unit.config
@@ -364,8 +369,7 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     """
     from consistentex.tasks.store import run_lock
 
-    if fanout not in FANOUTS:
-        raise InputError(f"fanout must be one of {', '.join(FANOUTS)}, got {fanout!r}")
+    check_fanout(fanout)
     cases = load_manifest(manifest)
     out_dir = Path(out)
     units = plan(cases, out_dir, methods, sets)

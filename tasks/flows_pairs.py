@@ -145,7 +145,7 @@ def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
     return as_index(ctx.store.read(flow_stage(t), "pairs")).reshape(-1, 2).tolist()
 
 
-def _overlap_px(ctx: RunContext, t: int, n: int) -> np.ndarray:
+def _overlap_px(ctx: RunContext, t: int) -> np.ndarray:
     """The stage's per-pair overlap estimates."""
     return np.asarray(ctx.store.read(flow_stage(t), "overlap_px"))
 
@@ -203,7 +203,7 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     if not flow_stage_complete(ctx, t):
         raise StoreError(f"{s.path}/{stage} is not complete: run the pairwise flows first")
     pairs = _pairs(ctx, t)
-    show = _largest_first(_overlap_px(ctx, t, len(pairs)))[: max(1, int(max_pairs))]
+    show = _largest_first(_overlap_px(ctx, t))[: max(1, int(max_pairs))]
     views = sorted({v for k in show for v in pairs[k]})
     gb = load_gbuffers(ctx, views)
     cams = [ctx.cameras()[v] for v in views]
