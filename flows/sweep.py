@@ -307,10 +307,13 @@ def _failed_row(u: Unit, value) -> dict:
 def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, total: int) -> dict:
     """Run the units one at a time in this process (``case_task`` called directly: its retries
     apply), each case's pair tasks on this flow's Dask cluster (``runtime.dask_address``)."""
-    from prefect.context import FlowRunContext
     from tqdm import tqdm
 
-    address = FlowRunContext.get().task_runner.client.scheduler.address
+    from consistentex.tasks.blocks import flow_scheduler_address
+
+    address = flow_scheduler_address()
+    if address is None:
+        raise RuntimeError("_run_cases_in_turn needs a Dask task runner (texture_sweep gives it one)")
     rows: dict[str, dict] = {}
     art = _progress_artifact(done_before, total)
     with tqdm(total=total, initial=done_before, desc="sweep (in turn)", unit="run", disable=not progress) as bar:
@@ -391,8 +394,9 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
             else:
                 todo.append(u)
         if todo:
-            turn = [u for u in todo if in_turn(u, fanout, workers, dask_address)]
-            side = [u for u in todo if u not in turn]
+            turn, side = [], []
+            for u in todo:
+                (turn if in_turn(u, fanout, workers, dask_address) else side).append(u)
             done_before = len(units) - len(todo)
             if side:
                 sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))

@@ -50,16 +50,19 @@ class DaskViewBlocks:
         return self.client.gather(self.client.map(fn, futs, deltas, Ls, pure=False))
 
 
-def _cluster_address(runtime) -> str | None:
-    """The scheduler of the run's cluster: ``runtime.dask_address``, else the Dask runner of the
-    flow this runs in (the ``alternate`` subflow's local cluster), else None."""
-    if runtime.dask_address:
-        return runtime.dask_address
+def flow_scheduler_address() -> str | None:
+    """The scheduler of the Dask runner of the flow this runs in (its cluster started), else None."""
     from prefect.context import FlowRunContext
 
     runner = getattr(FlowRunContext.get(), "task_runner", None)
     client = getattr(runner, "_client", None)  # prefect_dask's own get_dask_client reads it the same way
     return client.scheduler.address if client is not None else None
+
+
+def _cluster_address(runtime) -> str | None:
+    """The scheduler of the run's cluster: ``runtime.dask_address``, else the Dask runner of the
+    flow this runs in (the ``alternate`` subflow's local cluster), else None."""
+    return runtime.dask_address or flow_scheduler_address()
 
 
 @contextmanager
