@@ -41,14 +41,17 @@ class BakeConfig(BaseModel):
     gutter: int = Field(4, ge=0, le=64, description="Texels of padding grown around every UV island.")
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
     blend_sigma: float | None = Field(
-        None, gt=0.0, le=1.0,
-        description="For the methods that bake one view per face: None bakes each face from its labelled view alone (the "
-                    "paper). A colour distance (sRGB in [0, 1], RMS over channels): each texel becomes the cos^2-weighted mean "
-                    "of its labelled view and of every selected view that sees it, each other view weighted also by "
-                    "exp(-d^2 / (2 sigma^2)), d its difference to the labelled view's colour (bake.anchored_blend). "
-                    "Off: at 512 px, 24 candidates, 0.05 measured +0.04 dB on spot (all perturbations; SSIM 0.982 -> 0.987), "
-                    "-0.16 dB on the duck (SSIM +0.003) and +0.14 dB on the duck's clean views (41.11 -> 41.25; 'average' "
-                    "42.60, '--no-align' 41.87).")
+        None, ge=0.0, le=1.0,
+        description="For the methods that bake one view per face. A colour distance (sRGB in [0, 1], RMS over channels): "
+                    "each texel becomes the cos^2-weighted mean of its labelled view and of every selected view that sees "
+                    "it, each other view weighted also by exp(-d^2 / (2 sigma^2)), d its difference to the labelled view's "
+                    "colour (bake.anchored_blend); 0 bakes each face from its labelled view alone (the paper). Unset: 0.1 "
+                    "for 'full', 0 for the baselines. Measured for 'full' (benchmarks/results/foreign.json and README): on views "
+                    "corrupted by bench_foreign.py (spot, 192 px; shift, rotation, exposure, gamma, blur, wrong views, "
+                    "noise + JPEG, two severities each, and clean) 0.1 was better than 0 in all 15 cases (+0.02 to +1.16 dB, "
+                    "mean +0.37; 0.05 and 0.2 gave less on the four tried), on 8 of the 9 synthetic severity cases at 192 px "
+                    "(each kind alone, three levels) by +0.18 to +0.39 (illumination 0.5: -0.10), and at 512 px, 24 candidates, +0.13 / +0.01 dB (spot / duck, all "
+                    "perturbations), -0.13 / +0.01 (illumination alone), SSIM higher in all four.")
     seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full': after the colour adjustment and the warp it measured worse on 6 of 8 synthetic cases (mean held-out PSNR 28.40 against 28.50 dB, SSIM 0.949 against 0.957; it helped PSNR only on the two flat meshes, duck and pepper, +0.3 and +0.4 dB, where it cost 0.025 SSIM): benchmarks/results/bake_choice.json")
 
 
@@ -107,7 +110,10 @@ class RunConfig(BaseModel):
             bake = data.get("bake") or {}
             bake = bake.model_dump() if isinstance(bake, BaseModel) else dict(bake)
             if bake.get("seam_leveling") is None:
-                data = {**data, "bake": {**bake, "seam_leveling": data.get("method", "full") == "mvs"}}
+                bake = {**bake, "seam_leveling": data.get("method", "full") == "mvs"}
+            if bake.get("blend_sigma") is None:  # unset: on for 'full' (see BakeConfig)
+                bake = {**bake, "blend_sigma": 0.1 if data.get("method", "full") == "full" else 0.0}
+            data = {**data, "bake": bake}
         return data
 
     def stage_hash(self, *parts: str) -> str:

@@ -41,7 +41,7 @@ def _bake(ctx: RunContext, t: int) -> StageOutput:
     res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), bake_images(ctx), load_gbuffers(ctx),
                       as_index(ctx.store.read("labels", "labels")), selected=as_index(ctx.store.read("select", "indices")),
                       size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling),
-                      blend_sigma=cfg.bake.blend_sigma)
+                      blend_sigma=cfg.bake.blend_sigma or None)
     attrs.update(atlas=atlas.source, n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
                  n_fallback_texels=int(res.n_fallback_texels))
     ctx.out_dir.mkdir(parents=True, exist_ok=True)

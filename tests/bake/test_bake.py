@@ -308,3 +308,20 @@ def test_anchored_blend_averages_agreeing_views_and_rejects_a_wrong_one(fuze_set
         bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.0)
     with pytest.raises(InputError, match="blend_views"):
         bake_texture(mesh, atlas, cams, views, gb, labels, size=T, blend_sigma=0.05, blend_views=np.array([99]))
+
+
+def test_blend_sigma_follows_the_method_and_zero_turns_it_off():
+    """bake.blend_sigma unset: the anchored blend for 'full' (0.1), off (0) for the baselines, so
+    'mvs' and 'best-view' stay what their originals are; an explicit value wins either way."""
+    from consistentex.config import RunConfig, load_config
+
+    got = {m: RunConfig.model_validate({"method": m}).bake.blend_sigma for m in ("full", "average", "best-view", "mvs")}
+    assert got == {"full": 0.1, "average": 0.0, "best-view": 0.0, "mvs": 0.0}
+    assert RunConfig.model_validate({}).bake.blend_sigma == 0.1  # full is the default method
+    assert load_config(None, ["bake.blend_sigma=0"], method="full").bake.blend_sigma == 0.0
+    assert load_config(None, ["bake.blend_sigma=0.05"], method="mvs").bake.blend_sigma == 0.05
+    # a written config reads back the same (the filled-in value, not 'unset')
+    cfg = RunConfig.model_validate({"method": "mvs"})
+    assert RunConfig.model_validate(cfg.model_dump()).bake.blend_sigma == 0.0
+    with pytest.raises(Exception, match="blend_sigma"):
+        load_config(None, ["bake.blend_sigma=-0.1"], method="full")
