@@ -56,7 +56,8 @@ class MvsConfig(BaseModel):
     outlier_iterations: int = Field(10, ge=1, le=100, description="Iterations of the inlier-set refinement.")
     outlier_min_inliers: int = Field(4, ge=2, le=100, description="Fewer inliers than this: give up on the face and reject nothing.")
     outlier_init: Literal["all", "median"] = Field(
-        "all", description="Start set of inliers: 'all' views that see the face (the authors'), or 'median': views within 3.2 robust standard deviations (1.4826 MAD, at least 0.02) of the per-channel median. With 'all' no view can be rejected when fewer than 12 views see a face: a sample's squared Mahalanobis distance is at most (N-1)^2/N, below -2 ln(6e-3) = 10.2 for N < 12.")
+        "median", description="Start set of inliers: 'all' views that see the face (the authors'), or 'median': views within 3.2 robust standard deviations (1.4826 MAD, at least 0.02) of the per-channel median. With 'all' no view can be rejected when fewer than 12 views see a face: a sample's squared Mahalanobis distance is at most (N-1)^2/N, below -2 ln(6e-3) = 10.2 for N < 12. "
+                    "'median' by default (a substitution): on the 15 foreign cases of bench_foreign.py (spot, 192 px) better in 13 (a wrong view in 8: 22.06 -> 32.25 dB, where texrecon -d area -o gauss_damping gets 27.28; clean 32.58 -> 32.88; gamma -0.19 and -0.09), synthetic all perturbations at 192 px spot 19.77 -> 20.27, duck 24.84 -> 27.86 (benchmarks/results/foreign.json, texrecon.json).")
     outlier_color_space: Literal["ycbcr", "rgb"] = Field(
         "ycbcr", description="Colour space of the per-face mean colours (the authors' code uses YCbCr, BT.601, in [0, 1]).")
     subpixel_faces: bool = Field(

@@ -269,7 +269,9 @@ def test_mvs_labels_far_fewer_seams_than_best_view(spot128):
     feas = np.isfinite(res.data_cost[np.arange(mesh.n_faces), res.labels])
     assert feas.all()
     assert res.energy < potts_energy(res.data_cost, pairs, bv, 1.0)
-    # Median-started outlier removal rejects views; the dimmed views lose faces.
+    # Median-started outlier removal (the default) rejects views; the dimmed views lose faces
+    # against the authors' start from all views.
     rob = mvs_labels(mesh, gb, views, MvsConfig(outlier_init="median"), cameras=cams)
+    auth = mvs_labels(mesh, gb, views, MvsConfig(outlier_init="all"), cameras=cams)
     assert rob.n_outliers_removed > 0
-    assert np.isin(rob.labels, range(6)).mean() < np.isin(res.labels, range(6)).mean()
+    assert np.isin(rob.labels, range(6)).mean() < np.isin(auth.labels, range(6)).mean()
