@@ -116,7 +116,9 @@ def _after(stage: str):
     return lambda store: _complete(store, stage)
 
 
-@pytest.mark.parametrize("after", ["cameras", "render", "views", "labels", "bake"])
+# Killed while the views stage writes its zarr chunks, and while bake writes the output files:
+# the two kinds of write a kill can leave half done (the full method's fan-out is the next test).
+@pytest.mark.parametrize("after", ["render", "labels"])
 def test_average_killed_during_a_stage_then_rerun_matches(cli_env, average_reference, tmp_path, after):
     nxt = AVERAGE_STAGES[AVERAGE_STAGES.index(after) + 1]
     seen = _run_and_kill(cli_env, tmp_path, "average", [], _after(after))
