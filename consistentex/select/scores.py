@@ -33,6 +33,7 @@ __all__ = [
     "vertex_color_modes",
     "log_vertex_likelihoods",
     "image_scores",
+    "outlier_views",
     "pair_color_differences",
     "consistency_matrix",
     "coverage_matrix",
@@ -553,6 +554,41 @@ def consistency_matrix(
         lo, hi = S[off].min(), S[off].max()
         S[off] = (S[off] - lo) / (hi - lo) if hi > lo else 0.0
     return S
+
+
+def outlier_views(
+    colors: np.ndarray,
+    visible: np.ndarray,
+    z: float,
+    *,
+    min_overlap: int = 20,
+    metric: Literal["l2", "l1"] = "l2",
+    spread_floor: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Views that disagree with almost every view they overlap: ``(flag (n,) bool, score (n,))``.
+
+    ``m_i`` is the median, over the views j that share at least ``min_overlap`` reliably seen
+    vertices with view i, of their mean colour difference (raw ``S_ij`` of
+    :func:`consistency_matrix`, ``normalize='none'``). A view is flagged when ``m_i`` exceeds the
+    median of m by more than ``z`` robust standard deviations (1.4826 MAD, at least
+    ``spread_floor`` in the metric's sRGB units); ``score`` is that distance in robust standard
+    deviations. The median over a view's neighbours ignores a minority of wrong neighbours, so a
+    good view next to a wrong one is not flagged; a view whose content is wrong everywhere
+    (another texture, another object) is. Views without any overlap get score 0 and no flag.
+    """
+    sums, counts = pair_color_differences(colors, visible, metric=metric)
+    ok = counts >= int(min_overlap)
+    np.fill_diagonal(ok, False)
+    pair = np.where(ok, sums / np.maximum(counts, 1), np.nan)
+    has = ok.any(axis=1)
+    m = np.zeros(pair.shape[0])
+    if not has.any():
+        return np.zeros(pair.shape[0], dtype=bool), m
+    m[has] = np.nanmedian(pair[has], axis=1)
+    med = float(np.median(m[has]))
+    spread = max(1.4826 * float(np.median(np.abs(m[has] - med))), float(spread_floor))
+    score = np.where(has, (m - med) / spread, 0.0)
+    return score > float(z), score
 
 
 # --------------------------------------------------------------------------------------------

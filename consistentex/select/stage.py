@@ -12,7 +12,7 @@ from ..correspond import face_visibility, vertex_observations
 from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers
-from .scores import SelectConfig, best_view_area, selection_inputs
+from .scores import SelectConfig, best_view_area, outlier_views, selection_inputs
 from ..tolerances import DEPTH_EDGE
 from .sdp import SelectionResult, select_views_redundant
 
@@ -20,7 +20,8 @@ from .sdp import SelectionResult, select_views_redundant
 @dataclass(frozen=True, eq=False)
 class StageIIResult:
     """Selected views and what the selection saw: ``scores (n,)``, ``consistency (n, n)``,
-    ``coverage (F, n) bool``, ``reliable (n, V) bool`` (the vertex samples that were scored)."""
+    ``coverage (F, n) bool``, ``reliable (n, V) bool`` (the vertex samples that were scored),
+    ``redundancy_excluded (n,) bool`` (views the redundancy passes could not add)."""
 
     selection: SelectionResult
     scores: np.ndarray
@@ -28,6 +29,7 @@ class StageIIResult:
     seconds: dict
     coverage: np.ndarray | None = None
     reliable: np.ndarray | None = None
+    redundancy_excluded: np.ndarray | None = None
 
 
 def reliable_samples(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], min_cos: float = 0.5,
@@ -85,11 +87,15 @@ def select_candidates(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], ima
     rel = reliable_samples(mesh, gbuffers, cameras, cfg.score_min_cos, cfg.silhouette_margin_px)
     t.append(time.perf_counter())
     s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
+    exclude = np.zeros(len(s), dtype=bool)
+    if cfg.redundancy > 1 and cfg.redundancy_outlier_z is not None:
+        exclude, _ = outlier_views(colors, visible & rel, cfg.redundancy_outlier_z, min_overlap=cfg.min_overlap,
+                                   metric=cfg.consistency_metric)
     t.append(time.perf_counter())
     res = select_views_redundant(s, S, C, cfg.redundancy, face_weight=best_view_area(fv.area_px),
-                                 slack=cfg.coverage_slack, **cfg.sdp_kwargs())
+                                 slack=cfg.coverage_slack, exclude=np.flatnonzero(exclude), **cfg.sdp_kwargs())
     t.append(time.perf_counter())
     seconds = {"vertex_observations": t[1] - t[0], "face_visibility": t[2] - t[1], "reliable_samples": t[3] - t[2],
                "observations": t[3] - t[0], "scores": t[4] - t[3], "sdp": t[5] - t[4], "total": t[5] - t[0]}
     return StageIIResult(res, s, S, seconds,
-                         coverage=C, reliable=visible & rel)
+                         coverage=C, reliable=visible & rel, redundancy_excluded=exclude)

@@ -15,6 +15,7 @@ from consistentex.select.scores import (
     consistency_matrix,
     coverage_matrix,
     image_scores,
+    outlier_views,
     pair_color_differences,
     selection_inputs,
     vertex_color_modes,
@@ -192,6 +193,40 @@ def test_consistency_matrix_against_loops():
         np.testing.assert_array_equal(S, S.T)
     sums, counts = pair_color_differences(colors, vis)
     assert counts[0, 1] == (vis[0] & vis[1]).sum() and counts[0, 0] == 0
+
+
+def test_outlier_views_against_loops_and_flag_only_wholly_wrong_views():
+    """m_i (median over overlapping views of the raw mean colour difference) against plain
+    loops; two views of another texture are flagged, their neighbours and a view with a
+    changed patch are not, and a view without overlap gets no flag."""
+    rng = np.random.default_rng(11)
+    n, V = 12, 300
+    truth = rng.random((V, 3))
+    colors = np.clip(truth[None] + 0.02 * rng.standard_normal((n, V, 3)), 0, 1)
+    colors[[3, 8]] = rng.random((2, V, 3))  # another texture everywhere
+    colors[5, :15] = rng.random((15, 3))  # wrong content on a small patch only (5 %)
+    vis = rng.random((n, V)) < 0.7
+    vis[11] = False
+    vis[11, :5] = True  # overlaps nobody on min_overlap vertices
+    flag, score = outlier_views(colors, vis, 6.0, min_overlap=20)
+    m = np.zeros(n)
+    for i in range(n):
+        d = []
+        for j in range(n):
+            both = vis[i] & vis[j]
+            if i != j and both.sum() >= 20:
+                d.append(np.linalg.norm(colors[i, both] - colors[j, both], axis=1).mean())
+        m[i] = np.median(d) if d else 0.0
+    has = np.array([i != 11 for i in range(n)])
+    med = np.median(m[has])
+    spread = max(1.4826 * np.median(np.abs(m[has] - med)), 0.01)
+    np.testing.assert_allclose(score[has], (m[has] - med) / spread, rtol=1e-9, atol=1e-12)
+    assert score[11] == 0.0
+    assert np.flatnonzero(flag).tolist() == [3, 8]
+    # a floor on the spread: identical views flag nothing, and so do views with no overlap at all
+    same = np.repeat(truth[None], 4, axis=0)
+    assert not outlier_views(same, np.ones((4, V), bool), 6.0)[0].any()
+    assert not outlier_views(colors, np.zeros((n, V), bool), 6.0)[0].any()
 
 
 def test_coverage_matrix_and_compression():
