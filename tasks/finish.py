@@ -81,8 +81,8 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     metrics: dict = {"method": cfg.method, "select": cfg.select,
                      "selected_views": as_index(ctx.store.read("select", "indices")).tolist(),
                      "coverage": float(coverage(mesh, labels=labels)), **ctx.store.attrs("bake")}
-    if cfg.select:  # candidates that disagreed with the others everywhere (SelectConfig.redundancy_outlier_z)
-        metrics["outlier_views"] = ctx.store.attrs("select").get("redundancy_excluded", [])
+    if cfg.select:  # candidates that disagreed with the others everywhere (SelectConfig.outlier_z)
+        metrics["outlier_views"] = ctx.store.attrs("select").get("outliers", [])
     if metrics["coverage"] < LOW_COVERAGE:
         metrics["warnings"] = [f"low coverage: only {metrics['coverage']:.1%} of the faces are textured (seen by a "
                                "selected view); add views of the missing sides"]

@@ -126,7 +126,7 @@ def _select(ctx: RunContext, t: int) -> StageOutput:
     return StageOutput({"indices": np.asarray(res.indices, dtype=np.int64), "scores": st.scores,
                         "consistency": st.consistency, "z_rounds": np.asarray(res.z_rounds, dtype=np.float64)},
                        {"enabled": True, "objective": float(res.objective), "seconds": st.seconds,
-                        "redundancy_excluded": np.flatnonzero(st.redundancy_excluded).tolist()})
+                        "outliers": np.flatnonzero(st.outliers).tolist()})
 
 
 def _labels(ctx: RunContext, t: int) -> StageOutput:

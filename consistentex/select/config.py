@@ -203,19 +203,21 @@ class SelectConfig(BaseModel):
         "single cover; benchmarks/results/ablation_redundant.json).",
     )
 
-    redundancy_outlier_z: float | None = Field(
+    outlier_z: float | None = Field(
         6.0,
         gt=0.0,
-        description="The redundancy passes (>= 2) may not add a view whose median colour "
-        "difference to the views it overlaps lies more than this many robust standard "
-        "deviations (1.4826 MAD, at least 0.01) above the median view's "
-        "(consistentex.select.scores.outlier_views); None lets them add any view. The paper's "
-        "single cover (pass 1) is not affected. Without it the triple cover kept every "
+        description="Candidates whose median colour difference to the views they overlap lies "
+        "more than this many robust standard deviations (1.4826 MAD, at least 0.01) above the "
+        "median view's are left out of the selection, all its passes "
+        "(consistentex.select.scores.outlier_views; metrics.json 'outlier_views'); faces that "
+        "only they cover are left uncovered (filled from their neighbours in the bake). None: "
+        "every candidate enters the SDP (the paper). Why: the triple cover kept every "
         "candidate, wrong ones included: on bench_foreign.py's views (spot, 192 px) with 3 of "
         "26 views of another texture, Stage II scored those 3 views worst, yet all 26 were "
-        "selected. Robust scores of that case: the 3 wrong views 89-146, the others at most "
-        "2.2; over clean views, whole-view exposure, gamma, shift and blur and our synthetic "
-        "perturbations the largest score of any view was 3.4.",
+        "selected; on the duck the paper's first cover needed one of them. Robust scores of "
+        "that case: the 3 wrong views 89-146, the others at most 2.2; over clean views, "
+        "whole-view exposure, gamma, shift and blur and our synthetic perturbations at most "
+        "4.7, except one view with a changed region at 8.2.",
     )
 
     def sdp_kwargs(self) -> dict:

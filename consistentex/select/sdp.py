@@ -447,7 +447,6 @@ def select_views_redundant(
     face_weight: np.ndarray | None = None,
     slack: float = 0.0,
     fixed: Iterable[int] = (),
-    exclude: Iterable[int] = (),
     **kwargs,
 ) -> SelectionResult:
     """The sequential SDP of :func:`select_views`, repeated until every face is covered
@@ -463,12 +462,6 @@ def select_views_redundant(
     ``coverage`` itself). The result carries the last pass's rounds and timings; ``timings``
     ``"passes"`` holds every pass's total. ``kwargs`` go to :func:`select_views`.
 
-    ``exclude``: views that passes >= 2 may not add (e.g. :func:`~consistentex.select.scores.
-    outlier_views`): the first pass, the paper's cover, may still pick them where nothing else
-    covers a face, but the redundancy, which is there to average the views' drift, never adds a
-    view that disagrees with the others everywhere. Faces whose only further candidates are
-    excluded keep the coverage they have.
-
     Why more than the paper's single cover: the joint warp (Stage III c) aligns the views to
     one another, not to the geometry, so the drift left after it is the mean drift of the
     views that see a point; where one selected view sees a face its drift stays whole.
@@ -482,12 +475,8 @@ def select_views_redundant(
     res = select_views(scores, consistency, coverage, fixed=fixed, **kwargs)
     passes = [res.timings["total"]]
     C = np.asarray(coverage, dtype=bool)
-    barred = np.asarray(list(exclude), dtype=np.int64)
-    if barred.size and (barred.min() < 0 or barred.max() >= C.shape[1]):
-        raise InputError(f"select_views_redundant: exclude must index the {C.shape[1]} views, got {barred.tolist()}")
     for k in range(2, r + 1):
         Ck = recover_coverage(C, res.indices, k)
-        Ck[:, barred] = False
         if slack > 0 and Ck.any():
             w = np.ones(C.shape[0]) if face_weight is None else face_weight
             Ck = relax_coverage(Ck, w, slack)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from .sdp import SelectionResult, select_views_redundant
 class StageIIResult:
     """Selected views and what the selection saw: ``scores (n,)``, ``consistency (n, n)``,
     ``coverage (F, n) bool``, ``reliable (n, V) bool`` (the vertex samples that were scored),
-    ``redundancy_excluded (n,) bool`` (views the redundancy passes could not add)."""
+    ``outliers (n,) bool`` (candidates left out of the selection: ``SelectConfig.outlier_z``)."""
 
     selection: SelectionResult
     scores: np.ndarray
@@ -29,7 +29,7 @@ class StageIIResult:
     seconds: dict
     coverage: np.ndarray | None = None
     reliable: np.ndarray | None = None
-    redundancy_excluded: np.ndarray | None = None
+    outliers: np.ndarray | None = None
 
 
 def reliable_samples(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], min_cos: float = 0.5,
@@ -86,16 +86,29 @@ def select_candidates(mesh: Mesh, gbuffers: GBuffers, cameras: list[Camera], ima
     t.append(time.perf_counter())
     rel = reliable_samples(mesh, gbuffers, cameras, cfg.score_min_cos, cfg.silhouette_margin_px)
     t.append(time.perf_counter())
-    s, S, C = selection_inputs(colors, visible, fv.area_px, fv.cos_angle, cfg, reliable=rel)
-    exclude = np.zeros(len(s), dtype=bool)
-    if cfg.redundancy > 1 and cfg.redundancy_outlier_z is not None:
-        exclude, _ = outlier_views(colors, visible & rel, cfg.redundancy_outlier_z, min_overlap=cfg.min_overlap,
-                                   metric=cfg.consistency_metric)
+    n = len(cameras)
+    outliers = np.zeros(n, dtype=bool)
+    if cfg.outlier_z is not None:
+        outliers, _ = outlier_views(colors, visible & rel, cfg.outlier_z, min_overlap=cfg.min_overlap,
+                                    metric=cfg.consistency_metric)
+    # Outliers leave the candidate set before anything is scored or normalized: the colour modes,
+    # s and S (min-max normalized over the candidates) and the SDP see the other views only.
+    keep = np.flatnonzero(~outliers)
+    s, S, C = selection_inputs(colors[keep], visible[keep], fv.area_px[:, keep], fv.cos_angle[:, keep], cfg,
+                               reliable=rel[keep])
     t.append(time.perf_counter())
-    res = select_views_redundant(s, S, C, cfg.redundancy, face_weight=best_view_area(fv.area_px),
-                                 slack=cfg.coverage_slack, exclude=np.flatnonzero(exclude), **cfg.sdp_kwargs())
+    res = select_views_redundant(s, S, C, cfg.redundancy, face_weight=best_view_area(fv.area_px[:, keep]),
+                                 slack=cfg.coverage_slack, **cfg.sdp_kwargs())
+    if outliers.any():  # back to candidate indices; outliers score as the worst view (1) against every view
+        z = np.zeros((res.z_rounds.shape[0], n))
+        z[:, keep] = res.z_rounds
+        res = replace(res, indices=tuple(int(keep[i]) for i in res.indices), z_rounds=z, n_views=n)
+        s_all, S_all, C_all = np.ones(n), np.ones((n, n)), np.zeros((C.shape[0], n), dtype=bool)
+        s_all[keep], S_all[np.ix_(keep, keep)], C_all[:, keep] = s, S, C
+        np.fill_diagonal(S_all, 0.0)
+        s, S, C = s_all, S_all, C_all
     t.append(time.perf_counter())
     seconds = {"vertex_observations": t[1] - t[0], "face_visibility": t[2] - t[1], "reliable_samples": t[3] - t[2],
                "observations": t[3] - t[0], "scores": t[4] - t[3], "sdp": t[5] - t[4], "total": t[5] - t[0]}
     return StageIIResult(res, s, S, seconds,
-                         coverage=C, reliable=visible & rel, redundancy_excluded=exclude)
+                         coverage=C, reliable=visible & rel, outliers=outliers)

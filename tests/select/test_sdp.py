@@ -285,31 +285,6 @@ def test_each_redundant_pass_is_near_the_integer_optimum_of_its_own_problem(inst
     assert np.mean(gaps) < 0.05 and max(gaps) < 0.2, gaps
 
 
-def test_redundant_passes_never_add_an_excluded_view(instances):
-    """``exclude`` bars views from passes >= 2 only: the first cover is the paper's either way,
-    no excluded view joins later, and every face still reaches the count its other candidates
-    allow."""
-    checked = 0
-    for s, S, C in instances:
-        one = select_views(s, S, C, LAM_DEFAULT)
-        full = select_views_redundant(s, S, C, 3, lam=LAM_DEFAULT)
-        later = [i for i in full.indices[len(one.indices):]]
-        if not later:
-            continue
-        bar = [later[0]] + [i for i in one.indices[:1]]  # one that pass 2 chose, one of the first cover
-        res = select_views_redundant(s, S, C, 3, lam=LAM_DEFAULT, exclude=bar)
-        assert res.indices[: len(one.indices)] == one.indices
-        assert later[0] not in res.indices
-        allowed = [i for i in range(C.shape[1]) if i not in bar or i in one.indices]
-        cnt = C[:, list(res.indices)].sum(axis=1)
-        assert (cnt >= np.minimum(3, C[:, allowed].sum(axis=1))).all()
-        checked += 1
-    assert checked >= 5
-    s, S, C = instances[0]
-    with pytest.raises(InputError, match="exclude must index"):
-        select_views_redundant(s, S, C, 2, exclude=[C.shape[1]])
-
-
 def test_redundancy_one_is_the_paper_and_slack_exempts_thin_faces(instances):
     s, S, C = instances[0]
     assert select_views_redundant(s, S, C, 1).indices == select_views(s, S, C).indices
