@@ -63,7 +63,10 @@ METHODS = {"full": ["--method", "full"], "average": ["--method", "average"], "mv
            "full --set bake.blend_sigma=0": ["--method", "full", "--set", "bake.blend_sigma=0"],
            # MVS-Texturing's own inlier start (every view that sees the face); the default starts from the median
            "mvs --set mvs.outlier_init=all": ["--method", "mvs", "--set", "mvs.outlier_init=all"],
-           "mvs --set mvs.outlier_init=median": ["--method", "mvs", "--set", "mvs.outlier_init=median"]}
+           "mvs --set mvs.outlier_init=median": ["--method", "mvs", "--set", "mvs.outlier_init=median"],
+           # Stage IV's per-view sharpness term (stitch.sharpness_weight)
+           "full --set stitch.sharpness_weight=2": ["--method", "full", "--set", "stitch.sharpness_weight=2"],
+           "full --set stitch.sharpness_weight=0": ["--method", "full", "--set", "stitch.sharpness_weight=0"]}
 
 
 def _affine(img: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -21,6 +21,18 @@ class StitchConfig(BaseModel):
     min_cos: float = Field(0.2, ge=-1.0, le=1.0, description="A view is infeasible for a face it sees at a cosine (normal vs ray to the camera) below this; grazing samples mix surfaces.")
     seam_cost: float = Field(0.02, ge=0.0, description="Constant part of phi_ff' for different labels: even colour-identical seams cost a little, which keeps the labeling from fragmenting.")
     edge_samples: int = Field(3, ge=1, le=16, description="Points per shared edge (equally spaced, endpoints excluded) where the two labels' colours are compared.")
+    sharpness_weight: float = Field(
+        0.0, ge=0.0, le=100.0,
+        description="w_s: weight of a per-view sharpness part of phi_f, w_s * (1 - rho_k), rho_k in (0, 1] the view's contrast "
+                    "between surface points scale_px pixels apart relative to the other views' (labels.view_sharpness). The "
+                    "consistency part alone prefers a blurred view of a face: its colour is a local average, nearest to the "
+                    "face's colour mode. Off (0) by default, measured: with 2, on bench_foreign.py's views (spot, 192 px) half "
+                    "the views blurred by sigma 0.7 / 3 px 29.54 -> 29.87 / 21.91 -> 27.85 dB (mvs 30.09 / 25.63, texrecon "
+                    "26.53 at 3 px), clean 32.46 -> 32.45 (benchmarks/results/foreign_sharp.json); but on our synthetic views "
+                    "(192 px, all perturbations) spot 25.67 -> 25.61 and the flat duck 31.11 -> 29.45 (sharp_synth.json): on a "
+                    "flat texture the contrast comes from a few colour edges and from changed content, so views with a pasted "
+                    "pattern look sharpest. For views some of which are blurred.")
+    sharpness_scale_px: float = Field(2.0, gt=0.0, le=16.0, description="Distance in pixels (median over the views) between the two surface points of a sharpness sample.")
     bandwidth: float = Field(0.1, gt=0.0, description="Mean-shift bandwidth (sRGB [0, 1]) of the per-face colour modes (Stage II's value).")
     sigma_min: float = Field(0.03, gt=0.0, description="Floor of the per-face colour spread sigma_f (sRGB units): views within about 2 sigma_min of the face's mode cost little.")
     max_iterations: int = Field(60, ge=1, le=10_000, description="TRW-S iteration limit.")

@@ -86,6 +86,87 @@ def _check(mesh: Mesh, gb: GBuffers, cameras, images) -> np.ndarray:
     return images
 
 
+def view_sharpness(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray, n_points: int = 20000,
+                   scale_px: float = 2.0, seed: int = 0) -> np.ndarray:
+    """Relative sharpness of every view, ``rho (k,)`` in (0, 1]: 1 for the sharpest views.
+
+    Pairs of surface points ``scale_px`` pixels apart (``n_points`` points drawn by area, each
+    with a partner offset along the surface; the distance is ``scale_px`` times the median
+    footprint of a pixel over the views that see the point) are sampled in every view that sees
+    both. A view's contrast energy is the summed squared colour difference of its pairs (squared:
+    the plain sum of differences across an edge is the same however blurred the edge is). For two
+    views, the log ratio of their energies over the pairs both see is ``a_i - a_j``; the ``a`` of
+    all views follow by weighted least squares (weights: the square root of the shared pairs),
+    and ``rho = exp(min(0, a - a_90) / 2)``, an amplitude ratio against the 90th percentile of
+    ``a``. A blurred view, or one that sees the surface at a lower
+    resolution than the others, has less contrast at this scale; views that do not overlap any
+    other on textured pairs get 1. Same inputs give the same result (``seed``).
+    """
+    images = _check(mesh, gb, cameras, images)
+    k = len(cameras)
+    rho = np.ones(k)
+    if k < 2 or mesh.n_faces == 0:
+        return rho
+    rng = np.random.default_rng(seed)
+    V = mesh.unit_vertices
+    tri = V[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if area.sum() <= 0:
+        return rho
+    f = rng.choice(mesh.n_faces, size=int(n_points), p=area / area.sum())
+    b = rng.random((len(f), 2))
+    b = np.where(b.sum(1, keepdims=True) > 1, 1 - b, b)
+    p = tri[f, 0] + b[:, :1] * (tri[f, 1] - tri[f, 0]) + b[:, 1:] * (tri[f, 2] - tri[f, 0])
+    nrm = mesh.face_normals()[f]
+    e = tri[f, 1] - tri[f, 0]
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-30)
+    t = np.where((np.arange(len(f)) % 2 == 0)[:, None], e, np.cross(nrm, e))  # two directions in the plane
+    H, W = gb.mask.shape[1:]
+    foot = np.full((k, len(f)), np.nan)
+    for v, cam in enumerate(cameras):
+        _, ok = visible_in(p, nrm, cam, gb.depth[v], gb.mask[v])
+        foot[v, ok] = cam.project(p[ok])[1] / float(cam.K[0, 0])  # depth / focal: world size of a pixel
+    seen = np.isfinite(foot).any(0)
+    delta = scale_px * np.nanmedian(np.where(seen[None], foot, 1.0), axis=0)
+    q = p + delta[:, None] * t
+    diff = np.zeros((k, len(f)))
+    both = np.zeros((k, len(f)), dtype=bool)
+    for v, cam in enumerate(cameras):
+        uv0, ok0 = visible_in(p, nrm, cam, gb.depth[v], gb.mask[v])
+        uv1, ok1 = visible_in(q, nrm, cam, gb.depth[v], gb.mask[v])
+        ok = ok0 & ok1 & seen
+        if not ok.any():
+            continue
+        img = images[v].astype(np.float32) / 255.0
+        c0 = _bilinear(img, np.clip(uv0[ok, 0], 0, W - 1), np.clip(uv0[ok, 1], 0, H - 1))
+        c1 = _bilinear(img, np.clip(uv1[ok, 0], 0, W - 1), np.clip(uv1[ok, 1], 0, H - 1))
+        diff[v, ok] = ((c0 - c1) ** 2).mean(-1)  # squared: the L1 sum across an edge does not change with blur
+        both[v] = ok
+    rows, rhs, wts = [], [], []
+    for i in range(k):
+        for j in range(i + 1, k):
+            c = both[i] & both[j]
+            n = int(c.sum())
+            si, sj = float(diff[i, c].sum()), float(diff[j, c].sum())
+            if n < 50 or min(si, sj) <= 1e-6 * n:  # too few shared pairs, or flat colour there
+                continue
+            row = np.zeros(k)
+            row[i], row[j] = 1.0, -1.0
+            rows.append(row)
+            rhs.append(np.log(si / sj))
+            wts.append(np.sqrt(n))
+    if not rows:
+        return rho
+    A = np.asarray(rows) * np.asarray(wts)[:, None]
+    y = np.asarray(rhs) * np.asarray(wts)
+    linked = np.abs(np.asarray(rows)).sum(0) > 0
+    A = np.vstack([A, 1e-6 * np.eye(k)])  # gauge: views without pairs stay at 0
+    a = np.linalg.lstsq(A, np.concatenate([y, np.zeros(k)]), rcond=None)[0]
+    ref = np.quantile(a[linked], 0.9)
+    rho[linked] = np.exp(0.5 * np.minimum(0.0, a[linked] - ref))  # a is a log energy: rho an amplitude ratio
+    return rho
+
+
 def face_data_costs(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray,
                     config: StitchConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """phi_f of every face and view (module doc): ``(cost (F, k) float64 with inf where
@@ -118,6 +199,9 @@ def face_data_costs(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.
     area = st.quality * np.clip(cos, 0.0, None)
     quality = np.where(feasible, normalize_quality(area, feasible), 0.0)
     cost = cfg.consistency_weight * consistency + cfg.quality_weight * quality
+    if cfg.sharpness_weight > 0:
+        rho = view_sharpness(mesh, gb, cameras, images, scale_px=cfg.sharpness_scale_px)
+        cost = cost + cfg.sharpness_weight * (1.0 - rho)[None, :]
     return np.where(feasible, cost, np.inf), st.mean_color
 
 

@@ -16,6 +16,7 @@ from consistentex.stitch.labels import (
     focus_masks,
     seam_costs,
     stitch_labels,
+    view_sharpness,
 )
 from consistentex.stitch.trws import mrf_energy
 
@@ -52,6 +53,34 @@ def test_consistent_views_cost_little_and_the_corrupted_view_costs_much(six):
     clean_cost = np.where(feas[f][:, [0, 1, 3, 4, 5]], cost[f][:, [0, 1, 3, 4, 5]], np.nan)
     assert np.nanmedian(clean_cost) < 0.2
     assert np.median(cost[f, 2]) > 0.8
+
+
+@pytest.mark.gl
+def test_view_sharpness_ranks_known_blurred_views_below_the_sharp_ones(spot_render):
+    """Known ground truth: half of spot's clean views blurred (Gaussian, sigma 2 px at 96 px)
+    get a lower relative sharpness than every sharp view on average and than most of them each;
+    unblurred views are near 1; the blurred ones raise the cost of phi_f by w_s * (1 - rho)."""
+    import cv2
+
+    mesh, cams, gb = spot_render
+    clean = gb.albedo
+    rho0 = view_sharpness(mesh, gb, cams, clean)
+    assert rho0.shape == (len(cams),) and (rho0 > 0).all() and (rho0 <= 1).all()
+    assert np.median(rho0) > 0.9
+    blurred = np.arange(0, len(cams), 2)
+    views = clean.copy()
+    for k in blurred:
+        views[k] = cv2.GaussianBlur(clean[k], (0, 0), 2.0)
+    rho = view_sharpness(mesh, gb, cams, views)
+    sharp = np.setdiff1d(np.arange(len(cams)), blurred)
+    assert rho[blurred].mean() < rho[sharp].mean() - 0.15
+    assert np.median(rho[blurred]) < np.quantile(rho[sharp], 0.1)
+    np.testing.assert_array_equal(rho, view_sharpness(mesh, gb, cams, views))  # seeded
+    c0, _ = face_data_costs(mesh, gb, cams, views, StitchConfig())
+    c1, _ = face_data_costs(mesh, gb, cams, views, StitchConfig(sharpness_weight=2.0))
+    fin = np.isfinite(c0)
+    np.testing.assert_allclose((c1 - np.where(fin, c0, 0))[fin],
+                               np.broadcast_to(2.0 * (1 - rho)[None], c0.shape)[fin], atol=1e-12)
 
 
 def test_infeasible_where_a_view_does_not_see_the_face(six):
