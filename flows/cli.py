@@ -478,7 +478,7 @@ def sweep(
 # demo selects 21 of its 26 candidates, and on 2 cores without a kept Prefect server it took 138 s
 # with 8, 120 s with 6 and 106 s with 4, its PSNR within 0.02 dB. The warp samples every third
 # pixel (warp.stride=3; the default at 256 px is 2): 112 -> 97 s, 23.31 -> 23.30 dB back to back.
-DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3"]
+DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3", "alternation.iterations=2"]
 
 
 @app.command()
