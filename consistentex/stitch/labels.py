@@ -110,7 +110,7 @@ def view_sharpness(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.n
     rng = np.random.default_rng(seed)
     V = mesh.unit_vertices
     tri = V[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = mesh.face_areas()
     if area.sum() <= 0:
         return rho
     f = rng.choice(mesh.n_faces, size=int(n_points), p=area / area.sum())
@@ -123,8 +123,10 @@ def view_sharpness(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.n
     t = np.where((np.arange(len(f)) % 2 == 0)[:, None], e, np.cross(nrm, e))  # two directions in the plane
     H, W = gb.mask.shape[1:]
     foot = np.full((k, len(f)), np.nan)
+    seen_in = []  # (uv, visible) of the points p in every view, for the contrast below
     for v, cam in enumerate(cameras):
-        _, ok = visible_in(p, nrm, cam, gb.depth[v], gb.mask[v])
+        uv0, ok = visible_in(p, nrm, cam, gb.depth[v], gb.mask[v])
+        seen_in.append((uv0, ok))
         foot[v, ok] = cam.project(p[ok])[1] / float(cam.K[0, 0])  # depth / focal: world size of a pixel
     seen = np.isfinite(foot).any(0)
     delta = scale_px * np.nanmedian(np.where(seen[None], foot, 1.0), axis=0)
@@ -132,7 +134,7 @@ def view_sharpness(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.n
     diff = np.zeros((k, len(f)))
     both = np.zeros((k, len(f)), dtype=bool)
     for v, cam in enumerate(cameras):
-        uv0, ok0 = visible_in(p, nrm, cam, gb.depth[v], gb.mask[v])
+        uv0, ok0 = seen_in[v]
         uv1, ok1 = visible_in(q, nrm, cam, gb.depth[v], gb.mask[v])
         ok = ok0 & ok1 & seen
         if not ok.any():
