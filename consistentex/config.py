@@ -52,6 +52,15 @@ class BakeConfig(BaseModel):
                     "mean +0.37; 0.05 and 0.2 gave less on the four tried), on 8 of the 9 synthetic severity cases at 192 px "
                     "(each kind alone, three levels) by +0.18 to +0.39 (illumination 0.5: -0.10), and at 512 px, 24 candidates, +0.13 / +0.01 dB (spot / duck, all "
                     "perturbations), -0.13 / +0.01 (illumination alone), SSIM higher in all four.")
+    through_warp: bool = Field(
+        True,
+        description="Method 'full': sample the colour-adjusted views through the joint warp's displacement field "
+                    "(one bilinear resampling per texel, bake_texture's warp_fn) instead of sampling the warped images, "
+                    "which were themselves resampled from the adjusted views (two bilinear resamplings, the second "
+                    "blurring what the first already blurred). false: the warped images of the last alternation. "
+                    "Measured (192 px, seed 0, benchmarks/results/through_warp.json): spot drift alone 27.12 -> 27.73 "
+                    "dB, all perturbations: spot 25.67 -> 26.10, duck 31.11 -> 31.26, mug 27.84 -> 28.04, SSIM "
+                    "higher in all four.")
     seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full': after the colour adjustment and the warp it measured worse on 6 of 8 synthetic cases (mean held-out PSNR 28.40 against 28.50 dB, SSIM 0.949 against 0.957; it helped PSNR only on the two flat meshes, duck and pepper, +0.3 and +0.4 dB, where it cost 0.025 SSIM): benchmarks/results/bake_choice.json")
 
 

@@ -235,6 +235,25 @@ def bake_images(ctx: RunContext) -> np.ndarray:
     return images
 
 
+def bake_sources(ctx: RunContext):
+    """What the bake samples: ``(views, warp_fn, leveling_views)``. With ``bake.through_warp``
+    and labels chosen on warped views, the selected views are their colour-adjusted images,
+    sampled through the final warp's displacement fields (one resampling; ``warp_fn`` maps
+    candidate indices), and the seam leveling sees the warped images; otherwise
+    ``(bake_images(ctx), None, None)``."""
+    from consistentex.bake.bake import displacement_warp
+
+    warped = bake_images(ctx)
+    src = ctx.store.attrs("labels").get("images_from")
+    if not (ctx.config.bake.through_warp and src and src != "views" and ctx.store.has(src, "displacement")):
+        return warped, None, None
+    sel = as_index(ctx.store.read("select", "indices"))
+    views = warped.copy()
+    views[sel] = source_images(ctx, sel)
+    disp = ctx.store.read(src, "displacement")
+    return views, displacement_warp({int(v): disp[k] for k, v in enumerate(sel)}), warped
+
+
 @task(name="final-labels", task_run_name="final-labels-{t}", **TASK_OPTS)
 def final_labels_task(store_path: str, t: int) -> str:
     """The labels of the last alternation ``t`` -> ``labels/`` (with where their images are)."""

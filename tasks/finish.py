@@ -12,7 +12,7 @@ from prefect import task
 from consistentex.fileio import atomic_write
 from consistentex.mesh import validate_mesh
 
-from .alternate import bake_images
+from .alternate import bake_sources
 from .context import RunContext, as_index
 from .runner import StageOutput, StageSpec, run_stage
 from .stages import TASK_OPTS, load_gbuffers
@@ -38,10 +38,12 @@ def _bake(ctx: RunContext, t: int) -> StageOutput:
     cfg = ctx.config
     mesh = ctx.mesh.without_texture()
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
-    res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), bake_images(ctx), load_gbuffers(ctx),
+    views, warp_fn, leveling_views = bake_sources(ctx)
+    res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), views, load_gbuffers(ctx),
                       as_index(ctx.store.read("labels", "labels")), selected=as_index(ctx.store.read("select", "indices")),
                       size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling),
-                      blend_sigma=cfg.bake.blend_sigma or None)
+                      blend_sigma=cfg.bake.blend_sigma or None, warp_fn=warp_fn, leveling_views=leveling_views)
+    attrs["through_warp"] = warp_fn is not None
     attrs.update(atlas=atlas.source, n_unseen_texels=int(res.n_unseen_texels), n_texels=int(res.n_texels),
                  n_fallback_texels=int(res.n_fallback_texels))
     ctx.out_dir.mkdir(parents=True, exist_ok=True)

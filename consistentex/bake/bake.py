@@ -536,15 +536,43 @@ def _check_views(mesh: Mesh, atlas: Atlas, cameras, views, gbuffers) -> int:
     return k
 
 
+def displacement_warp(displacements: dict[int, np.ndarray]) -> WarpFn:
+    """A ``warp_fn`` for :func:`bake_texture` from dense displacement fields: view ``v``'s point
+    projecting to ``xy`` is sampled at ``xy + disp_v(xy)`` (bilinear lookup of the field, edges
+    replicated), the views not in ``displacements`` at ``xy``. ``disp_v (H, W, 2)`` holds
+    ``D_v(p) - p`` at the pixel centres ``p`` (the joint warp's ``displacement``), so sampling
+    the unwarped image through it equals sampling the warped image ``I_v(D_v(p))``, with one
+    bilinear resampling instead of two."""
+    import cv2
+
+    fields = {}
+    for v, d in displacements.items():
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim != 3 or d.shape[2] != 2 or not np.isfinite(d).all():
+            raise InputError(f"displacement of view {v} must be a finite (H, W, 2) field, got {d.shape}")
+        fields[int(v)] = np.ascontiguousarray(d)
+
+    def warp(v: int, xy: np.ndarray) -> np.ndarray:
+        d = fields.get(int(v))
+        if d is None or len(xy) == 0:
+            return xy
+        return xy + remap_points(d, xy[:, 0], xy[:, 1], cv2.BORDER_REPLICATE).astype(np.float64)
+
+    return warp
+
+
 def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np.ndarray, gbuffers: GBuffers,
          labels: np.ndarray, selected: np.ndarray | None = None, size: int = 1024, gutter: int = 4,
-         seam_leveling: bool = False, blend_sigma: float | None = None) -> tuple[BakeResult, dict]:
+         seam_leveling: bool = False, blend_sigma: float | None = None, warp_fn: WarpFn | None = None,
+         leveling_views: np.ndarray | None = None) -> tuple[BakeResult, dict]:
     """The texture of ``method`` from its per-face ``labels``, one entry point for every method.
 
     ``average`` blends the ``selected`` views (indices into ``views``; None: all) with
     :func:`average_texture` and ignores the labels; every other method bakes each face from its
     labelled view with :func:`bake_texture`, after MVS-Texturing's global seam leveling when
     ``seam_leveling`` (``bake.seam_leveling``: on for 'mvs', off for 'full' by default).
+    ``warp_fn`` (see :func:`bake_texture`) moves where each view is sampled; the leveling then
+    measures its seams on ``leveling_views`` (the views as the warp shows them; default ``views``).
     Returns the result and small JSON-able facts (seam jumps before/after the leveling).
     """
     attrs: dict = {}
@@ -556,9 +584,9 @@ def bake(method: str, mesh: Mesh, atlas: Atlas, cameras: list[Camera], views: np
     if seam_leveling:
         from consistentex.stitch.leveling import seam_leveling as level
 
-        lev = level(mesh, labels, cameras, views, gbuffers)
+        lev = level(mesh, labels, cameras, views if leveling_views is None else leveling_views, gbuffers)
         offsets = lev.corner_offsets
         attrs.update(seam_jump_before=float(lev.seam_jump_before), seam_jump_after=float(lev.seam_jump_after))
     res = bake_texture(mesh, atlas, cameras, views, gbuffers, labels, size=size, gutter=gutter, corner_offsets=offsets,
-                       blend_sigma=blend_sigma, blend_views=selected)
+                       blend_sigma=blend_sigma, blend_views=selected, warp_fn=warp_fn)
     return res, attrs

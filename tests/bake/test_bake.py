@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from consistentex.bake.atlas import rasterize_uv, uv_atlas, uv_overlap
-from consistentex.bake.bake import average_texture, bake_texture, texel_points
+from consistentex.bake.bake import average_texture, bake_texture, displacement_warp, texel_points
 from consistentex.correspond import face_visibility, visible_in
 from consistentex.errors import InputError
 from consistentex.mesh import load_mesh, validate_mesh
@@ -325,3 +325,59 @@ def test_blend_sigma_follows_the_method_and_zero_turns_it_off():
     assert RunConfig.model_validate(cfg.model_dump()).bake.blend_sigma == 0.0
     with pytest.raises(Exception, match="blend_sigma"):
         load_config(None, ["bake.blend_sigma=-0.1"], method="full")
+
+
+def test_displacement_warp_looks_the_field_up_bilinearly():
+    H, W = 24, 32
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    field = np.stack([np.sin(xx / 7.0) + 0.1 * yy, np.cos(yy / 5.0) - 0.05 * xx], axis=-1).astype(np.float32)
+    warp = displacement_warp({3: field})
+    rng = np.random.default_rng(0)
+    xy = np.column_stack([rng.uniform(0, W - 1, 400), rng.uniform(0, H - 1, 400)])
+    # the textbook bilinear interpolation of the field
+    x0, y0 = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    ax, ay = (xy[:, 0] - x0)[:, None], (xy[:, 1] - y0)[:, None]
+    ref = ((1 - ay) * ((1 - ax) * field[y0, x0] + ax * field[y0, x1])
+           + ay * ((1 - ax) * field[y1, x0] + ax * field[y1, x1]))
+    np.testing.assert_allclose(warp(3, xy) - xy, ref, atol=6e-3)  # cv2 quantizes the weights to 1/32 px
+    centres = np.column_stack([xx.ravel(), yy.ravel()])
+    np.testing.assert_allclose(warp(3, centres) - centres, field.reshape(-1, 2), atol=1e-6)
+    assert warp(0, xy) is xy  # a view without a field is not moved
+    with pytest.raises(InputError, match="displacement of view 1"):
+        displacement_warp({1: np.zeros((4, 4, 3), np.float32)})
+
+
+def test_sampling_through_the_warp_undoes_a_known_drift_with_one_resampling(spot_setup):
+    """Views drifted by known smooth fields, undone exactly: baking the drifted views through the
+    inverse displacement must come closer to the bake of the clean views than baking the views
+    resampled by that displacement first (two bilinear resamplings)."""
+    from consistentex.perturb import PerturbConfig, apply_drift, drift_fields
+
+    mesh, cams, gb, labels, atlas = spot_setup
+    H, W = gb.mask.shape[1:]
+    drift, _ = drift_fields(gb.mask, PerturbConfig(drift_px=2.5))
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    drifted = np.empty_like(gb.albedo)
+    warped = np.empty_like(gb.albedo)
+    disp = {}
+    for v in range(len(cams)):
+        drifted[v] = apply_drift(gb.albedo[v], drift[v], gb.mask[v])
+        # drifted(x) = clean(x + drift(x)): clean(p) = drifted(D(p)) where D(p) + drift(D(p)) = p
+        d = np.zeros((H, W, 2), np.float32)
+        for _ in range(20):
+            look = cv2.remap(drift[v], xx + d[..., 0], yy + d[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            d = -look
+        disp[v] = d
+        warped[v] = cv2.remap(drifted[v], xx + d[..., 0], yy + d[..., 1], cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+    T = 512
+    clean = bake_texture(mesh, atlas, cams, gb.albedo, gb, labels, size=T)
+    once = bake_texture(mesh, atlas, cams, drifted, gb, labels, size=T, warp_fn=displacement_warp(disp))
+    twice = bake_texture(mesh, atlas, cams, warped, gb, labels, size=T)
+    raw = bake_texture(mesh, atlas, cams, drifted, gb, labels, size=T)
+    # away from the silhouettes (where the two treat the background differently)
+    m = cv2.erode(clean.coverage_mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    p_once, p_twice, p_raw = (psnr(r.texture, clean.texture, m) for r in (once, twice, raw))
+    assert p_raw < p_twice < p_once, (p_raw, p_twice, p_once)
+    assert p_once - p_twice > 1.5, (p_once, p_twice)  # measured 24.25 / 37.56 / 40.51 dB

@@ -52,6 +52,7 @@ def test_full_runs_the_alternation_and_records_it(full_run):
     assert (f0 & focus).sum() < f0.sum()
     d0, d1 = (np.asarray(g[f"iter/{k}/warp/displacement"][:]) for k in (0, 1))
     assert np.abs(d0 - d1).max() > 1e-3  # the focus changed the warp
+    assert g["bake"].attrs["through_warp"] is True  # the adjusted views sampled through the last warp
     assert json.loads((out / "metrics.json").read_text())["iterations_run"] == 2
     html = (out / "report.html").read_text()
     for title in ("colour adjustment", "aligned pairs", "Alternation", "input viewpoints"):
@@ -88,4 +89,5 @@ def test_full_is_the_default_and_ablations_are_recorded(tmp_path):
     assert m["ablation"]["no_align"] is True and m["iterations_run"] == 1
     g = zarr.open_group(str(tmp_path / "noalign" / "run.zarr"), mode="r")
     assert "iter/0/labels" in g and "iter/0/warp" not in g and m["coverage"] > 0.9
+    assert g["bake"].attrs["through_warp"] is False  # no warp to sample through
 
