@@ -24,6 +24,32 @@ def mesh_path(*parts: str) -> Path:
 
 
 @pytest.fixture(scope="session")
+def prefect_harness():
+    """Prefect's test harness (a temporary API server and database), started once per session
+    when a test asks for it (every test under tests/flows does)."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=300):
+        yield
+
+
+@pytest.fixture(scope="session")
+def cli_env(prefect_harness, tmp_path_factory):
+    """Environment of ``consistentex`` CLI processes: the session's Prefect server (no
+    temporary server per process, which costs each run its start-up), a private cache folder
+    (no kept server of the user's is picked up), one thread per library."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    assert url, "prefect_test_harness should provide an API"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    cache = tmp_path_factory.mktemp("cache")
+    env.update(PREFECT_API_URL=str(url), XDG_CACHE_HOME=str(cache), PREFECT_HOME=str(cache / "prefect"),
+               PREFECT_SERVER_ANALYTICS_ENABLED="false", OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    return env
+
+
+@pytest.fixture(scope="session")
 def spot():
     from consistentex.mesh import load_mesh
 
@@ -47,9 +73,12 @@ def duck():
     return load_mesh(mesh_path("duck", "Duck.glb"))
 
 
-def brute_force_face_ids(mesh, cam) -> np.ndarray:
-    """Independent reference: nearest ray-triangle hit of every pixel ray, all triangles tested."""
+def brute_force_face_ids(mesh, cam, row_step: int = 1) -> np.ndarray:
+    """Independent reference: nearest ray-triangle hit of every pixel ray (of every
+    ``row_step``-th pixel row), all triangles tested; ``(H // row_step, W)``."""
     o, d = cam.pixel_rays()
+    d = d[::row_step]
+    rows = d.shape[0]
     d = d.reshape(-1, 3)
     tri = mesh.unit_vertices[mesh.faces]
     A, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
@@ -70,4 +99,4 @@ def brute_force_face_ids(mesh, cam) -> np.ndarray:
         j = np.argmin(t, axis=1)
         hit = np.isfinite(t[np.arange(len(j)), j])
         fid[s : s + 256][hit] = j[hit]
-    return fid.reshape(cam.height, cam.width)
+    return fid.reshape(rows, cam.width)

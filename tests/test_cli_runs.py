@@ -4,7 +4,6 @@ affect, the low-coverage warning and strict JSON. Each run is a real ``consisten
 process (Prefect included), so these are slow."""
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -44,9 +43,9 @@ def _chunk_mtimes(out: Path, stage: str) -> dict:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file() and "c" in p.parts}
 
 
-def test_two_runs_into_one_folder_then_another_method_then_a_repair(tmp_path):
+def test_two_runs_into_one_folder_then_another_method_then_a_repair(tmp_path, cli_env):
     out = tmp_path / "D"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**cli_env, "PYTHONUNBUFFERED": "1"}
     first = subprocess.Popen(_cli(out, "--method", "average"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True, env=env)
     lock = out / ".consistentex.lock"

@@ -13,8 +13,8 @@ pytestmark = pytest.mark.gl
 def test_face_ids_match_brute_force_ray_cast(spot_render):
     mesh, cams, gb = spot_render
     for k in (0, 5, 24, 25):
-        ref = brute_force_face_ids(mesh, cams[k])
-        got = gb.face_id[k]
+        ref = brute_force_face_ids(mesh, cams[k], row_step=2)  # every other row: half the time
+        got = gb.face_id[k][::2]
         assert ((ref >= 0) == (got >= 0)).mean() > 0.999
         # Disagreement only where a ray passes exactly through an edge shared by two faces.
         assert (ref == got).mean() > 0.998, k

@@ -1,11 +1,8 @@
-"""Flow tests run against Prefect's test harness, started once per session."""
+"""Flow tests run against Prefect's test harness (tests/conftest.py), started once per session."""
 
 import pytest
 
 
 @pytest.fixture(scope="session", autouse=True)
-def prefect_harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=300):
-        yield
+def _harness_for_every_flow_test(prefect_harness):
+    yield

@@ -39,21 +39,6 @@ def _spot_args() -> list[str]:
     return [str(spot / "spot_triangulated.obj"), "--synthetic", "--texture", str(spot / "spot_texture.png")]
 
 
-@pytest.fixture(scope="module")
-def cli_env(tmp_path_factory):
-    """Environment of the CLI processes: this session's Prefect server, a private cache folder
-    (no kept server of the user's is picked up), one thread per library."""
-    from prefect.settings import PREFECT_API_URL
-
-    url = PREFECT_API_URL.value()
-    assert url, "the flows conftest's prefect_test_harness should provide an API"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
-    cache = tmp_path_factory.mktemp("cache")
-    env.update(PREFECT_API_URL=str(url), XDG_CACHE_HOME=str(cache), PREFECT_HOME=str(cache / "prefect"),
-               PREFECT_SERVER_ANALYTICS_ENABLED="false", OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
-    return env
-
-
 def _cmd(out: Path, method: str, extra: list[str]) -> list[str]:
     return [sys.executable, "-m", "consistentex.flows.cli", "texture", *_spot_args(), "--out", str(out),
             "--method", method, "--quiet", *SMALL, *extra]

@@ -55,7 +55,7 @@ def test_prompt_conflicts(tiny_model_dir, tmp_path, extra, msg):
 
 
 @pytest.mark.slow
-def test_three_phases_through_the_cli(tiny_model_dir, tmp_path):
+def test_three_phases_through_the_cli(tiny_model_dir, tmp_path, cli_env):
     from consistentex.tasks.store import RunStore
 
     out = tmp_path / "run"
@@ -65,7 +65,7 @@ def test_three_phases_through_the_cli(tiny_model_dir, tmp_path):
            "--set", "rig.width=64", "--set", "rig.height=64", "--set", "rig.n_azimuth=4",
            "--set", "rig.elevations_deg=[10.0]", "--set", "generate.steps=5", "--set", "generate.candidates_per_pose=2",
            "--set", "eval.held_out_views=2", "--set", "bake.size=128"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=cli_env)
     assert r.returncode == 0, r.stderr[-3000:]
     s = RunStore.open_existing(out / "run.zarr")
     attrs = s.attrs("views")
