@@ -44,17 +44,17 @@ def write_results(name: str, payload: dict) -> Path:
     return path
 
 
-def build_ring_store(out: Path, mesh_path, size: int, n_views: int, texture=None) -> str:
+def build_ring_store(out: Path, mesh_path, size: int, n_views: int, texture=None, overrides=()) -> str:
     """A run store through Stage II, as ``texture_mesh`` makes it, of ``n_views`` cameras on one
     ring (elevation 10 degrees) at ``size`` x ``size``: synthetic perturbed views, all selected.
-    Returns the store's path."""
-    from consistentex.config import RunConfig
+    ``overrides``: ``--set``-style ``key=value`` strings applied after the rig. Returns the store's path."""
+    from consistentex.config import load_config
     from consistentex.mesh import load_mesh
     from consistentex.tasks.context import RunContext
     from consistentex.tasks.stages import cameras_task, render_task, select_task, views_task
 
-    cfg = RunConfig.model_validate({"rig": {"width": size, "height": size, "n_azimuth": n_views,
-                                            "elevations_deg": [10.0], "top": False, "bottom": False}})
+    cfg = load_config(None, [f"rig.width={size}", f"rig.height={size}", f"rig.n_azimuth={n_views}",
+                             "rig.elevations_deg=[10.0]", "rig.top=false", "rig.bottom=false", *overrides])
     ctx = RunContext.create(Path(out) / "run.zarr", load_mesh(mesh_path), str(mesh_path), cfg, Path(out),
                             texture=str(texture) if texture else None)
     sp = str(ctx.store.path)

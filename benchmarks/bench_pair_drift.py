@@ -1,10 +1,11 @@
 """Benchmark: how well the pairwise flows recover the synthetic drift, on the pipeline's own views.
 
-Usage: ``python benchmarks/bench_pair_drift.py [--size 384] [--views 8]``
+Usage: ``python benchmarks/bench_pair_drift.py [--size 384] [--views 8] [--set key=value ...] [--name pair_drift]``
 
 For the mug and spot (their own textures as ground truth), 8 cameras on one ring, the synthetic
 views of ``texture_mesh`` (default PerturbConfig: drift up to 3 px, smooth illumination fields,
-changed content in some views), every overlapping pair goes through ``pair_flow``. Ground truth
+changed content in some views), every overlapping pair goes through ``pair_flow`` with the run's
+``align.sift_flow``, on the raw views: the pipeline's flows see the colour-adjusted ones. Ground truth
 is ``drift_residual`` from the drift fields the views were made with (``perturb_views`` is
 deterministic, so they are recomputed from the stored clean images). Reported per mesh: mean
 endpoint error of f_ij over ``mask_i`` (valid ground truth, changed content of view i left out),
@@ -36,14 +37,14 @@ CASES = {"mug": (MESHES / "mug" / "mug.obj", None),
          "spot": (MESHES / "spot" / "spot_triangulated.obj", MESHES / "spot" / "spot_texture.png")}
 
 
-def run_case(name: str, size: int, n_views: int, out: Path) -> dict:
+def run_case(name: str, size: int, n_views: int, out: Path, overrides=()) -> dict:
     from consistentex.align.pairs import drift_residual, pair_flow, pair_overlaps
     from consistentex.perturb import perturb_views
     from consistentex.tasks.context import RunContext
     from consistentex.tasks.stages import load_gbuffers
 
     mesh_path, texture = CASES[name]
-    ctx = RunContext.load(build_ring_store(out / name, mesh_path, size, n_views, texture))
+    ctx = RunContext.load(build_ring_store(out / name, mesh_path, size, n_views, texture, overrides))
     cfg = ctx.config
     s = ctx.store
     gb, cams = load_gbuffers(ctx), ctx.cameras()
@@ -84,10 +85,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=384)
     ap.add_argument("--views", type=int, default=8)
+    ap.add_argument("--set", action="append", default=[], help="config override (key=value), e.g. align.sift_flow.illumination_sigma=8")
+    ap.add_argument("--name", default="pair_drift")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-drift-") as tmp:
-        res = {name: run_case(name, args.size, args.views, Path(tmp)) for name in CASES}
-    write_results("pair_drift", {"size": args.size, "views": args.views,
+        res = {name: run_case(name, args.size, args.views, Path(tmp), args.set) for name in CASES}
+    write_results(args.name, {"size": args.size, "views": args.views, "overrides": args.set,
                                  "what": "f_ij of pair_flow against drift_residual of the views' own drift fields", **res})
 
 

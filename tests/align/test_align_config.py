@@ -11,10 +11,12 @@ from consistentex.config import RunConfig, load_config
 from consistentex.errors import ConfigError
 
 
-def test_defaults_are_the_library_defaults():
+def test_defaults_are_the_library_defaults_but_the_illumination_high_pass():
     a = RunConfig().align
     assert a == AlignConfig()
-    assert a.sift_flow == SiftFlowConfig() and a.erode_px == ERODE_PX and a.min_overlap == 0.05
+    # one difference: the pipeline's flows see colour-adjusted views, so no illumination high-pass
+    assert a.sift_flow == SiftFlowConfig(illumination_sigma=0.0) and SiftFlowConfig().illumination_sigma > 0
+    assert a.erode_px == ERODE_PX and a.min_overlap == 0.05
     r = RunConfig().runtime
     assert r == RuntimeConfig() and r.workers == 2 and r.dask_address is None
 
