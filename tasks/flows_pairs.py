@@ -112,6 +112,7 @@ def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
     cams = ctx.cameras()
     gb_all, cams_all, images_all = load_gbuffers(ctx, views), [cams[v] for v in views], source_images(ctx, views)
     acfg = ctx.config.align
+    sf_config = acfg.flow_config(adjusted=s.has(COLOR_STAGE, "images"))  # as source_images chose
     focus = _focus_masks(ctx, t)
     for i, j in ((int(a), int(b)) for a, b in pairs):
         sub = [at[i], at[j]]
@@ -121,7 +122,7 @@ def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
             fi = np.asarray(s.read(focus_stage(t), "focus_i", k), dtype=bool)
             fj = np.asarray(s.read(focus_stage(t), "focus_j", k), dtype=bool)
         pf = pair_flow(ctx.mesh, subset_gbuffers(gb_all, sub), [cams_all[at[i]], cams_all[at[j]]], images_all[sub], 0, 1,
-                       focus_i=fi, focus_j=fj, config=acfg.sift_flow, erode_px=acfg.erode_px,
+                       focus_i=fi, focus_j=fj, config=sf_config, erode_px=acfg.erode_px,
                        reduce=flow_reduction(*gb_all.mask.shape[1:], acfg.flow_max_side))
         yield ({"f_ij": pf.f_ij, "f_ji": pf.f_ji, "mask_i": pf.mask_i, "mask_j": pf.mask_j},
                f"({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px")

@@ -258,22 +258,24 @@ class AlignConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    sift_flow: SiftFlowConfig = Field(
-        default_factory=lambda: SiftFlowConfig(illumination_sigma=0.0),
-        description="SIFT Flow parameters (consistentex.align.sift_flow). The library's defaults except "
-                    "illumination_sigma = 0 (the released code's plain descriptors): the pipeline's flows see the "
-                    "colour-adjusted views of Stage III a, and the log-domain high-pass, which made sift_flow invariant to "
-                    "smooth gain fields on raw views, also removes what the 8-px wavelengths of a 192-px view carry. "
+    sift_flow: SiftFlowConfig = Field(default_factory=SiftFlowConfig, description="SIFT Flow parameters (consistentex.align.sift_flow).")
+    adjusted_illumination_sigma: float | None = Field(
+        0.0, ge=0.0,
+        description="The illumination_sigma SIFT Flow uses instead of sift_flow.illumination_sigma when the flows "
+                    "see colour-adjusted views (Stage III a of method 'full'; flow_config); None: no exception. 0: "
+                    "the released code's plain descriptors. The log-domain high-pass (8 px), which makes SIFT Flow "
+                    "invariant to smooth gain fields on raw views, also removes what the 8-px wavelengths of a "
+                    "192-px view carry, and after the colour adjustment there is little gain field left. "
                     "Measured against the known drift (spot, 192 px, 12 pairs of the selected views, drift alone): "
                     "end-point error 1.28 -> 1.06 px (0.72 -> 0.58 on the 30 % most textured pixels), the joint warp's "
-                    "error 0.80 -> 0.65 px; held-out PSNR of 'full', all perturbations, seed 0: spot 26.10 -> 26.47, "
+                    "error 0.80 -> 0.65 px; held-out PSNR of 'full', all perturbations, seed 0 (null -> 0): spot 26.10 -> 26.47, "
                     "pepper 33.09 -> 33.33, mug 28.04 -> 28.06, duck 31.26 -> 30.95 (seed 1: 31.05 -> 31.06; on the flat "
                     "duck the flows carry no drift either way), spot drift alone 27.73 -> 28.16, illumination alone "
                     "29.34 -> 29.32; spot at 512 px, all perturbations: 29.54 -> 29.69, "
                     "with illumination severity 0.5 (192 px): 23.30 -> 23.51 "
-                    "(benchmarks/results/flow_illumination.json). On raw views with illumination fields (no "
-                    "colour adjustment, benchmarks/bench_pair_drift.py at 384 px) the high-pass is still needed: "
-                    "spot end-point error 1.27 px with it, 3.40 without.")
+                    "(benchmarks/results/flow_illumination.json). On raw views with illumination fields "
+                    "(benchmarks/bench_pair_drift.py at 384 px, no colour adjustment) the high-pass is needed: "
+                    "spot end-point error 1.27 px with it, 3.40 without; hence only for adjusted views.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
         description="A pair of selected views is aligned when one of them sees at least this fraction of the other's foreground.")
@@ -293,6 +295,12 @@ class AlignConfig(BaseModel):
                     "pairs.reduced_sift_flow), the flows interpolated back to full size. None: full resolution. "
                     "Spot at 512 px, all perturbations, seed 0, 256: flow stage 76 -> 45 s wall (2 workers) but "
                     "30.02 -> 29.72 dB, the sub-pixel precision being the reduced grid's; hence off.")
+
+    def flow_config(self, adjusted: bool) -> SiftFlowConfig:
+        """The SIFT Flow parameters for views that are colour-adjusted (``adjusted``) or raw."""
+        if adjusted and self.adjusted_illumination_sigma is not None:
+            return self.sift_flow.model_copy(update={"illumination_sigma": float(self.adjusted_illumination_sigma)})
+        return self.sift_flow
 
     def stage_dict(self) -> dict:
         """What the flows depend on."""

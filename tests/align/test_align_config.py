@@ -11,12 +11,10 @@ from consistentex.config import RunConfig, load_config
 from consistentex.errors import ConfigError
 
 
-def test_defaults_are_the_library_defaults_but_the_illumination_high_pass():
+def test_defaults_are_the_library_defaults():
     a = RunConfig().align
     assert a == AlignConfig()
-    # one difference: the pipeline's flows see colour-adjusted views, so no illumination high-pass
-    assert a.sift_flow == SiftFlowConfig(illumination_sigma=0.0) and SiftFlowConfig().illumination_sigma > 0
-    assert a.erode_px == ERODE_PX and a.min_overlap == 0.05
+    assert a.sift_flow == SiftFlowConfig() and a.erode_px == ERODE_PX and a.min_overlap == 0.05
     r = RunConfig().runtime
     assert r == RuntimeConfig() and r.workers == 2 and r.dask_address is None
 
@@ -40,3 +38,13 @@ def test_overrides_and_one_line_errors():
         load_config(None, ["runtime.workers=0"])
     with pytest.raises(ConfigError, match="align.min_overlap"):
         load_config(None, ["align.min_overlap=1.5"])
+
+
+def test_flow_config_drops_the_illumination_high_pass_for_adjusted_views_only():
+    a = AlignConfig()
+    assert a.flow_config(adjusted=False) == SiftFlowConfig() and SiftFlowConfig().illumination_sigma > 0
+    assert a.flow_config(adjusted=True) == SiftFlowConfig(illumination_sigma=0.0)
+    kept = AlignConfig(adjusted_illumination_sigma=None, sift_flow=SiftFlowConfig(top_wsize=12))
+    assert kept.flow_config(adjusted=True) == kept.flow_config(adjusted=False) == SiftFlowConfig(top_wsize=12)
+    c = load_config(None, ["align.adjusted_illumination_sigma=4", "align.sift_flow.wsize=3"])
+    assert c.align.flow_config(adjusted=True) == SiftFlowConfig(wsize=3, illumination_sigma=4.0)

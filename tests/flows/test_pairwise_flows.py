@@ -50,7 +50,9 @@ def serial(store):
     images = ctx.store.read("views", "images")
     sel = ctx.store.read("select", "indices")
     pairs = overlapping_pairs(ctx.mesh, gb, cams, sel, min_fraction=ctx.config.align.min_overlap)
-    return pairs, [pair_flow(ctx.mesh, gb, cams, images, i, j) for i, j in pairs]
+    acfg = ctx.config.align  # the run's SIFT Flow parameters, as the fan-out uses them
+    return pairs, [pair_flow(ctx.mesh, gb, cams, images, i, j, config=acfg.sift_flow, erode_px=acfg.erode_px)
+                   for i, j in pairs]
 
 
 @pytest.fixture(scope="module")
