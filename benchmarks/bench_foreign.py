@@ -66,7 +66,9 @@ METHODS = {"full": ["--method", "full"], "average": ["--method", "average"], "mv
            "mvs --set mvs.outlier_init=median": ["--method", "mvs", "--set", "mvs.outlier_init=median"],
            # Stage IV's per-view sharpness term (stitch.sharpness_weight)
            "full --set stitch.sharpness_weight=2": ["--method", "full", "--set", "stitch.sharpness_weight=2"],
-           "full --set stitch.sharpness_weight=0": ["--method", "full", "--set", "stitch.sharpness_weight=0"]}
+           "full --set stitch.sharpness_weight=0": ["--method", "full", "--set", "stitch.sharpness_weight=0"],
+           "full --set align.adjusted_illumination_sigma=null": ["--method", "full", "--set",
+                                                                 "align.adjusted_illumination_sigma=null"]}
 
 
 def _affine(img: np.ndarray, M: np.ndarray) -> np.ndarray:
