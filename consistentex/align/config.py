@@ -275,7 +275,9 @@ class AlignConfig(BaseModel):
                     "with illumination severity 0.5 (192 px): 23.30 -> 23.51 "
                     "(benchmarks/results/flow_illumination.json). On raw views with illumination fields "
                     "(benchmarks/bench_pair_drift.py at 384 px, no colour adjustment) the high-pass is needed: "
-                    "spot end-point error 1.27 px with it, 3.40 without; hence only for adjusted views.")
+                    "spot end-point error 1.27 px with it, 3.40 without; hence only for adjusted views. On views "
+                    "corrupted by bench_foreign.py (spot, 192 px; benchmarks/results/foreign_flowcheck.json, null -> 0): "
+                    "exposure 20 % 30.13 -> 30.12, gamma 2^0.3 32.16 -> 32.19, shift 2 px 24.94 -> 25.19.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
         description="A pair of selected views is aligned when one of them sees at least this fraction of the other's foreground.")
