@@ -239,7 +239,7 @@ def bake_sources(ctx: RunContext):
     """What the bake samples: ``(views, warp_fn, leveling_views)``. With ``bake.through_warp``
     and labels chosen on warped views, the selected views are their colour-adjusted images,
     sampled through the final warp's displacement fields (one resampling; ``warp_fn`` maps
-    candidate indices), and the seam leveling sees the warped images; otherwise
+    candidate indices), and the seam leveling (when on) sees the warped images; otherwise
     ``(bake_images(ctx), None, None)``."""
     from consistentex.bake.bake import displacement_warp
 
@@ -248,10 +248,11 @@ def bake_sources(ctx: RunContext):
     if not (ctx.config.bake.through_warp and src and src != "views" and ctx.store.has(src, "displacement")):
         return warped, None, None
     sel = as_index(ctx.store.read("select", "indices"))
-    views = warped.copy()
+    leveling_views = warped.copy() if ctx.config.bake.seam_leveling else None  # only the leveling needs them
+    views = warped
     views[sel] = source_images(ctx, sel)
     disp = ctx.store.read(src, "displacement")
-    return views, displacement_warp({int(v): disp[k] for k, v in enumerate(sel)}), warped
+    return views, displacement_warp({int(v): disp[k] for k, v in enumerate(sel)}), leveling_views
 
 
 @task(name="final-labels", task_run_name="final-labels-{t}", **TASK_OPTS)

@@ -53,13 +53,19 @@ def flow_source(ctx: RunContext, t: int) -> str:
 COLOR_STAGE = "iter/0/color"
 
 
+def colour_adjusted(ctx: RunContext) -> bool:
+    """Whether the run has Stage III a's colour-adjusted views (what :func:`source_images` then
+    returns for the selected views)."""
+    return ctx.store.has(COLOR_STAGE, "images")
+
+
 def source_images(ctx: RunContext, views) -> np.ndarray:
     """(len(views), H, W, 3) uint8: the images of candidate ``views`` that Stage III b and c align:
     the colour-adjusted ones of ``iter/0/color`` when the run has them (method 'full'), else the
     candidates of ``views/``. ``views`` must be selected views in the first case."""
     s = ctx.store
     idx = as_index(views)
-    if s.has(COLOR_STAGE, "images"):
+    if colour_adjusted(ctx):
         pos = {int(v): k for k, v in enumerate(as_index(s.read(COLOR_STAGE, "views")))}
         missing = [int(v) for v in idx if int(v) not in pos]
         if missing:
@@ -112,7 +118,7 @@ def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
     cams = ctx.cameras()
     gb_all, cams_all, images_all = load_gbuffers(ctx, views), [cams[v] for v in views], source_images(ctx, views)
     acfg = ctx.config.align
-    sf_config = acfg.flow_config(adjusted=s.has(COLOR_STAGE, "images"))  # as source_images chose
+    sf_config = acfg.flow_config(adjusted=colour_adjusted(ctx))
     focus = _focus_masks(ctx, t)
     for i, j in ((int(a), int(b)) for a, b in pairs):
         sub = [at[i], at[j]]
