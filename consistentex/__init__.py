@@ -32,6 +32,8 @@ _EXPORTS = {
     "load_transforms": "views_io",
     "save_transforms": "views_io",
     "perturb_views": "perturb",
+    "common_part": "consensus",
+    "consensus_psnr": "consensus",
     "PerturbConfig": "perturb",
     "select_views": "select.sdp",
     "SelectionResult": "select.sdp",

@@ -70,6 +70,7 @@ class EvalConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     held_out_views: int = Field(8, ge=0, le=64, description="Held-out viewpoints (not among the candidates) rendered for PSNR/SSIM.")
+    consensus: bool = Field(True, description="Synthetic runs with illumination or drift: also score the truth with the selected views' common illumination and drift (consistentex.consensus), the PSNR a consistency-only method can be expected to reach: metrics.json 'consensus_psnr'.")
 
 
 class AlternationConfig(BaseModel):

@@ -64,6 +64,30 @@ def bake_task(store_path: str, upstream: str = "") -> str:
     return run_stage(store_path, BAKE_SPEC)
 
 
+def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> dict:
+    """``consensus_psnr`` and ``consensus`` of metrics.json: the truth with the selected views'
+    common illumination and drift (:mod:`consistentex.consensus`); nothing when the run's views
+    have neither."""
+    from consistentex.consensus import common_part, consensus_psnr
+    from consistentex.render import render_gbuffers
+
+    from .stages import load_gbuffers, run_perturbation
+
+    p = run_perturbation(ctx.config)
+    if p.illumination_severity == 0 and p.drift_px == 0:
+        return {}
+    t0 = time.perf_counter()
+    # every other pixel of views larger than 256 px: the fields are smooth, the cost is per pixel scored
+    stride = max(1, round(max(eval_cams[0].width, eval_cams[0].height) / 256))
+    cp = common_part(ctx.mesh, ctx.cameras(), load_gbuffers(ctx), p, views, eval_cams,
+                     render_gbuffers(ctx.mesh, eval_cams, albedo=None), stride=stride)
+    r = consensus_psnr(ev["truth"], ev["truth"], ev["mask"], cp)
+    kinds = {"illumination": p.illumination_severity > 0, "drift": p.drift_px > 0}
+    return {"consensus_psnr": r["both"],
+            "consensus": {**{k: (r[k] if on else None) for k, on in kinds.items()}, "both": r["both"],
+                          "views": len(views), "stride": stride, "seconds": round(time.perf_counter() - t0, 2)}}
+
+
 def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     """Metrics -> ``metrics/`` and ``metrics.json``: held-out PSNR/SSIM (when ground truth
     exists), seam error, coverage, stage times."""
@@ -110,6 +134,8 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
                            psnr_per_view=[float(x) for x in ev["psnr_per_view"]])
             arrays.update(result=ev["result"], truth=ev["truth"], mask=ev["mask"], face_id=ev["face_id"])
             seam = seam_error(ev["face_id"], labels, ev["result"])
+            if cfg.eval.consensus:
+                metrics.update(_consensus(ctx, metrics["selected_views"], eval_cams, ev))
         else:
             from consistentex.render import render_gbuffers
 

@@ -77,6 +77,15 @@ def _render(ctx: RunContext, t: int) -> StageOutput:
     return StageOutput({k: getattr(gb, k) for k in RENDER_KEYS}, per_view=RENDER_KEYS)
 
 
+def run_perturbation(cfg, overrides: dict | None = None):
+    """The ``PerturbConfig`` a synthetic run's views are made with: ``cfg.perturb`` (with
+    ``overrides`` of its fields) seeded by the run's seed."""
+    from consistentex.perturb import PerturbConfig
+
+    p = cfg.perturb if not overrides else PerturbConfig.model_validate({**cfg.perturb.model_dump(), **overrides})
+    return p.model_copy(update={"seed": p.seed + cfg.seed})
+
+
 def _views(ctx: RunContext, t: int) -> StageOutput:
     cfg = ctx.config
     gb = load_gbuffers(ctx)
@@ -97,7 +106,7 @@ def _views(ctx: RunContext, t: int) -> StageOutput:
     else:
         from consistentex.synthetic import ground_truth, synthesize_views
 
-        perturb = cfg.perturb.model_copy(update={"seed": cfg.perturb.seed + cfg.seed})
+        perturb = run_perturbation(cfg)
         gt = ground_truth(ctx.mesh, ctx.texture, seed=cfg.seed)
         sv = synthesize_views(gt, ctx.cameras(), gb, perturb)
         arrays = {"images": sv.images, "masks": sv.masks, "clean": sv.clean}

@@ -125,3 +125,11 @@ def test_rerun_skips_completed_stages(spot_runs, spot_paths):
     again = {g: ((store / g / "zarr.json").stat().st_mtime_ns, (store / g / "zarr.json").read_bytes()) for g in stages}
     assert [g for g in stages if again[g] != stamp[g]] == []
     assert m2["psnr"] == m["psnr"] and (out / "textured.png").read_bytes() == png
+
+
+def test_synthetic_runs_record_what_the_views_common_part_leaves(spot_runs):
+    _, m = spot_runs["mvs"]  # default perturbations: illumination and drift on
+    c = m["consensus"]
+    assert m["consensus_psnr"] == c["both"] and c["views"] == len(m["selected_views"])
+    assert 15 < c["both"] <= min(c["illumination"], c["drift"]) + 0.5 < 60, c
+    assert "consensus_psnr" not in spot_runs["clean"][1]  # clean views: no common part to measure
