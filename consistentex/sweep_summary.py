@@ -19,15 +19,19 @@ from .manifest import PAPER_TABLE
 #: Columns of ``summary.csv``, in order. ``seam_error`` is the mean colour jump across label
 #: boundaries in held-out renders (:func:`consistentex.metrics.seam_error`, ``seam``), in sRGB
 #: units of 0-255; ``seconds`` the case's wall time in its worker; ``peak_rss_mb`` the worker
-#: process's peak resident memory during the case (Linux: VmHWM, reset at the case's start).
+#: process's peak resident memory during the case (Linux: VmHWM, reset at the case's start);
+#: ``consensus_psnr`` what the views' common illumination and drift leave of the truth
+#: (:mod:`consistentex.consensus`; synthetic cases with either), the PSNR to hold ``psnr`` against.
 ROW_FIELDS = ("case", "method", "status", "error", "psnr", "ssim", "seam_error", "coverage", "seconds",
-              "peak_rss_mb", "attempts", "report")
+              "peak_rss_mb", "attempts", "report", "consensus_psnr")
 #: Columns that depend only on the inputs (bit for bit on the CPU): what two sweeps of one manifest
 #: must agree on, however they were interrupted.
-DETERMINISTIC_FIELDS = ("case", "method", "status", "error", "psnr", "ssim", "seam_error", "coverage", "report")
+DETERMINISTIC_FIELDS = ("case", "method", "status", "error", "psnr", "ssim", "seam_error", "coverage", "report",
+                        "consensus_psnr")
 QUALITY = (("psnr", "PSNR (dB)", "{:.2f}", True), ("ssim", "SSIM", "{:.4f}", True),
            ("seam_error", "seam error", "{:.2f}", False), ("coverage", "coverage", "{:.3f}", True),
-           ("seconds", "seconds", "{:.1f}", False), ("peak_rss_mb", "peak RSS (MB)", "{:.0f}", False))
+           ("seconds", "seconds", "{:.1f}", False), ("peak_rss_mb", "peak RSS (MB)", "{:.0f}", False),
+           ("consensus_psnr", "consensus PSNR (dB)", "{:.2f}", True))
 #: How the paper's table names each variant.
 LABELS = {"average": "Average (baseline)", "best-view": "Best view (baseline)", "mvs": "MVS-Texturing (baseline)",
           "full": "Ours (full)", "full-no-select": "Ours w/o view selection", "full-no-align": "Ours w/o alignment",
@@ -44,7 +48,7 @@ def case_row(case: str, method: str, status: str, error: str | None = None, metr
     return {"case": case, "method": method, "status": status, "error": error or "",
             "psnr": _num(m.get("psnr")), "ssim": _num(m.get("ssim")), "seam_error": _num(seam),
             "coverage": _num(m.get("coverage")), "seconds": _num(seconds, 3), "peak_rss_mb": _num(peak_rss_mb, 1),
-            "attempts": attempts, "report": report or ""}
+            "attempts": attempts, "report": report or "", "consensus_psnr": _num(m.get("consensus_psnr"))}
 
 
 def _num(v, digits: int | None = None):
@@ -78,7 +82,7 @@ def read_summary_csv(path: str | Path) -> list[dict]:
             row = {}
             for k in ROW_FIELDS:
                 v = r.get(k, "")
-                if k in ("psnr", "ssim", "seam_error", "coverage", "seconds", "peak_rss_mb"):
+                if k in ("psnr", "ssim", "seam_error", "coverage", "seconds", "peak_rss_mb", "consensus_psnr"):
                     row[k] = float(v) if v != "" else None
                 elif k == "attempts":
                     row[k] = int(v) if v != "" else None
