@@ -2,7 +2,9 @@
 method (`full`) on spot, at 24 views 512x512, through the texture_mesh flow (what the CLI runs).
 Stage times (Stages II-IV summed as `stages_ii_iv_seconds`) and peak memory. `spot_full_single`
 is `full` with the paper's single cover (`selection.redundancy=1`: about 9 of the 24 views
-selected, the setting of issue 12's 40 s target); `spot_full` uses the default triple cover.
+selected, the setting of issue 12's 40 s target); `spot_full` uses the default triple cover;
+`spot_full_neighbours4` aligns each view with its 4 largest overlaps instead of 8
+(`align.max_neighbours`, a speed knob).
 
     python benchmarks/bench_end_to_end.py [--quick] [--only CASE ...]
 
@@ -67,6 +69,7 @@ def main() -> None:
         "spot_mvs_clean": ["texture", *spot, "--method", "mvs", *RIG24, *CLEAN, *size],
         "spot_full": ["texture", *spot, "--method", "full", *RIG24, *size],
         "spot_full_single": ["texture", *spot, "--method", "full", *RIG24, "--set", "selection.redundancy=1", *size],
+        "spot_full_neighbours4": ["texture", *spot, "--method", "full", *RIG24, "--set", "align.max_neighbours=4", *size],
         "spot_full_clean": ["texture", *spot, "--method", "full", *RIG24, *CLEAN, *size],
     }
     unknown = sorted(set(args.only or ()) - set(cases))

@@ -68,7 +68,10 @@ METHODS = {"full": ["--method", "full"], "average": ["--method", "average"], "mv
            "full --set stitch.sharpness_weight=2": ["--method", "full", "--set", "stitch.sharpness_weight=2"],
            "full --set stitch.sharpness_weight=0": ["--method", "full", "--set", "stitch.sharpness_weight=0"],
            "full --set align.adjusted_illumination_sigma=null": ["--method", "full", "--set",
-                                                                 "align.adjusted_illumination_sigma=null"]}
+                                                                 "align.adjusted_illumination_sigma=null"],
+           # the pairwise flows' neighbours per view (align.max_neighbours)
+           "full --set align.max_neighbours=4": ["--method", "full", "--set", "align.max_neighbours=4"],
+           "full --set align.max_neighbours=8": ["--method", "full", "--set", "align.max_neighbours=8"]}
 
 
 def _affine(img: np.ndarray, M: np.ndarray) -> np.ndarray:
