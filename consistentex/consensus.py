@@ -19,8 +19,10 @@ be) that is
 :func:`consensus_psnr` applies them to an image (the truth, or a clean-view result) and scores
 it: the PSNR a method would reach whose only error were the common part. It is an estimate under
 that gauge, not a strict bound: the colour lattice's smoothness averages the common gain over a
-wider area than one point's views, and the warp's regularizer is not a per-point least squares
-(measured in ``benchmarks/bench_oracle.py``: ``full`` lands within about 1 dB of it either way).
+wider area than one point's views, and the warp's regularizer is not a per-point least squares.
+Measured with ``benchmarks/bench_oracle.py`` (README, "What consistency can reach"): with all three
+kinds at their defaults ``full`` lands between 1.7 dB below and 0.4 dB above a clean-view run's
+renders with the common part applied, on four meshes at 192 px and spot at 512 px.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from .correspond import visible_in
 from .errors import InputError
 from .mesh import Mesh
 from .metrics import masked_psnr
-from .perturb import PerturbConfig, drift_fields, illumination_fields
+from .perturb import PerturbConfig, drift_fields, extend_beyond_mask, illumination_fields
 from .render import GBuffers, surface_points
 
 __all__ = ["CommonPart", "common_part", "consensus_at", "consensus_psnr"]
@@ -130,13 +132,24 @@ class CommonPart:
 
     gain, offset : (m, h, w, 3) float32; shift : (m, h, w, 2) float32, pixels: the common drift
     seen from the evaluation camera (a pixel ``x`` shows the truth at ``x + shift(x)``); on the
-    pixels ``[::stride, ::stride]`` of the evaluation images (``h = ceil(H / stride)``).
+    pixels ``[::stride, ::stride]`` of the evaluation images (``h = ceil(H / stride)``); ``seen``
+    (m, h, w) bool: surface pixels that some of the views sees (the others keep gain 1, offset 0,
+    no shift, so they score as perfect).
     """
 
     gain: np.ndarray
     offset: np.ndarray
     shift: np.ndarray
     stride: int = 1
+    seen: np.ndarray | None = None
+
+    def seen_fraction(self, mask: np.ndarray | None = None) -> float:
+        """Share of the (strided) surface pixels, or of ``mask``'s, that some view sees."""
+        if self.seen is None:
+            return float("nan")
+        m = self.seen.shape
+        sub = np.ones(m, bool) if mask is None else mask[:, ::self.stride, ::self.stride]
+        return float(self.seen[sub].mean()) if sub.any() else float("nan")
 
 
 def common_part(mesh: Mesh, cameras: Sequence[Camera], gbuffers: GBuffers, perturb: PerturbConfig,
@@ -146,7 +159,9 @@ def common_part(mesh: Mesh, cameras: Sequence[Camera], gbuffers: GBuffers, pertu
     (their G-buffers ``eval_gbuffers`` of ``mesh``), for the fields ``perturb`` gives the
     candidates ``cameras`` (``perturb`` exactly as the views were made with, seed included).
     ``stride`` > 1 scores a regular subsample of the pixels (the fields are smooth; the cost is
-    that of the pixels scored)."""
+    that of the pixels scored). The common shift is clamped to twice ``perturb.drift_px`` (in
+    evaluation pixels, scaled by the focal lengths): a point that only grazing views see gets an
+    ill-conditioned least squares (shifts of hundreds of pixels on 0.5-1 % of the pixels otherwise)."""
     if int(stride) != stride or stride < 1:
         raise InputError(f"common_part: stride must be an integer >= 1, got {stride!r}")
     masks, depth = gbuffers.mask, gbuffers.depth
@@ -161,6 +176,8 @@ def common_part(mesh: Mesh, cameras: Sequence[Camera], gbuffers: GBuffers, pertu
     G = np.ones((m_, H, W, 3), np.float32)
     O = np.zeros((m_, H, W, 3), np.float32)
     S = np.zeros((m_, H, W, 2), np.float32)
+    seen_all = np.zeros((m_, H, W), bool)
+    f_cand = float(np.median([c.K[0, 0] for c in cameras]))
     for k, cam in enumerate(eval_cameras):
         m = emask[k]
         if not m.any():
@@ -171,30 +188,44 @@ def common_part(mesh: Mesh, cameras: Sequence[Camera], gbuffers: GBuffers, pertu
         q = np.zeros((len(pts), 2))
         if seen.any():
             q[seen] = cam.project(pts[seen] + delta[seen])[0] - cam.project(pts[seen])[0]
+            cap = 2.0 * perturb.drift_px * cam.K[0, 0] / f_cand
+            norm = np.linalg.norm(q, axis=1)
+            big = norm > cap
+            q[big] *= (cap / norm[big])[:, None]
         G[k][m], O[k][m], S[k][m] = g, o, q
-    return CommonPart(G, O, S, int(stride))
+        seen_all[k][m] = seen
+    return CommonPart(G, O, S, int(stride), seen_all)
 
 
-def _shifted(images: np.ndarray, shift: np.ndarray, stride: int = 1) -> np.ndarray:
-    """Each image sampled at ``x + shift(x)`` for the pixels ``x`` of ``[::stride, ::stride]``
-    (bilinear, replicated borders)."""
+def _shifted(images: np.ndarray, shift: np.ndarray, stride: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
+    """Each image, float32 in [0, 255], sampled at ``x + shift(x)`` for the pixels ``x`` of
+    ``[::stride, ::stride]`` (bilinear, replicated borders). With ``mask (m, H, W)``, samples
+    that land off the object read its nearest object pixel, as ``perturb.apply_drift`` does, not
+    the background."""
     import cv2
 
     h, w = shift.shape[1:3]
     ys, xs = (np.mgrid[0:h, 0:w] * stride).astype(np.float32)
-    return np.stack([cv2.remap(images[k], xs + shift[k, ..., 0], ys + shift[k, ..., 1], cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE) for k in range(len(images))])
+    out = []
+    for k in range(len(images)):
+        src = images[k].astype(np.float32)
+        if mask is not None and mask[k].any():
+            src = extend_beyond_mask(src, mask[k])
+        out.append(cv2.remap(src, xs + shift[k, ..., 0], ys + shift[k, ..., 1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE))
+    return np.stack(out)
 
 
 def _relit(images: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    return np.clip(np.round((gain * (images / 255.0) + offset) * 255.0), 0, 255).astype(np.uint8)
+    """``clip(gain * I + offset)`` on ``images`` in [0, 255] (any dtype), rounded once to uint8."""
+    return np.clip(np.round((gain * (np.asarray(images, np.float32) / 255.0) + offset) * 255.0), 0, 255).astype(np.uint8)
 
 
 def consensus_psnr(images: np.ndarray, truth: np.ndarray, mask: np.ndarray, common: CommonPart) -> dict:
     """PSNR against ``truth`` of ``images (m, H, W, 3) uint8`` with the common illumination, the
     common drift and both applied (keys ``illumination``, ``drift``, ``both``; ``inf`` where a
     kind is absent and ``images`` is the truth), over the pixels of ``mask`` that ``common``
-    was computed at."""
+    was computed at. Shifted samples that leave ``mask`` read its nearest pixel inside."""
     if images.shape != truth.shape or mask.shape != truth.shape[:3]:
         raise InputError(f"consensus_psnr: images {images.shape}, truth {truth.shape} and mask {mask.shape} disagree")
     sl = (slice(None), slice(None, None, common.stride), slice(None, None, common.stride))
@@ -202,7 +233,7 @@ def consensus_psnr(images: np.ndarray, truth: np.ndarray, mask: np.ndarray, comm
         raise InputError(f"consensus_psnr: common part of shape {common.shift.shape[:3]} (stride {common.stride}) "
                          f"for images {images.shape}")
     img, tru, msk = images[sl], truth[sl], mask[sl]
-    shifted = _shifted(images, common.shift, common.stride)
+    shifted = _shifted(images, common.shift, common.stride, mask)
     return {"illumination": float(masked_psnr(_relit(img, common.gain, common.offset), tru, msk)),
-            "drift": float(masked_psnr(shifted, tru, msk)),
+            "drift": float(masked_psnr(np.clip(np.round(shifted), 0, 255).astype(np.uint8), tru, msk)),
             "both": float(masked_psnr(_relit(shifted, common.gain, common.offset), tru, msk))}

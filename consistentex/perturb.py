@@ -304,7 +304,7 @@ def drift_fields(masks, config: PerturbConfig | None = None, views=None) -> tupl
     return drift, info
 
 
-def _extend_beyond_mask(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def extend_beyond_mask(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Copy of ``image`` whose background pixels take the value of the nearest object pixel."""
     from scipy.ndimage import distance_transform_edt
 
@@ -348,7 +348,7 @@ def apply_drift(image: np.ndarray, drift: np.ndarray, mask: np.ndarray | None = 
         mask = np.asarray(mask)
         if mask.dtype != np.bool_ or mask.shape != (H, W):
             raise InputError(f"mask must be a ({H}, {W}) bool array, got {mask.shape} {mask.dtype}")
-        source = _extend_beyond_mask(image, mask)
+        source = extend_beyond_mask(image, mask)
     gy, gx = np.mgrid[0:H, 0:W].astype(np.float32)
     map_x = gx + drift[..., 0].astype(np.float32)
     map_y = gy + drift[..., 1].astype(np.float32)

@@ -67,7 +67,7 @@ def bake_task(store_path: str, upstream: str = "") -> str:
 def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> dict:
     """``consensus_psnr`` and ``consensus`` of metrics.json: the truth with the selected views'
     common illumination and drift (:mod:`consistentex.consensus`); nothing when the run's views
-    have neither."""
+    have neither. An optional score: if it fails, the run records null and a warning instead."""
     from consistentex.consensus import common_part, consensus_psnr
     from consistentex.render import render_gbuffers
 
@@ -77,15 +77,20 @@ def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> 
     if p.illumination_severity == 0 and p.drift_px == 0:
         return {}
     t0 = time.perf_counter()
-    # every other pixel of views larger than 256 px: the fields are smooth, the cost is per pixel scored
+    # stride round(side / 256): every pixel up to 383 px, every other one up to 639 px, ...
+    # (the fields are smooth; the cost is per pixel scored)
     stride = max(1, round(max(eval_cams[0].width, eval_cams[0].height) / 256))
-    cp = common_part(ctx.mesh, ctx.cameras(), load_gbuffers(ctx), p, views, eval_cams,
-                     render_gbuffers(ctx.mesh, eval_cams, albedo=None), stride=stride)
-    r = consensus_psnr(ev["truth"], ev["truth"], ev["mask"], cp)
+    try:
+        cp = common_part(ctx.mesh, ctx.cameras(), load_gbuffers(ctx), p, views, eval_cams,
+                         render_gbuffers(ctx.mesh, eval_cams, albedo=None), stride=stride)
+        r = consensus_psnr(ev["truth"], ev["truth"], ev["mask"], cp)
+    except Exception as e:  # noqa: BLE001 (a diagnostic must not fail the run's metrics)
+        return {"consensus_psnr": None, "consensus": {"error": f"{type(e).__name__}: {e}"}}
     kinds = {"illumination": p.illumination_severity > 0, "drift": p.drift_px > 0}
     return {"consensus_psnr": r["both"],
             "consensus": {**{k: (r[k] if on else None) for k, on in kinds.items()}, "both": r["both"],
-                          "views": len(views), "stride": stride, "seconds": round(time.perf_counter() - t0, 2)}}
+                          "views": len(views), "stride": stride, "seen_fraction": cp.seen_fraction(ev["mask"]),
+                          "seconds": round(time.perf_counter() - t0, 2)}}
 
 
 def _evaluate(ctx: RunContext, t: int) -> StageOutput:
@@ -136,6 +141,9 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
             seam = seam_error(ev["face_id"], labels, ev["result"])
             if cfg.eval.consensus:
                 metrics.update(_consensus(ctx, metrics["selected_views"], eval_cams, ev))
+                if "error" in metrics.get("consensus", {}):
+                    metrics.setdefault("warnings", []).append(
+                        f"consensus_psnr not computed: {metrics['consensus']['error']}")
         else:
             from consistentex.render import render_gbuffers
 

@@ -93,15 +93,16 @@ def test_common_part_on_the_candidates_own_pixels_and_its_psnr(spot_render):
 
     one = GBuffers(*(getattr(gb, k)[:1] for k in ("face_id", "bary", "depth", "normal", "mask")), albedo=None)
     cp = consensus.common_part(mesh, cams[:1], one, p, [0], cams[:1], one)
-    got = consensus._relit(consensus._shifted(clean, cp.shift), cp.gain, cp.offset)
-    inner = gb.mask[0].copy()
-    from scipy.ndimage import binary_erosion
-
-    inner = binary_erosion(inner, iterations=3)
-    err = np.abs(got[0].astype(int) - want[0].astype(int))[inner]
-    assert np.median(err) <= 1 and np.mean(err) < 3, (np.median(err), np.mean(err))
+    got = consensus._relit(consensus._shifted(clean, cp.shift, 1, gb.mask[:1]), cp.gain, cp.offset)
+    assert cp.seen.shape == gb.mask[:1].shape and cp.seen_fraction(gb.mask[:1]) > 0.95
+    err = np.abs(got[0].astype(int) - want[0].astype(int))[gb.mask[0]]  # the whole object, silhouette included
+    assert np.mean(err) < 0.5 and np.percentile(err, 99) <= 6, (np.mean(err), np.percentile(err, 99))
     r = consensus.consensus_psnr(clean, clean, gb.mask[:1], cp)
     assert set(r) == {"illumination", "drift", "both"} and r["both"] <= min(r["illumination"], r["drift"]) + 0.5
+    # the score of the clean view with the common part is the PSNR of the perturbed view itself
+    from consistentex.metrics import masked_psnr
+
+    assert abs(r["both"] - masked_psnr(want, clean, gb.mask[:1])) < 0.3
     with pytest.raises(InputError, match="disagree"):
         consensus.consensus_psnr(clean, clean[:, :10], gb.mask[:1], cp)
 
@@ -122,10 +123,14 @@ def test_a_strided_common_part_scores_about_the_same(spot_render):
     assert half.shift.shape == (2, 48, 48, 2) and half.stride == 2
     np.testing.assert_array_equal(half.gain, full.gain[:, ::2, ::2])  # the same points, subsampled
     b = consensus.consensus_psnr(truth, truth, ev.mask, half)
-    on_grid = np.zeros_like(ev.mask)
-    on_grid[:, ::2, ::2] = ev.mask[:, ::2, ::2]
-    a = consensus.consensus_psnr(truth, truth, on_grid, full)  # full resolution, scored on the grid only
+    from consistentex.metrics import masked_psnr
+
+    # full resolution, scored on the grid only: the same number
+    both = consensus._relit(consensus._shifted(truth, full.shift, 1, ev.mask), full.gain, full.offset)
+    g = (slice(None), slice(None, None, 2), slice(None, None, 2))
+    assert abs(masked_psnr(both[g], truth[g], ev.mask[g]) - b["both"]) < 1e-6
+    a = consensus.consensus_psnr(truth, truth, ev.mask, full)
     for k in a:
-        assert abs(a[k] - b[k]) < 1e-6, (k, a[k], b[k])
+        assert abs(a[k] - b[k]) < 1.5, (k, a[k], b[k])  # a quarter of the pixels of two 96-px views
     with pytest.raises(InputError, match="stride"):
         consensus.common_part(mesh, cams, gb, p, views, [cams[3]], ev, stride=0)

@@ -78,7 +78,8 @@ def test_sweep_summary_matches_every_case(swept):
         m = json.loads((out / r["case"] / "average" / "metrics.json").read_text())
         assert r["psnr"] == m["psnr"] and r["ssim"] == m["ssim"] and r["coverage"] == m["coverage"]
         assert r["seam_error"] == m["seam_error"]["seam"]
-        assert r["consensus_psnr"] == m.get("consensus_psnr")  # None where the case's views have no common part
+        assert r["consensus_psnr"] == m.get("consensus_psnr")
+        assert r["consensus_psnr"] is not None  # synthetic cases at the default perturbations: recorded
         assert (out / r["report"]).is_file() and r["seconds"] > 0 and r["peak_rss_mb"] > 50 and r["attempts"] == 1
     html = (out / "summary.html").read_text()
     assert "Average (baseline)" in html and "<svg" in html and 'href="c1/average/report.html"' in html

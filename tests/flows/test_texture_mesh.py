@@ -132,4 +132,7 @@ def test_synthetic_runs_record_what_the_views_common_part_leaves(spot_runs):
     c = m["consensus"]
     assert m["consensus_psnr"] == c["both"] and c["views"] == len(m["selected_views"])
     assert 15 < c["both"] <= min(c["illumination"], c["drift"]) + 0.5 < 60, c
+    # the baseline does worse than what the views allow, which is worse than the clean views' run
+    assert m["psnr"] < c["both"] < spot_runs["clean"][1]["psnr"], (m["psnr"], c, spot_runs["clean"][1]["psnr"])
+    assert c["stride"] == 1 and c["seen_fraction"] > 0.9
     assert "consensus_psnr" not in spot_runs["clean"][1]  # clean views: no common part to measure
