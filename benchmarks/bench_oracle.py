@@ -37,23 +37,12 @@ from consistentex.tasks.context import RunContext  # noqa: E402
 from consistentex.tasks.stages import load_gbuffers, run_perturbation  # noqa: E402
 
 
-def common_fields(run: Path, views: dict[str, list[int]], weighting: str = "equal", perturb_overrides: dict | None = None) -> dict:
-    """The held-out renders of ``run`` and, per view subset, the common part of the views' fields
-    at their pixels (:func:`consistentex.consensus.common_part`). ``perturb_overrides`` replace
-    fields of the run's ``perturb`` config (other severities on the same rig: the truth and the
-    geometry do not depend on them)."""
-    ctx = RunContext.load(run / "run.zarr")
-    cfg, s = ctx.config, ctx.store
-    cams = ctx.cameras()
-    gb = load_gbuffers(ctx)
+def held_out(ctx: RunContext) -> tuple[list, object]:
+    """The run's held-out cameras (as its evaluate stage makes them) and their G-buffers."""
+    cfg, cams = ctx.config, ctx.cameras()
     eval_cams = held_out_cameras(cfg.eval.held_out_views, cams[0].width, cams[0].height, seed=cfg.seed,
                                  fov_deg=cfg.rig.fov_deg, margin=cfg.rig.margin, up=cfg.rig.up)
-    egb = render_gbuffers(ctx.mesh, eval_cams, albedo=None)
-    out = {"truth": s.read("metrics", "truth"), "mask": s.read("metrics", "mask"), "fields": {}}
-    for name, subset in views.items():
-        out["fields"][name] = common_part(ctx.mesh, cams, gb, run_perturbation(cfg, perturb_overrides), subset, eval_cams, egb,
-                                          weighting)
-    return out
+    return eval_cams, render_gbuffers(ctx.mesh, eval_cams, albedo=None)
 
 
 def bounds(img: np.ndarray, common: CommonPart, truth: np.ndarray, mask: np.ndarray) -> dict:
@@ -78,30 +67,33 @@ def main() -> None:
         ctx = RunContext.load(a.clean / "run.zarr")
         clean = ctx.store.read("metrics", "result"), json.loads((a.clean / "metrics.json").read_text())["psnr"]
     rows = []
-    for run, level in [(r, lv) for r in a.runs for lv in a.levels]:
-        over = {}
-        for kv in filter(None, level.split(",")):
-            k, _, v = kv.partition("=")
-            over[k.strip()] = float(v)
+    for run in a.runs:
         m = json.loads((run / "metrics.json").read_text())
         ctx = RunContext.load(run / "run.zarr")
-        n = len(ctx.cameras())
-        p = run_perturbation(ctx.config, over)
-        views = {"selected": [int(v) for v in m["selected_views"]], "candidates": list(range(n))}
-        f = common_fields(run, views, a.weights, over)
-        row = {"run": str(run), "level": level, "selected": len(views["selected"]), "candidates": n,
-               "weights": a.weights, "drift_px": p.drift_px, "illumination_severity": p.illumination_severity,
-               "content_severity": p.content_severity}
-        if not over:
-            row["psnr"] = round(m["psnr"], 2)
-        if clean is not None:
-            row["clean_psnr"] = round(clean[1], 2)
-        for name, fields in f["fields"].items():
-            row[f"truth_with_common_{name}"] = bounds(f["truth"], fields, f["truth"], f["mask"])
+        cams, gb = ctx.cameras(), load_gbuffers(ctx)
+        eval_cams, egb = held_out(ctx)
+        truth, mask = ctx.store.read("metrics", "truth"), ctx.store.read("metrics", "mask")
+        views = {"selected": [int(v) for v in m["selected_views"]], "candidates": list(range(len(cams)))}
+        for level in a.levels:
+            over = {}
+            for kv in filter(None, level.split(",")):
+                k, _, v = kv.partition("=")
+                over[k.strip()] = float(v)
+            p = run_perturbation(ctx.config, over)
+            row = {"run": str(run), "level": level, "selected": len(views["selected"]), "candidates": len(cams),
+                   "weights": a.weights, "drift_px": p.drift_px, "illumination_severity": p.illumination_severity,
+                   "content_severity": p.content_severity}
+            if not over:
+                row["psnr"] = round(m["psnr"], 2)
             if clean is not None:
-                row[f"clean_with_common_{name}"] = bounds(clean[0], fields, f["truth"], f["mask"])
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+                row["clean_psnr"] = round(clean[1], 2)
+            for name, subset in views.items():
+                common = common_part(ctx.mesh, cams, gb, p, subset, eval_cams, egb, a.weights)
+                row[f"truth_with_common_{name}"] = bounds(truth, common, truth, mask)
+                if clean is not None:
+                    row[f"clean_with_common_{name}"] = bounds(clean[0], common, truth, mask)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     write_results(a.name, {"rows": rows})
 
 

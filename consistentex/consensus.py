@@ -38,21 +38,16 @@ from .errors import InputError
 from .mesh import Mesh
 from .metrics import masked_psnr
 from .perturb import PerturbConfig, drift_fields, extend_beyond_mask, illumination_fields
-from .render import GBuffers, surface_points
+from .render import GBuffers, remap_points, surface_points
 
 __all__ = ["CommonPart", "common_part", "consensus_at", "consensus_psnr"]
 
 
-def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(H, W, C) image at float pixel positions ``uv (N, 2)``, edge-clamped."""
-    H, W = img.shape[:2]
-    x = np.clip(uv[:, 0], 0, W - 1)
-    y = np.clip(uv[:, 1], 0, H - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), W - 2)
-    y0 = np.minimum(np.floor(y).astype(np.int64), H - 2)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
-            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N, C) bilinear samples of a ``(H, W, C)`` field at ``uv (N, 2)``, edges replicated."""
+    import cv2
+
+    return remap_points(img, uv[:, 0], uv[:, 1], cv2.BORDER_REPLICATE).astype(np.float64)
 
 
 def tangent_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,11 +104,11 @@ def consensus_at(points: np.ndarray, normals: np.ndarray, cameras: Sequence[Came
             w = (np.abs(np.einsum("ij,ij->i", normals[vis], to_cam)) / np.linalg.norm(to_cam, axis=1)) ** 2
         else:
             w = np.ones(len(P))
-        acc_g[vis] += w[:, None] * _bilinear(gain[v], uvv)
-        acc_o[vis] += w[:, None] * _bilinear(offset[v], uvv)
+        acc_g[vis] += w[:, None] * _sample(gain[v], uvv)
+        acc_o[vis] += w[:, None] * _sample(offset[v], uvv)
         J = _tangent_jacobian(cameras[v], P, t1[vis], t2[vis])
         A[vis] += w[:, None, None] * np.einsum("nki,nkj->nij", J, J)
-        rhs[vis] += w[:, None] * np.einsum("nki,nk->ni", J, _bilinear(drift[v], uvv))
+        rhs[vis] += w[:, None] * np.einsum("nki,nk->ni", J, _sample(drift[v], uvv))
         wsum[vis] += w
     seen = wsum > 0
     g, o, delta = np.ones((n_pts, 3)), np.zeros((n_pts, 3)), np.zeros((n_pts, 3))

@@ -32,6 +32,8 @@ QUALITY = (("psnr", "PSNR (dB)", "{:.2f}", True), ("ssim", "SSIM", "{:.4f}", Tru
            ("seam_error", "seam error", "{:.2f}", False), ("coverage", "coverage", "{:.3f}", True),
            ("seconds", "seconds", "{:.1f}", False), ("peak_rss_mb", "peak RSS (MB)", "{:.0f}", False),
            ("consensus_psnr", "consensus PSNR (dB)", "{:.2f}", True))
+#: The numeric columns of ``summary.csv`` (read back as float): the quality columns.
+_FLOAT_FIELDS = frozenset(k for k, *_ in QUALITY)
 #: How the paper's table names each variant.
 LABELS = {"average": "Average (baseline)", "best-view": "Best view (baseline)", "mvs": "MVS-Texturing (baseline)",
           "full": "Ours (full)", "full-no-select": "Ours w/o view selection", "full-no-align": "Ours w/o alignment",
@@ -82,7 +84,7 @@ def read_summary_csv(path: str | Path) -> list[dict]:
             row = {}
             for k in ROW_FIELDS:
                 v = r.get(k, "")
-                if k in ("psnr", "ssim", "seam_error", "coverage", "seconds", "peak_rss_mb", "consensus_psnr"):
+                if k in _FLOAT_FIELDS:
                     row[k] = float(v) if v != "" else None
                 elif k == "attempts":
                     row[k] = int(v) if v != "" else None

@@ -71,7 +71,7 @@ def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> 
     from consistentex.consensus import common_part, consensus_psnr
     from consistentex.render import render_gbuffers
 
-    from .stages import load_gbuffers, run_perturbation
+    from .stages import run_perturbation
 
     p = run_perturbation(ctx.config)
     if p.illumination_severity == 0 and p.drift_px == 0:

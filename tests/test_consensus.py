@@ -62,7 +62,7 @@ def test_common_drift_is_the_least_squares_tangent_shift_in_the_views_pixels(poi
             u0 = cams[v].project(P[p])[0]
             J = np.stack([(cams[v].project(P[p] + eps * t)[0] - u0) / eps for t in (t1, t2)], axis=1)
             rows.append(J)
-            rhs.append(consensus._bilinear(drift[v], uv)[0])
+            rhs.append(consensus._sample(drift[v], uv)[0])
         x = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)[0]  # independent solve
         np.testing.assert_allclose(delta[p], x[0] * t1 + x[1] * t2, atol=2e-4 * max(1.0, np.abs(x).max()))
         assert abs(delta[p] @ n[p]) < 1e-9  # a tangent displacement
