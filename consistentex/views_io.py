@@ -1,9 +1,18 @@
-"""Import and export candidate views as nerfstudio ``transforms.json``.
+"""Import and export candidate views as nerfstudio / instant-ngp ``transforms.json``.
 
 nerfstudio stores OpenGL camera-to-world ``transform_matrix`` per frame and pinhole intrinsics
 ``fl_x, fl_y, cx, cy, w, h`` globally or per frame, with ``file_path`` relative to the json.
 Its ``cx, cy`` put pixel centres at ``i + 0.5`` (the image's top-left corner is (0, 0)); the
 internal convention (:mod:`consistentex.cameras`) puts them at ``i``, so ``cx`` differs by 0.5.
+
+The forms other tools write are accepted as nerfstudio's and instant-ngp's loaders read them
+(:data:`ACCEPTED_KEYS`): the field of view ``camera_angle_x`` / ``camera_angle_y`` (radians) of
+the original NeRF synthetic scenes and Blender exporters instead of ``fl_x`` / ``fl_y``; ``w, h``
+from the image when absent; ``cx, cy`` at the image centre when absent; lens distortion
+(``k1..k4, p1, p2`` of ``camera_model`` OPENCV, or ``k1..k4`` of OPENCV_FISHEYE / ``is_fisheye``)
+undone on import (:func:`undistort_view`), so every imported view is a pinhole view. Keys that
+describe a NeRF's scene box or how another tool moved its poses (``aabb_scale``, ``scale``,
+``offset``, ``applied_transform``, ...) are ignored: poses are read as the frames give them.
 
 Poses in the json are in the **mesh's own coordinates** (so views made by other tools around
 the input mesh import directly); inside consistentex cameras live in the unit frame, so import
@@ -24,6 +33,186 @@ from .errors import ViewsError
 from .mesh import Mesh
 
 DEFAULT_MAX_PIXELS = 4096 * 4096
+
+#: The keys of a transforms.json that are read, globally or per frame (a frame's value wins),
+#: and those that are accepted and ignored; anything else is ignored too.
+ACCEPTED_KEYS = {
+    "frames": "list of views (required)",
+    "file_path": "image of a frame, relative to the json; without a suffix .png/.jpg/.jpeg is tried",
+    "transform_matrix": "4x4 OpenGL camera-to-world pose in the mesh's coordinates (required per frame)",
+    "mask_path": "optional mask image of a frame (white = object); else the image's alpha, else the silhouette",
+    "fl_x, fl_y": "focal lengths in pixels (one of them alone: both equal)",
+    "camera_angle_x, camera_angle_y": "horizontal / vertical field of view in radians, when fl_x / fl_y are absent",
+    "cx, cy": "principal point in pixels, top-left corner at (0, 0); default the image centre",
+    "w, h": "image size in pixels; default the image's own size (checked against it when given)",
+    "k1, k2, k3, k4, p1, p2": "lens distortion (nerfstudio's radial-tangential model, or k1..k4 of the fisheye "
+                              "model); undone on import",
+    "camera_model": "OPENCV, PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL (perspective) or OPENCV_FISHEYE; "
+                    "others are refused",
+    "is_fisheye": "instant-ngp's flag for the fisheye model",
+}
+IGNORED_KEYS = ("aabb_scale", "scale", "offset", "applied_transform", "applied_scale", "orientation_override",
+                "ply_file_path", "depth_file_path", "sharpness", "colmap_im_id", "integer_depth_scale",
+                "enable_depth_loading")
+
+_PERSPECTIVE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+_FISHEYE_MODELS = ("OPENCV_FISHEYE",)
+_DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """A frame's lens as read from a transforms.json.
+
+    Attributes
+    ----------
+    K : (3, 3) float64, internal convention (pixel centres at integer coordinates)
+    width, height : int
+    distortion : (6,) float64 ``k1, k2, k3, k4, p1, p2`` (all zero: a pinhole)
+    fisheye : bool, the equidistant fisheye model (``k1..k4``; ``p1, p2`` must be zero)
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+    distortion: np.ndarray
+    fisheye: bool
+
+    @property
+    def distorted(self) -> bool:
+        return bool(np.any(self.distortion != 0))
+
+
+def _number(v, key: str, where: str) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ViewsError(f"{where}: intrinsic {key!r} is not a number: {v!r}") from None
+    if not np.isfinite(x):
+        raise ViewsError(f"{where}: intrinsic {key!r} is not finite")
+    return x
+
+
+def frame_intrinsics(meta: dict, frame: dict, image_size: tuple[int, int], where: str) -> Intrinsics:
+    """The intrinsics of one frame: its own keys, else the json's global ones, else the defaults
+    of nerfstudio's and instant-ngp's loaders (see :data:`ACCEPTED_KEYS`).
+
+    Parameters
+    ----------
+    meta : the whole json (global keys)
+    frame : the frame's dict
+    image_size : ``(H, W)`` of the frame's image
+    where : what to name in an error (``"transforms.json frame 3"``)
+
+    Raises
+    ------
+    ViewsError : a non-numeric or non-finite value, no focal length (neither ``fl_x``/``fl_y`` nor
+        ``camera_angle_x``/``camera_angle_y``), a field of view outside (0, pi), a size that
+        disagrees with the image, a camera model that is not a pinhole or fisheye lens.
+    """
+
+    def get(key):
+        v = frame.get(key, meta.get(key))
+        return None if v is None else _number(v, key, where)
+
+    H, W = image_size
+    w, h = get("w"), get("h")
+    if (w is not None and int(w) != W) or (h is not None and int(h) != H):
+        raise ViewsError(f"{where}: the image is {W}x{H} but w, h say {int(w or W)}x{int(h or H)}")
+    fx, fy = get("fl_x"), get("fl_y")
+    for key, size, axis in (("camera_angle_x", W, "x"), ("camera_angle_y", H, "y")):
+        angle = get(key)
+        if angle is None:
+            continue
+        if not 0 < angle < np.pi:
+            raise ViewsError(f"{where}: {key} = {angle} is not a field of view in radians (0 < angle < pi)")
+        f = 0.5 * size / np.tan(0.5 * angle)
+        if axis == "x" and fx is None:
+            fx = f
+        elif axis == "y" and fy is None:
+            fy = f
+    if fx is None and fy is None:
+        raise ViewsError(f"{where}: no focal length: give fl_x / fl_y (pixels) or camera_angle_x / camera_angle_y "
+                         "(radians), per frame or globally")
+    fx = fy if fx is None else fx
+    fy = fx if fy is None else fy
+    if fx <= 0 or fy <= 0:
+        raise ViewsError(f"{where}: focal length fl_x, fl_y = {fx}, {fy} must be positive")
+    cx, cy = get("cx"), get("cy")
+    cx = W / 2 if cx is None else cx
+    cy = H / 2 if cy is None else cy
+    model = frame.get("camera_model", meta.get("camera_model"))
+    fisheye = bool(frame.get("is_fisheye", meta.get("is_fisheye", False)))
+    if model is not None:
+        if model in _FISHEYE_MODELS:
+            fisheye = True
+        elif model not in _PERSPECTIVE_MODELS:
+            raise ViewsError(f"{where}: camera_model {model!r} is not supported; expected one of "
+                             f"{', '.join(_PERSPECTIVE_MODELS + _FISHEYE_MODELS)} (pinhole or fisheye lenses)")
+    dist = np.array([get(k) or 0.0 for k in _DISTORTION_KEYS], dtype=np.float64)
+    if fisheye and np.any(dist[4:] != 0):
+        raise ViewsError(f"{where}: the fisheye model has no tangential terms, but p1, p2 = {dist[4]}, {dist[5]}")
+    K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
+    return Intrinsics(K, W, H, dist, fisheye)
+
+
+def distort_normalized(x: np.ndarray, y: np.ndarray, distortion: np.ndarray, fisheye: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Apply a lens model to normalized pinhole coordinates (``x = X/Z, y = Y/Z``).
+
+    Perspective (nerfstudio's radial-tangential model, OpenCV's for ``k4 = 0``):
+    ``r2 = x^2 + y^2``, ``d = 1 + k1 r2 + k2 r2^2 + k3 r2^3 + k4 r2^4``,
+    ``x' = d x + 2 p1 x y + p2 (r2 + 2 x^2)``, ``y' = d y + p1 (r2 + 2 y^2) + 2 p2 x y``.
+    Fisheye (equidistant, OpenCV's ``cv2.fisheye``): ``theta = atan(r)``,
+    ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``, ``x' = theta_d / r x``.
+    """
+    k1, k2, k3, k4, p1, p2 = (float(v) for v in distortion)
+    r2 = x * x + y * y
+    if fisheye:
+        r = np.sqrt(r2)
+        th = np.arctan(r)
+        t2 = th * th
+        thd = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(r > 1e-12, thd / r, 1.0)
+        return x * s, y * s
+    d = 1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+    return (d * x + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            d * y + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+
+
+def undistort_view(image: np.ndarray, mask: np.ndarray | None, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray | None]:
+    """The pinhole view (same ``K`` and size) of an image taken through a distorting lens.
+
+    Every output pixel is projected through the lens model (:func:`distort_normalized`) and the
+    input sampled there (bilinear for the image, nearest for the mask). Output pixels whose
+    source falls outside the input image are black and outside the returned mask.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 sRGB
+    mask : (H, W) bool or None
+    intr : the frame's :class:`Intrinsics`
+
+    Returns
+    -------
+    (image, mask) : (H, W, 3) uint8 and (H, W) bool (the valid pixels, and ``mask`` where given)
+    """
+    import cv2
+
+    H, W = image.shape[:2]
+    K = intr.K
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    xd, yd = distort_normalized(x, y, intr.distortion, intr.fisheye)
+    mx = (K[0, 0] * xd + K[0, 2]).astype(np.float32)
+    my = (K[1, 1] * yd + K[1, 2]).astype(np.float32)
+    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1) & np.isfinite(mx) & np.isfinite(my)
+    if mask is not None:
+        inside &= cv2.remap(mask.astype(np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0).astype(bool)
+    out[~inside] = 0
+    return out, inside
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,23 +304,8 @@ def load_transforms(path: str | os.PathLike, mesh: Mesh, max_pixels: int = DEFAU
                     img_path = img_path.with_suffix(ext)
                     break
         img, alpha = _read_image(img_path, max_pixels)
-
-        def get(key):
-            v = fr.get(key, meta.get(key))
-            if v is None:
-                raise ViewsError(f"{where}: intrinsic {key!r} given neither per frame nor globally")
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise ViewsError(f"{where}: intrinsic {key!r} is not a number: {v!r}") from None
-            if not np.isfinite(v):
-                raise ViewsError(f"{where}: intrinsic {key!r} is not finite")
-            return v
-
-        fx, fy, cx, cy = get("fl_x"), get("fl_y"), get("cx"), get("cy")
-        w, h = int(get("w")), int(get("h"))
-        if img.shape[:2] != (h, w):
-            raise ViewsError(f"{where}: image {img_path.name} is {img.shape[1]}x{img.shape[0]} but w, h say {w}x{h}")
+        intr = frame_intrinsics(meta, fr, img.shape[:2], where)
+        w, h, K = intr.width, intr.height, intr.K
         try:
             c2w = np.asarray(fr.get("transform_matrix"), dtype=np.float64)
         except (TypeError, ValueError):
@@ -141,7 +315,6 @@ def load_transforms(path: str | os.PathLike, mesh: Mesh, max_pixels: int = DEFAU
         except Exception as exc:
             raise ViewsError(f"{where}: {exc}") from None
         R, t = _world_to_unit_camera(R, t, mesh.to_unit)
-        K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
         try:
             cams.append(Camera(K, R, t, w, h, name=rel))
         except Exception as exc:
@@ -156,6 +329,9 @@ def load_transforms(path: str | os.PathLike, mesh: Mesh, max_pixels: int = DEFAU
             if mimg.shape[:2] != (h, w):
                 raise ViewsError(f"{where}: mask {mpath.name} is {mimg.shape[1]}x{mimg.shape[0]}, expected {w}x{h}")
             mask = mimg.mean(axis=2) > 127
+        if intr.distorted:
+            img, valid = undistort_view(img, mask, intr)
+            mask = valid
         any_mask |= mask is not None
         images.append(img)
         masks.append(mask)
