@@ -22,9 +22,9 @@ A manifest is a CSV file (header row) or a YAML list of mappings with these keys
     switches ``--select``, ``--no-select``, ``--no-align``, ``--iterations=N``, ``--up=AXIS``,
     ``--allow-missing-texture``, separated by spaces or ``;`` (or a YAML list).
 
-Paths are relative to the manifest's folder and must stay inside it: an absolute path or one
-whose normalized form climbs out with ``..`` is refused (checked on the text, without following
-symbolic links: a link the manifest's owner put inside the folder is theirs to place).
+Paths are absolute (``/data/meshes/a.obj``, ``~/meshes/a.obj``) or relative to the manifest's
+folder (``meshes/a.obj``, ``../shared/a.obj``), normalized on the text without following
+symbolic links.
 
 What is checked here (structure, names, paths, flag syntax) refuses the whole manifest with one
 line naming the file, the row and the case. What needs the files (a missing or corrupt mesh, a
@@ -40,7 +40,7 @@ import csv
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 from .errors import InputError
 
@@ -158,19 +158,15 @@ def parse_flags(flags, where: str = "flags") -> tuple[str, ...]:
     return tuple(out)
 
 
-def inside(base: Path, text: str, where: str) -> Path:
-    """``base / text`` when the relative path ``text`` stays inside ``base`` (lexically); raises
-    :class:`InputError` for an absolute path, a home-relative one or one that climbs out."""
+def case_path(base: Path, text: str, where: str) -> Path:
+    """The file a manifest cell names: an absolute path (``~`` expanded) as it is, a relative one
+    against the manifest's folder ``base``; normalized lexically. Raises :class:`InputError` for
+    an empty cell. Whether the file exists is the case's to find out (it then fails alone)."""
     t = text.strip()
-    p = PurePosixPath(t.replace("\\", "/"))
     if not t:
         raise InputError(f"{where}: empty path")
-    if p.is_absolute() or t.startswith("~") or re.match(r"^[A-Za-z]:", t):
-        raise InputError(f"{where}: path {t!r} is absolute; paths are relative to the manifest's folder {base}")
-    norm = os.path.normpath(str(p))
-    if norm == ".." or norm.startswith("../"):
-        raise InputError(f"{where}: path {t!r} leaves the manifest's folder {base}; give a path inside it")
-    return base / norm
+    p = Path(os.path.expanduser(t))
+    return Path(os.path.normpath(p if p.is_absolute() else base / p))
 
 
 def _bool(v, where: str) -> bool:
@@ -225,7 +221,7 @@ def load_manifest(path: str | os.PathLike) -> list[Case]:
 
     Returns the cases in file order. Raises :class:`InputError` (one line: file, row, case and
     what was expected) for a missing or malformed file, a missing column, a bad or duplicate id,
-    a path that leaves the manifest's folder, both or neither of ``views`` and ``synthetic``,
+    an empty path, both or neither of ``views`` and ``synthetic``,
     ``texture`` with ``views``, a bad seed, an unknown method or a malformed flag.
     """
     p = Path(path)
@@ -252,7 +248,7 @@ def load_manifest(path: str | os.PathLike) -> list[Case]:
         mesh = r.get("mesh")
         if mesh is None or not str(mesh).strip():
             raise InputError(f"{where}: no mesh; every case needs a mesh path")
-        mesh_p = inside(base, str(mesh), f"{where}: mesh")
+        mesh_p = case_path(base, str(mesh), f"{where}: mesh")
         views = r.get("views")
         views = None if views is None or not str(views).strip() else str(views)
         synthetic = _bool(r.get("synthetic"), where)
@@ -260,12 +256,12 @@ def load_manifest(path: str | os.PathLike) -> list[Case]:
             raise InputError(f"{where}: give either views (a transforms.json) or synthetic=true, not both")
         if views is None and not synthetic:
             raise InputError(f"{where}: give views (a transforms.json) or synthetic=true")
-        views_p = inside(base, views, f"{where}: views") if views is not None else None
+        views_p = case_path(base, views, f"{where}: views") if views is not None else None
         tex = r.get("texture")
         tex = None if tex is None or not str(tex).strip() else str(tex)
         if tex is not None and views is not None:
             raise InputError(f"{where}: texture goes with synthetic=true (it is the synthetic ground truth), not with views")
-        tex_p = inside(base, tex, f"{where}: texture") if tex is not None else None
+        tex_p = case_path(base, tex, f"{where}: texture") if tex is not None else None
         seed = r.get("seed")
         seed_v = None
         if seed is not None and str(seed).strip() != "":

@@ -420,7 +420,7 @@ Rerunning the same command skips finished cases and finishes the rest."""
 
 @app.command(epilog=SWEEP_EXAMPLES)
 def sweep(
-    manifest: str = typer.Argument(..., metavar="MANIFEST", help="CSV or YAML list of cases: id, mesh, views | synthetic, and optional texture, seed, method, flags (paths relative to the manifest, inside its folder)."),
+    manifest: str = typer.Argument(..., metavar="MANIFEST", help="CSV or YAML list of cases: id, mesh, views | synthetic, and optional texture, seed, method, flags (paths absolute or relative to the manifest's folder)."),
     out: str = typer.Option(..., "--out", metavar="DIR", help="Sweep folder: DIR/<id>/<method>/ per case, DIR/summary.csv, DIR/summary.html."),
     workers: int = typer.Option(2, "--workers", metavar="N", min=1, show_default=True, help="Cases in parallel on a local Dask cluster of N one-thread workers (1: in this process)."),
     dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),

@@ -1,4 +1,4 @@
-"""Manifest parsing: columns, ids, paths kept inside the manifest's folder, flags, methods."""
+"""Manifest parsing: columns, ids, absolute and manifest-relative paths, flags, methods."""
 
 from pathlib import Path
 
@@ -48,20 +48,27 @@ def test_yaml_list_is_the_same_as_csv(tmp_path):
     assert load_manifest(y) == load_manifest(c)
 
 
-@pytest.mark.parametrize("path", ["../x.obj", "a/../../x.obj", "/abs/x.obj", "~/x.obj", "..", "a/b/../../../x"])
-def test_paths_leaving_the_folder_are_refused(tmp_path, path):
-    p = _csv(tmp_path, f"id,mesh,synthetic\na,{path},true\n")
-    with pytest.raises(InputError) as e:
-        load_manifest(p)
-    msg = str(e.value)
-    assert "\n" not in msg and "row 1" in msg and "'a'" in msg and repr(path) in msg
+@pytest.mark.parametrize("path, expect", [
+    ("../x.obj", lambda base: base.parent / "x.obj"),
+    ("a/b/../../../x", lambda base: base.parent / "x"),
+    ("/abs/dir/../x.obj", lambda base: Path("/abs/x.obj")),
+    ("~/x.obj", lambda base: Path.home() / "x.obj"),
+])
+def test_absolute_and_outside_paths_are_taken_as_written(tmp_path, path, expect):
+    base = tmp_path / "sweeps"
+    base.mkdir()
+    (case,) = load_manifest(_csv(base, f"id,mesh,synthetic,texture\na,{path},true,{path}\n"))
+    assert case.mesh == expect(base) and case.texture == expect(base)
 
 
-def test_views_and_texture_paths_are_checked_too(tmp_path):
-    with pytest.raises(InputError, match="leaves"):
-        load_manifest(_csv(tmp_path, "id,mesh,views\na,a.obj,../v/transforms.json\n"))
-    with pytest.raises(InputError, match="leaves"):
-        load_manifest(_csv(tmp_path, "id,mesh,synthetic,texture\na,a.obj,true,../t.png\n"))
+def test_an_absolute_path_from_a_manifest_elsewhere_runs_the_same_files(tmp_path):
+    mesh = tmp_path / "data" / "a.obj"
+    views = tmp_path / "data" / "v" / "transforms.json"
+    for d in ("data", "elsewhere"):
+        (tmp_path / d).mkdir()
+    (case,) = load_manifest(_csv(tmp_path / "elsewhere", f"id,mesh,views\na,{mesh},{views}\n"))
+    (rel,) = load_manifest(_csv(tmp_path / "data", "id,mesh,views\na,a.obj,v/transforms.json\n"))
+    assert case.mesh == rel.mesh == mesh and case.views == rel.views == views
 
 
 @pytest.mark.parametrize("text, expect", [

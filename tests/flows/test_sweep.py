@@ -115,22 +115,23 @@ def test_bad_cases_fail_alone(tmp_path):
     (folder / "corrupt.obj").write_text("v 0 0 0\nv 1 oops\nf 1 2 9\n")
     (folder / "views").mkdir()
     (folder / "views" / "transforms.json").write_text("{not json")
+    _blob(tmp_path / "elsewhere.obj", 5)  # outside the manifest's folder, named by its absolute path
     rows = p.read_text().splitlines()
     rows[0] = "id,mesh,synthetic,seed,views,flags"
     rows = [rows[0]] + [r + ",," for r in rows[1:]]
     rows += ["missing,nope.obj,true,0,,", "corrupt,corrupt.obj,true,0,,", "badviews,blob0.obj,,,views/transforms.json,",
-             "badcfg,blob1.obj,true,0,,rig.width=3"]
+             "badcfg,blob1.obj,true,0,,rig.width=3", f"absolute,{tmp_path / 'elsewhere.obj'},true,5,,"]
     p.write_text("\n".join(rows) + "\n")
     t0 = time.perf_counter()
     res = run_sweep(str(p), str(tmp_path / "out"), ["average"], TINY, workers=2)
     by = {r["case"]: r for r in res["rows"]}
-    assert [by[c]["status"] for c in ("c0", "c1")] == ["done", "done"]
+    assert [by[c]["status"] for c in ("c0", "c1", "absolute")] == ["done", "done", "done"]
     for c, words in (("missing", "nope.obj"), ("corrupt", "corrupt.obj"), ("badviews", "transforms.json"),
                      ("badcfg", "rig.width")):
         r = by[c]
         assert r["status"] == "failed" and words in r["error"] and "\n" not in r["error"], r
         assert "Error" in r["error"].split(":")[0]  # the exception class leads the line
-    assert res["counts"] == {"done": 2, "failed": 4}
+    assert res["counts"] == {"done": 3, "failed": 4}
     # written to the summary and the case markers too
     summary = {r["case"]: r for r in read_summary_csv(tmp_path / "out" / "summary.csv")}
     assert summary["missing"]["error"] == by["missing"]["error"]
@@ -251,10 +252,10 @@ def test_sigkill_rerun_gives_the_same_summary_and_writes_nothing_outside(cases, 
 
 def test_cli_refuses_a_bad_manifest_in_one_line(tmp_path):
     p = tmp_path / "m.csv"
-    p.write_text("id,mesh,synthetic\na,../outside.obj,true\n")
+    p.write_text("id,mesh,synthetic\na b,/data/outside.obj,true\n")
     r = subprocess.run([sys.executable, "-m", "consistentex.flows.cli", "sweep", str(p), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "leaves the manifest's folder" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert r.returncode == 2 and "id 'a b'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, "-m", "consistentex.flows.cli", "sweep", str(p), "--out", str(tmp_path / "o"),
                         "--method", "fancy"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
