@@ -2,10 +2,12 @@
 
 Every field is documented where it is defined (``RigConfig`` in :mod:`consistentex.rig`,
 ``PerturbConfig`` in :mod:`consistentex.perturb`, ``SelectConfig`` in
-:mod:`consistentex.select.scores`, ``MvsConfig`` in :mod:`consistentex.stitch.mvs`,
-``AlignConfig`` in :mod:`consistentex.align.config`); the
-defaults are the paper's values. The resolved config is written to ``config.yaml`` of every run
-and each stage's hash is part of its completion marker in the run store.
+:mod:`consistentex.select.config`, ``StitchConfig`` and ``MvsConfig`` in
+:mod:`consistentex.stitch.config`, ``AlignConfig`` in :mod:`consistentex.align.config`); the
+defaults are the paper's values where it gives one. The defaults that differ from the paper, and
+the measurements behind them, are listed in ``benchmarks/README.md``. The resolved config is
+written to ``config.yaml`` of every run and each stage's hash is part of its completion marker in
+the run store.
 """
 
 from __future__ import annotations
@@ -42,26 +44,13 @@ class BakeConfig(BaseModel):
     use_existing_uv: bool = Field(True, description="Keep the mesh's own UVs when they are valid; otherwise unwrap with xatlas.")
     blend_sigma: float | None = Field(
         None, ge=0.0, le=1.0,
-        description="For the methods that bake one view per face. A colour distance (sRGB in [0, 1], RMS over channels): "
-                    "each texel becomes the cos^2-weighted mean of its labelled view and of every selected view that sees "
-                    "it, each other view weighted also by exp(-d^2 / (2 sigma^2)), d its difference to the labelled view's "
-                    "colour (bake.anchored_blend); 0 bakes each face from its labelled view alone (the paper). Unset: 0.1 "
-                    "for 'full', 0 for the baselines. Measured for 'full' (benchmarks/results/foreign.json and README): on views "
-                    "corrupted by bench_foreign.py (spot, 192 px; shift, rotation, exposure, gamma, blur, wrong views, "
-                    "noise + JPEG, two severities each, and clean) 0.1 was better than 0 in all 15 cases (+0.02 to +1.16 dB, "
-                    "mean +0.37; 0.05 and 0.2 gave less on the four tried), on 8 of the 9 synthetic severity cases at 192 px "
-                    "(each kind alone, three levels) by +0.18 to +0.39 (illumination 0.5: -0.10), and at 512 px, 24 candidates, +0.13 / +0.01 dB (spot / duck, all "
-                    "perturbations), -0.13 / +0.01 (illumination alone), SSIM higher in all four.")
+        description="Colour distance (sRGB, [0, 1]) within which other selected views are blended into a face's "
+                    "labelled view; 0: the labelled view alone (the paper). Unset: 0.1 for 'full', 0 for the baselines.")
     through_warp: bool = Field(
         True,
-        description="Method 'full': sample the colour-adjusted views through the joint warp's displacement field "
-                    "(one bilinear resampling per texel, bake_texture's warp_fn) instead of sampling the warped images, "
-                    "which were themselves resampled from the adjusted views (two bilinear resamplings, the second "
-                    "blurring what the first already blurred). false: the warped images of the last alternation. "
-                    "Measured (192 px, seed 0, benchmarks/results/through_warp.json): spot drift alone 27.12 -> 27.73 "
-                    "dB, all perturbations: spot 25.67 -> 26.10, duck 31.11 -> 31.26, mug 27.84 -> 28.04, SSIM "
-                    "higher in all four.")
-    seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs' (part of MVS-Texturing), off for 'full': after the colour adjustment and the warp it measured worse on 6 of 8 synthetic cases (mean held-out PSNR 28.40 against 28.50 dB, SSIM 0.949 against 0.957; it helped PSNR only on the two flat meshes, duck and pepper, +0.3 and +0.4 dB, where it cost 0.025 SSIM): benchmarks/results/bake_choice.json")
+        description="Method 'full': sample the colour-adjusted views through the final warp's displacement field (one "
+                    "resampling per texel) instead of the warped images (two). false: the warped images.")
+    seam_leveling: bool | None = Field(None, description="For the methods that bake one view per face ('mvs', 'full', 'best-view'): MVS-Texturing's global seam leveling (per-vertex colour offsets) after the labels. Unset: on for 'mvs', off for the others.")
 
 
 class EvalConfig(BaseModel):
@@ -70,7 +59,7 @@ class EvalConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     held_out_views: int = Field(8, ge=0, le=64, description="Held-out viewpoints (not among the candidates) rendered for PSNR/SSIM.")
-    consensus: bool = Field(True, description="Synthetic runs with illumination or drift: also score the truth with the selected views' common illumination and drift (consistentex.consensus), the PSNR a consistency-only method can be expected to reach: metrics.json 'consensus_psnr'.")
+    consensus: bool = Field(True, description="Synthetic runs with illumination or drift: also score the truth with only the selected views' common illumination and drift (consistentex.consensus): metrics.json 'consensus_psnr'.")
 
 
 class AlternationConfig(BaseModel):
@@ -81,7 +70,7 @@ class AlternationConfig(BaseModel):
     iterations: int = Field(3, ge=1, le=10, description="At most this many alternations of alignment and stitching (the paper: typically 2-3). 1 = no alternation (an ablation).")
     tol: float = Field(0.005, ge=0.0, le=1.0, description="Stop early when the labels change on fewer than this fraction of the labelled faces between two alternations.")
     align: bool = Field(True, description="Run Stage III (colour adjustment, pairwise flows, joint warp) before each stitching; false = labels on the raw selected views (the 'no alignment' ablation).")
-    reflow: bool = Field(False, description="Recompute the pairwise SIFT flows in every alternation, restricted to the focused overlaps (the paper's literal loop). False: iterations t >= 1 reuse iteration 0's flows, and the joint warp restricts them to the focused overlaps: the images the flows align are the same in every iteration (colour is adjusted once, each iteration warps the adjusted views afresh), so recomputing repeats the same matching (spot and duck at 192 px: held-out PSNR within 0.04 dB, Stages II-IV 35-38 % faster without it: benchmarks/results/reflow.json, python benchmarks/bench_ablation.py --name reflow --methods full 'full --set alternation.reflow=true').")
+    reflow: bool = Field(False, description="Recompute the pairwise SIFT flows in every alternation over the focused overlaps (the paper's loop). false: iterations t >= 1 reuse iteration 0's flows, restricted to the focused overlaps.")
 
 
 class RunConfig(BaseModel):
@@ -90,7 +79,7 @@ class RunConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     method: Literal["full", "average", "best-view", "mvs"] = Field(
-        "full", description="How faces get their colour: 'full' (the paper: Stage II selection, then alternating Stage III alignment and Stage IV TRW-S stitching), or the baselines 'average' (weighted mean of all views), 'best-view' (per-face best data term), 'mvs' (MVS-Texturing: Potts MRF + seam leveling).")
+        "full", description="How faces get their colour: 'full' (the paper: selection, then alignment alternating with TRW-S stitching) or a baseline: 'average', 'best-view', 'mvs' (MVS-Texturing).")
     select: bool = Field(False, description="Run Stage II (sequential-SDP view selection) and texture from the selected views only. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
     seed: int = Field(0, ge=0, description="Seed of everything random (synthetic perturbations, procedural texture).")
     max_faces: int = Field(2_000_000, ge=1, description="Refuse meshes with more faces than this.")

@@ -64,22 +64,19 @@ class SiftFlowConfig(BaseModel):
     )
     wsize: int = Field(2, ge=1, description="Search radius around the upsampled coarse flow at lower levels, pixels (original: 2).")
     top_wsize: int = Field(10, ge=1, description="Search radius at the top level, top-level pixels (original: 10).")
-    n_top_iterations: int = Field(40, ge=1, description="BP iterations at the top level (original: 60; measured: no change in EPE from 40 to 60).")
+    n_top_iterations: int = Field(40, ge=1, description="BP iterations at the top level (original: 60).")
     n_iterations: int = Field(
         8, ge=1, description="BP iterations at the finest level; coarser levels per iteration_schedule (original: 30)."
     )
     iteration_schedule: Literal["coarse_heavy", "original"] = Field(
         "coarse_heavy",
-        description="BP iterations of the non-top levels: 'coarse_heavy' = min(n_top_iterations, n_iterations * 2**level) (cheap coarse levels converge, the warm-started finest level only polishes); 'original' = linspace(n_iterations, 0.6 n_iterations).",
+        description="BP iterations of the non-top levels: 'coarse_heavy' = min(n_top_iterations, n_iterations * 2**level); "
+                    "'original' = linspace(n_iterations, 0.6 n_iterations).",
     )
     bp_finest_level: int = Field(
         1, ge=0, le=7,
-        description="Finest pyramid level the belief propagation runs on (0: full resolution, the original). Above "
-                    "0 the integer flow of that level is interpolated to full resolution and only the sub-pixel "
-                    "refinement (and fill) runs there. 1: 1.5x faster at 512 px (1.05 against 1.58 s a pair "
-                    "direction, one core) with the same accuracy on known smooth warps (EPE within 0.01 px or "
-                    "better, 256 and 512 px) and end to end (spot 512 px, all perturbations: 30.05 against 30.02 "
-                    "dB); 2 loses 0.1-0.4 px.")
+        description="Finest pyramid level the belief propagation runs on (0: full resolution, the original). Above 0 "
+                    "the flow is interpolated to full resolution and only the sub-pixel refinement runs there.")
     subpixel: bool = Field(True, description="Refine the integer flow to sub-pixel precision (not in the original).")
     subpixel_iterations: int = Field(2, ge=0, description="Gauss-Newton iterations of the sub-pixel refinement.")
     subpixel_radius: int = Field(2, ge=0, description="Radius of the window pooling the refinement's normal equations, pixels.")
@@ -114,43 +111,29 @@ class ColorConfig(BaseModel):
                     "control); excludes the QP's trivial flat-image minimiser. Must be > 0.")
     expand: float = Field(
         0.5, ge=0.0, le=1.0,
-        description="Lower bound -expand of the control weights c0, c1 (the paper: 0, which is expand=0). The paper's "
-                    "bounds c >= 0 let the model only compress (gain 1 - c0 - c1 <= 1, offset c1 >= 0), so a view lit "
-                    "darker than its neighbours can be brightened only towards white, never by a gain; with expand > 0 "
-                    "the model is a per-pixel affine map with gain up to 1 + 2 expand and offsets down to -expand, the "
-                    "fidelity |c|^2 costs brightening and darkening alike, and the adjusted colours are clipped to "
-                    "[0, 1]. Measured at 512 px, full method (expand 0 -> 0.5): spot illumination alone 31.50 -> 32.44 "
-                    "dB, all perturbations 30.05 -> 30.51; duck 33.58 -> 33.83 and 32.56 -> 32.84.")
+        description="Lower bound -expand of the control weights c0, c1 (the paper: 0). Above 0 a view can also be "
+                    "brightened by a gain (up to 1 + 2 expand) and offsets may be negative; colours are clipped to [0, 1].")
     color_space: Literal["srgb", "linear"] = Field(
         "srgb", description="Where the model and the residuals live: 'srgb' (the images' own values) or 'linear' (linear light).")
     stride: int | None = Field(
         None, ge=1, le=64,
-        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 32) (16 at 512 x 512, "
-                    "about 3.5 samples per lattice cell and pair direction at L = 20; the benchmark finds strides 4-24 equal).")
+        description="Step, pixels, of the grid of overlap pixels sampled for the data term. None: max(1, min(H, W) // 32).")
     erode_px: int = Field(ERODE_PX, ge=1, le=64, description="Band, pixels, along both silhouettes left out of the overlap samples (>= 1: bilinear lookups stay on the object).")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
         description="A pair of views counts when one of them sees at least this fraction of the other's foreground (as align.min_overlap).")
     edge_gradient: float | None = Field(
         0.05, gt=0.0,
-        description="Weight of each overlap sample: 1 / (1 + (|grad I_i(p)|^2 + |grad I_j(g(p))|^2) / edge_gradient^2), gradients in "
-                    "working-colour units per pixel (RMS over channels): samples on edges, where any misregistration shows, weigh "
-                    "less. None: all samples weigh 1 (the paper's plain sum).")
+        description="Gradient scale of the sample weights 1 / (1 + (|grad I_i|^2 + |grad I_j|^2) / edge_gradient^2): samples on "
+                    "edges weigh less. None: every sample weighs 1 (the paper's plain sum).")
     restore_global: bool = Field(
         True,
         description="After the QP, apply one per-channel gain and offset, shared by all views, that maps the adjusted "
-                    "foregrounds back onto the input ones in the least-squares sense. Consistency fixes the colours only "
-                    "up to such a shared map, and the paper's model can only compress (gain 1 - c0 - c1 <= 1), so the QP's "
-                    "consensus drifts darker and flatter than the views; a shared map keeps the views' mutual agreement "
-                    "(measured on spot, all perturbations: per-view PSNR to the clean views 19.9 -> 20.9 dB).")
+                    "foregrounds back onto the input ones (least squares).")
     robust_scale: float | None = Field(
         0.05, gt=0.0, le=1.0,
-        description="Colour distance (working space, [0, 1]) of the Cauchy weights 1 / (1 + (e / s)^2) that "
-                    "iteratively reweighted rounds give the samples after the first solve: views that disagree in "
-                    "content (a wrong view the selection kept) no longer pull the others towards their colours "
-                    "(pepper, 10 selected views, 2 of them wrong: the 8 good views 26.7 dB against their clean "
-                    "renders with plain least squares, 27.6 unadjusted, 29.3 with 0.05; spot, none wrong: 20.94 -> "
-                    "20.85). None: the paper's plain least squares.")
+        description="Colour distance s (working space, [0, 1]) of the Cauchy weights 1 / (1 + (e / s)^2) in the reweighted "
+                    "rounds after the first solve. None: plain least squares (the paper).")
     robust_rounds: int = Field(2, ge=0, le=10, description="Reweighted solves after the first (robust_scale).")
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
     tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
@@ -181,21 +164,14 @@ class WarpConfig(BaseModel):
                     "/ (H W) per sample), so mu1, mu2 mean the same at any resolution and stride.")
     stride: int | None = Field(
         None, ge=1, le=64,
-        description="Step of the pixel grid sampled for the data term; None: max(1, round(min(hx, hy) / 4)) with "
-                    "h the lattice spacing (12-20 samples per lattice cell: 3 at 512 px and 2 at 256 px, L = 40; at "
-                    "256 px stride 2 moved the displacements by at most 0.06 px against stride 1, at half the time).")
+        description="Step of the pixel grid sampled for the data term; None: max(1, round(min(hx, hy) / 4)), h the "
+                    "lattice spacing.")
     gn_iterations: int = Field(5, ge=1, le=100, description="Most Gauss-Newton iterations.")
     tol: float = Field(1e-2, ge=0.0, description="Stop when an iteration lowers the objective by less than this fraction.")
     step_tol_px: float = Field(0.01, ge=0.0, description="Stop when no control moves by more than this, pixels.")
     warm_start: bool = Field(
-        False, description="In the alternation's iterations t >= 1, start each view's deformation from iteration "
-                          "t-1's and let mu1, mu2 regularize towards it (the c_i^(0) of Eq. Obj:Func is the "
-                          "iteration's initialisation). From t = 1 on the flow terms cover only the focused "
-                          "overlaps (the cuts); started from the identity, a view's warp away from its cuts "
-                          "relaxes back to the identity, undoing iteration 0's alignment of the regions the "
-                          "bake samples. Off by default: at 256 px the dilated cuts cover most of every overlap and it measured no better "
-                          "(all perturbations, seed 0: spot without selection 26.90 against 26.96 dB, bell pepper "
-                          "31.75 against 31.77); every iteration then starts at the identity, as the paper says.")
+        False, description="In iterations t >= 1, start each view's deformation from iteration t-1's and regularize "
+                          "towards it (c_i^(0) of Eq. Obj:Func). false: every iteration starts at the identity (the paper).")
     confidence: Literal["none", "fb", "texture", "both"] = Field(
         "both", description="Per-pixel weight of the flow terms: forward-backward consistency ('fb'), image structure "
                             "('texture'), their product ('both') or none.")
@@ -210,7 +186,7 @@ class WarpConfig(BaseModel):
                                  "a depth edge: terms looking it up are dropped.")
     solver: Literal["cg", "splu"] = Field(
         "cg", description="Linear solver of the normal equations: block-Jacobi preconditioned CG or SuperLU.")
-    cg_rtol: float = Field(1e-3, gt=0.0, lt=1.0, description="Relative residual at which CG stops (each Gauss-Newton step; spot, 11 views at 256 px: 1e-3 against 1e-5 moved the displacements by at most 0.023 px at half the CG iterations).")
+    cg_rtol: float = Field(1e-3, gt=0.0, lt=1.0, description="Relative residual at which CG stops, in each Gauss-Newton step.")
     cg_maxiter: int = Field(1000, ge=1, description="Most CG iterations per Gauss-Newton step.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0, description="With flows=None: overlap fraction above which a pair is aligned "
@@ -235,15 +211,12 @@ class RuntimeConfig(BaseModel):
     dask_address: str | None = Field(
         None, description="Scheduler address of an existing Dask cluster (tcp://host:8786); None starts a local cluster.")
     pairs_per_task: int = Field(
-        4, ge=1, le=64, description="Pairwise flows computed by one Prefect task (Stage III b): each Prefect task "
-        "costs about 0.4 s of orchestration on a Dask worker (benchmarks/bench_pairwise_flows.py, its prefect_batched mode), "
-        "a 512 x 512 pair about 1 s; each pair still completes, and is redone after a kill, on its own.")
+        4, ge=1, le=64, description="Pairwise flows computed by one Prefect task (Stage III b); each pair still "
+        "completes, and is redone after a kill, on its own.")
 
     warp_blocks: Literal["serial", "dask"] = Field(
-        "serial", description="Where the joint warp (Stage III c) assembles its per-view normal-equation blocks: "
-        "'serial' in the stage's process, 'dask' one Dask task per view and Gauss-Newton iteration on the run's "
-        "cluster (consistentex.tasks.blocks; each view's terms sent once per solve). Serial by default: on 2 cores "
-        "the assembly gets no faster on 2 workers (benchmarks/bench_warp.py --timing-only).")
+        "serial", description="Where the joint warp (Stage III c) assembles its per-view normal-equation blocks: 'serial' "
+        "in the stage's process, 'dask' one task per view and Gauss-Newton iteration on the run's cluster.")
 
     @field_validator("dask_address")
     @classmethod
@@ -261,42 +234,20 @@ class AlignConfig(BaseModel):
     sift_flow: SiftFlowConfig = Field(default_factory=SiftFlowConfig, description="SIFT Flow parameters (consistentex.align.sift_flow).")
     adjusted_illumination_sigma: float | None = Field(
         0.0, ge=0.0,
-        description="The illumination_sigma SIFT Flow uses instead of sift_flow.illumination_sigma when the flows "
-                    "see colour-adjusted views (Stage III a of method 'full'; flow_config); None: no exception. 0: "
-                    "the released code's plain descriptors. The log-domain high-pass (8 px), which makes SIFT Flow "
-                    "invariant to smooth gain fields on raw views, also removes what the 8-px wavelengths of a "
-                    "192-px view carry, and after the colour adjustment there is little gain field left. "
-                    "Measured against the known drift (spot, 192 px, 12 pairs of the selected views, drift alone): "
-                    "end-point error 1.28 -> 1.06 px (0.72 -> 0.58 on the 30 % most textured pixels), the joint warp's "
-                    "error 0.80 -> 0.65 px; held-out PSNR of 'full', all perturbations, seed 0 (null -> 0): spot 26.10 -> 26.47, "
-                    "pepper 33.09 -> 33.33, mug 28.04 -> 28.06, duck 31.26 -> 30.95 (seed 1: 31.05 -> 31.06; on the flat "
-                    "duck the flows carry no drift either way), spot drift alone 27.73 -> 28.16, illumination alone "
-                    "29.34 -> 29.32; spot at 512 px, all perturbations: 29.54 -> 29.69, "
-                    "with illumination severity 0.5 (192 px): 23.30 -> 23.51 "
-                    "(benchmarks/results/flow_illumination.json). On raw views with illumination fields "
-                    "(benchmarks/bench_pair_drift.py at 384 px, no colour adjustment) the high-pass is needed: "
-                    "spot end-point error 1.27 px with it, 3.40 without; hence only for adjusted views. On views "
-                    "corrupted by bench_foreign.py (spot, 192 px; benchmarks/results/foreign_flowcheck.json, null -> 0): "
-                    "exposure 20 % 30.13 -> 30.12, gamma 2^0.3 32.16 -> 32.19, shift 2 px 24.94 -> 25.19.")
+        description="The sift_flow.illumination_sigma used instead when the flows see colour-adjusted views (method "
+                    "'full'; flow_config); 0: plain descriptors. None: sift_flow.illumination_sigma for all views.")
     min_overlap: float = Field(
         0.05, ge=0.0, le=1.0,
         description="A pair of selected views is aligned when one of them sees at least this fraction of the other's foreground.")
     max_neighbours: int | None = Field(
         8, ge=1, le=64,
         description="Align a pair only when it is among this many largest overlaps of one of its views "
-                    "(overlapping_pairs); None: every pair above min_overlap. With the selection's redundant cover "
-                    "(selection.redundancy) 20-26 views are selected and their overlapping pairs number up to ~250 "
-                    "(spot, all 26 views at 256 px, all perturbations, seed 0: held-out PSNR 26.96 dB with all 243 "
-                    "pairs, 26.88 with 8 neighbours (119 pairs), 26.76 with 6; bell pepper, 21 views: 31.77 with "
-                    "every pair and with 6).")
+                    "(overlapping_pairs); None: every pair above min_overlap.")
     erode_px: int = Field(ERODE_PX, ge=0, le=64, description="Band, pixels, along both silhouettes left out of the flow masks.")
     flow_max_side: int | None = Field(
         None, ge=32, le=8192,
-        description="A speed knob for large views: SIFT Flow runs on the views reduced by the smallest power of two "
-                    "that brings their longer side to at most this many pixels (pairs.flow_reduction, "
-                    "pairs.reduced_sift_flow), the flows interpolated back to full size. None: full resolution. "
-                    "Spot at 512 px, all perturbations, seed 0, 256: flow stage 76 -> 45 s wall (2 workers) but "
-                    "30.02 -> 29.72 dB, the sub-pixel precision being the reduced grid's; hence off.")
+        description="A speed knob for large views: SIFT Flow on the views reduced by the smallest power of two that "
+                    "brings their longer side to at most this many pixels, the flows interpolated back. None: full resolution.")
 
     def flow_config(self, adjusted: bool) -> SiftFlowConfig:
         """The SIFT Flow parameters for views that are colour-adjusted (``adjusted``) or raw."""

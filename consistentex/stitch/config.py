@@ -23,15 +23,8 @@ class StitchConfig(BaseModel):
     edge_samples: int = Field(3, ge=1, le=16, description="Points per shared edge (equally spaced, endpoints excluded) where the two labels' colours are compared.")
     sharpness_weight: float = Field(
         0.0, ge=0.0, le=100.0,
-        description="w_s: weight of a per-view sharpness part of phi_f, w_s * (1 - rho_k), rho_k in (0, 1] the view's contrast "
-                    "between surface points scale_px pixels apart relative to the other views' (labels.view_sharpness). The "
-                    "consistency part alone prefers a blurred view of a face: its colour is a local average, nearest to the "
-                    "face's colour mode. Off (0) by default, measured: with 2, on bench_foreign.py's views (spot, 192 px) half "
-                    "the views blurred by sigma 0.7 / 3 px 29.54 -> 29.87 / 21.91 -> 27.85 dB (mvs 30.09 / 25.63, texrecon "
-                    "26.53 at 3 px), clean 32.46 -> 32.45 (benchmarks/results/foreign_sharp.json); but on our synthetic views "
-                    "(192 px, all perturbations) spot 25.67 -> 25.61 and the flat duck 31.11 -> 29.45 (sharp_synth.json): on a "
-                    "flat texture the contrast comes from a few colour edges and from changed content, so views with a pasted "
-                    "pattern look sharpest. For views some of which are blurred.")
+        description="w_s: weight of a per-view sharpness part w_s * (1 - rho_k) of phi_f, rho_k the view's contrast over "
+                    "sharpness_scale_px relative to the other views' (labels.view_sharpness). 0: off.")
     sharpness_scale_px: float = Field(2.0, gt=0.0, le=16.0, description="Distance in pixels (median over the views) between the two surface points of a sharpness sample.")
     bandwidth: float = Field(0.1, gt=0.0, description="Mean-shift bandwidth (sRGB [0, 1]) of the per-face colour modes (Stage II's value).")
     sigma_min: float = Field(0.03, gt=0.0, description="Floor of the per-face colour spread sigma_f (sRGB units): views within about 2 sigma_min of the face's mode cost little.")
@@ -41,26 +34,21 @@ class StitchConfig(BaseModel):
 
 
 class MvsConfig(BaseModel):
-    """MVS-Texturing view selection. Defaults are the authors' values unless noted."""
+    """MVS-Texturing view selection. Defaults are the authors' values except data_term,
+    outlier_removal and outlier_init (benchmarks/README.md says why)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     data_term: Literal["gmi", "area"] = Field(
-        "area", description="Face quality per view: 'gmi' = integral of the Sobel gradient magnitude of the grayscale view over the face's pixels "
-                            "(the MVS-Texturing paper's term and texrecon's default); 'area' = the face's pixel count (texrecon -d area). "
-                            "'area' by default, measured: at 192 px, spot and duck, all perturbations, held-out PSNR 17.34 / 15.85 dB with 'gmi' "
-                            "against 19.25 / 24.26 with 'area'; clean views 31.48 / 30.19 against 32.69 / 35.67 "
-                            "(benchmarks/results/mvs_*.json). GMI rewards the sharpest view of a face, and with drifted or changed "
-                            "content that is often the wrong one; on flat colour it rewards noise and silhouette texels.")
+        "area", description="Face quality per view: 'area' = the face's pixel count (texrecon -d area); 'gmi' = the integral of "
+                            "the gradient magnitude over its pixels (the MVS-Texturing paper's term, texrecon's default).")
     smoothness: float = Field(
         1.0, ge=0.0, le=100.0, description="Potts weight w per pair of adjacent faces with different labels, relative to the data cost in [0, 1].")
     quality_percentile: float = Field(
         0.995, gt=0.0, le=1.0, description="Qualities are clamped to this quantile over all feasible (face, view) pairs before normalizing to [0, 1].")
     outlier_removal: Literal["none", "gauss_clamping", "gauss_damping"] = Field(
-        "gauss_damping", description="Photo-consistency check (Sec. 3.1). 'gauss_clamping' makes rejected views infeasible; 'gauss_damping' scales qualities by the Gaussian of a 5x wider covariance. (The authors' CLI defaults to 'none'; texrecon -o gauss_damping is the reference setting of the comparison.) "
-                                     "'gauss_damping' by default, measured (192 px, spot and duck, all perturbations): with 'gmi' 17.34 / 15.85 dB "
-                                     "('gauss_clamping', which rejects nothing here: see outlier_init) against 19.28 / 17.23; with 'area' "
-                                     "19.25 / 24.26 against 19.77 / 24.84.")
+        "gauss_damping", description="Photo-consistency check (Sec. 3.1): 'gauss_clamping' makes rejected views infeasible, "
+                                     "'gauss_damping' scales qualities by the Gaussian of a 5x wider covariance; the authors' CLI default is 'none'.")
     outlier_threshold: float = Field(
         6e-3, gt=0.0, lt=1.0, description="Views whose unnormalized Gaussian value exp(-d^2/2) of the Mahalanobis distance d is below this are outliers (6e-3 <=> d > 3.2).")
     outlier_min_covariance: float = Field(
@@ -68,12 +56,12 @@ class MvsConfig(BaseModel):
     outlier_iterations: int = Field(10, ge=1, le=100, description="Iterations of the inlier-set refinement.")
     outlier_min_inliers: int = Field(4, ge=2, le=100, description="Fewer inliers than this: give up on the face and reject nothing.")
     outlier_init: Literal["all", "median"] = Field(
-        "median", description="Start set of inliers: 'all' views that see the face (the authors'), or 'median': views within 3.2 robust standard deviations (1.4826 MAD, at least 0.02) of the per-channel median. With 'all' no view can be rejected when fewer than 12 views see a face: a sample's squared Mahalanobis distance is at most (N-1)^2/N, below -2 ln(6e-3) = 10.2 for N < 12. "
-                    "'median' by default (a substitution): on the 15 foreign cases of bench_foreign.py (spot, 192 px) better in 13 (a wrong view in 8: 22.06 -> 32.25 dB, where texrecon -d area -o gauss_damping gets 27.28; clean 32.58 -> 32.88; gamma -0.19 and -0.09), synthetic all perturbations at 192 px spot 19.77 -> 20.27, duck 24.84 -> 27.86 (benchmarks/results/foreign.json, texrecon.json).")
+        "median", description="Start set of inliers: 'all' views that see the face (the authors'; then fewer than 12 views reject "
+                    "nothing) or 'median', those within 3.2 robust standard deviations of the per-channel median.")
     outlier_color_space: Literal["ycbcr", "rgb"] = Field(
         "ycbcr", description="Colour space of the per-face mean colours (the authors' code uses YCbCr, BT.601, in [0, 1]).")
     subpixel_faces: bool = Field(
-        True, description="Faces that own no pixel of a view (smaller than a pixel) are still seen there when their centroid passes the depth test; quality from the analytic projected area (times the gradient at the centroid for 'gmi'), colour at the centroid, as the authors' code does for faces under half a pixel. Needs cameras.")
+        True, description="Faces smaller than a pixel of a view are still seen there when their centroid passes the depth test, with analytic area and centroid colour (as the authors' code does). Needs cameras.")
     erode_silhouette: bool = Field(
         True, description="For 'gmi', ignore the gradient at pixels next to background, where the silhouette edge would reward grazing views (the authors erode the validity mask for the same reason).")
     solver: Literal["alpha_expansion", "icm"] = Field(
