@@ -20,7 +20,7 @@ be) that is
 it: the PSNR a method would reach whose only error were the common part. It is an estimate under
 that gauge, not a strict bound: the colour lattice's smoothness averages the common gain over a
 wider area than one point's views, and the warp's regularizer is not a per-point least squares.
-Measured with ``benchmarks/bench_oracle.py`` (README, "What consistency can reach"): with all three
+Measured with ``benchmarks/bench_oracle.py`` (benchmarks/README.md, "What consistency can reach"): with all three
 kinds at their defaults ``full`` lands between 1.7 dB below and 0.4 dB above a clean-view run's
 renders with the common part applied, on four meshes at 192 px and spot at 512 px.
 """
