@@ -289,6 +289,25 @@ def check_mesh_file(path: str | os.PathLike) -> Path:
     return p
 
 
+def check_obj_vertices(path: str | os.PathLike) -> None:
+    """A quick scan of an OBJ file's vertex lines for non-finite coordinates, before any mesh
+    library is imported (a bad file is refused in a fraction of a second; the full validation
+    of :func:`load_mesh` says the same). Other formats, and OBJ files over 512 MB, pass.
+    Raises :class:`MeshError` naming how many vertices are bad and the first one's index."""
+    import re
+
+    p = Path(path)
+    if p.suffix.lower() != ".obj" or p.stat().st_size > 512 * 2**20:
+        return
+    data = p.read_bytes()
+    if not re.search(rb"(?i)nan|inf", data):
+        return
+    verts = re.findall(rb"(?m)^[ \t]*v[ \t]+([^\r\n]*)", data)
+    bad = [k for k, line in enumerate(verts) if re.search(rb"(?i)\b[-+]?(nan|inf)", line.split(b"#")[0])]
+    if bad:
+        raise MeshError(f"{p}: {len(bad)} vertices are not finite (first at index {bad[0]})")
+
+
 def _obj_statement(line: str, key: str) -> str | None:
     """The argument of an OBJ/MTL statement ``key ARG...`` (spaces in ARG kept), or None."""
     parts = line.strip().split(None, 1)

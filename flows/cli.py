@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import sys
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import List, Optional
 
@@ -141,15 +143,112 @@ def _prefect_env() -> None:
 
 _quiet_prefect = _prefect_env  # the name benchmarks and older scripts use
 
+#: The engines' (Prefect's, Dask's) log lines of a command, in its run or sweep folder.
+ENGINE_LOG = "engine.log"
+#: Set in a command that went on after losing the kept server (its first lines are not repeated).
+RESUMED_ENV = "CONSISTENTEX_RESUMED"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, ``docker stop``, a CI cancel) outside a run: unwound like a Ctrl-C."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise Terminated()
+
+
+@contextmanager
+def _stoppable(folder: str):
+    """While a command runs flows, a Ctrl-C (SIGINT) or SIGTERM ends it at once with one line
+    saying so and how to go on (exit code 130, or 143 for SIGTERM), no traceback.
+
+    Ending at once is safe and is the only way that is: the run store is written so that a
+    process killed anywhere loses only its unfinished stage (markers last), the temporary
+    Prefect server's watchdog stops it when this process is gone, and Dask's worker processes
+    end with their parent. Unwinding instead would pass the interrupt through Prefect's and
+    Dask's waits, which may catch it (a Ctrl-C during the pair fan-out was swallowed and the run
+    went on) or log a crash report for every flow and task on the way."""
+
+    def stop(signum, frame):
+        how = "stopped (SIGTERM)" if signum == signal.SIGTERM else "interrupted"
+        msg = f"\nconsistentex: {how}; what finished is kept in {folder}: run the same command again to go on\n"
+        try:
+            os.write(2, msg.encode())
+        finally:
+            os._exit(143 if signum == signal.SIGTERM else 130)
+
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()  # signals are the main thread's
+    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _lost_kept_server(url: str) -> None:
+    """The kept server stopped answering mid-run (stopped with --force, or crashed): say so in one
+    line and start this command again without it (a temporary server of its own); the run store
+    keeps every finished stage, so it goes on where it was."""
+    from consistentex.flows.server import NO_KEPT_SERVER_ENV
+
+    _say(f"the kept Prefect server at {url} stopped answering; going on with a temporary server "
+         "(finished stages are kept; the kept server's record of this run ends here)")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL",)}
+    env.update({NO_KEPT_SERVER_ENV: "1", RESUMED_ENV: "1"})
+    os.execve(sys.executable, [sys.executable, "-m", "consistentex.flows.cli", *sys.argv[1:]], env)
+
+
+@contextmanager
+def engine_session(folder: str | Path):
+    """What every command that runs flows does around them, in this order: Prefect's environment
+    (:func:`_prefect_env`; the kept server when it answers, this process then counted as its
+    user and the server watched); the engines' log lines to ``folder/engine.log`` instead of the
+    terminal; and, without a kept server or ``PREFECT_API_URL``, a temporary server of this
+    command's own, stopped with it (also when the command is killed: its watchdog)."""
+    from consistentex.flows import server as kept
+
+    _prefect_env()
+    kept_url = os.environ.get("PREFECT_API_URL") if kept._USER_FD else None
+    import prefect.flow_engine
+
+    from consistentex.flows.runtime import ensure_prefect_server, route_engine_logs
+
+    route_engine_logs(Path(folder) / ENGINE_LOG)
+    # The command owns SIGTERM (_stoppable ends it at once, in one line). Prefect's flow engine
+    # would swap in its own handler, whose exception can surface wrapped in another one (a
+    # traceback instead of the line); a deployment's runs, which Prefect cancels by SIGTERM,
+    # never come through here.
+    if hasattr(prefect.flow_engine, "capture_sigterm"):
+        prefect.flow_engine.capture_sigterm = nullcontext
+    # multiprocessing's resource tracker (a process of its own) would warn about the cluster's
+    # semaphores when a run is ended at once
+    quiet = "ignore:resource_tracker:UserWarning"
+    if quiet not in os.environ.get("PYTHONWARNINGS", ""):
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (os.environ.get("PYTHONWARNINGS"), quiet)))
+    watch = kept.ServerWatch(kept_url, _lost_kept_server).start() if kept_url else None
+    try:
+        with ensure_prefect_server():
+            yield
+    finally:
+        if watch is not None:
+            watch.stop()
+        kept.release_user()
+
 
 def run_texture(mesh: str, out: str, views: str | None, texture: str | None, config, progress: bool = True) -> dict:
     """The texture flow in this process (after the checks; inside the run folder's lock)."""
-    _prefect_env()
     from consistentex.flows.texture import run_texture_mesh
 
     try:
-        return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
-                                progress=progress)
+        with engine_session(out):
+            return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
+                                    progress=progress)
     except RuntimeError as exc:
         if "Prefect" not in str(exc):
             raise
@@ -292,6 +391,9 @@ def texture(
         if views is not None and not Path(views).is_file():
             _fail(f"views file not found: {views}")
         _check_out(out)
+        from consistentex.mesh import check_mesh_file, check_obj_vertices
+
+        check_obj_vertices(check_mesh_file(mesh))  # a broken file answers before anything heavy loads
         sets = list(overrides)
         u = _normalize_up(up)
         if u is not None:
@@ -331,16 +433,30 @@ def texture(
         m = _preflight(_preflight_files(mesh, texture_image), mesh, views, cfg)
         from consistentex.tasks.store import run_lock
 
-        _say(describe_up_axis(mesh, cfg.rig.up))
-        if synthetic:
-            from consistentex.synthetic import describe_ground_truth
+        if not os.environ.get(RESUMED_ENV):
+            _say(describe_up_axis(mesh, cfg.rig.up))
+            if synthetic:
+                from consistentex.synthetic import describe_ground_truth
 
-            _say(describe_ground_truth(m, texture_image)[1])
-        with run_lock(out, wait=wait, on_wait=_say):
-            metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
+                _say(describe_ground_truth(m, texture_image)[1])
+        with run_lock(out, wait=wait, on_wait=_say), _stoppable(out):
+            metrics = _finished(out, m, mesh, views, texture_image, cfg)
+            if metrics is None:
+                metrics = run_texture(mesh, out, views, texture_image, cfg, progress=not quiet)
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
+
+
+def _finished(out: str, m, mesh: str, views: str | None, texture: str | None, cfg) -> dict | None:
+    """The metrics of the run in ``out`` when it already finished with these inputs and this
+    config (said in one line), found without starting Prefect, a server or a cluster; else None."""
+    from consistentex.tasks.context import finished_run, run_paths
+
+    metrics = finished_run(out, m.fingerprint(), cfg, run_paths(mesh, out, views, texture))
+    if metrics is not None:
+        _say(f"{out} is up to date (every stage finished with this config and these inputs): nothing to do")
+    return metrics
 
 
 def _check_scheduler(address: str, timeout: float = 5.0) -> None:
@@ -394,12 +510,12 @@ def flows(
             address = dask_address or _runtime(ctx.config).dask_address
             if address:
                 _check_scheduler(address)
-            _prefect_env()
             from consistentex.flows.align import run_pairwise_flows
             from consistentex.tasks.flows_pairs import flow_stage
 
             try:
-                run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
+                with _stoppable(run_dir), engine_session(run_dir):
+                    run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
             except OSError as exc:  # the cluster went away, or a store / output write failed
                 _fail(f"flows of {store} failed: {exc}")
             st = flow_stage(iteration)
@@ -452,14 +568,21 @@ def sweep(
         methods = list(parse_methods(method))
         if dask_address:
             _check_scheduler(dask_address)
-        _prefect_env()
-        from consistentex.flows.sweep import run_sweep
+        from consistentex.flows.sweep_plan import summarize_if_finished
 
         with run_lock(out):
-            pass  # busy now: say so before Prefect starts (texture_sweep holds it for the run)
-        _say(f"{len(cases)} cases from {manifest} into {out}")
-        result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address, progress=not quiet,
-                           fanout=fanout)
+            # busy now: said before Prefect starts (texture_sweep holds the lock for the run)
+            result = summarize_if_finished(manifest, out, methods or None, list(overrides), cases=cases)
+        if result is not None:
+            _say(f"{out} is up to date (every case of {manifest} finished with this config): nothing to do")
+        else:
+            from consistentex.flows.sweep import run_sweep
+
+            if not os.environ.get(RESUMED_ENV):
+                _say(f"{len(cases)} cases from {manifest} into {out}")
+            with _stoppable(out), engine_session(out):
+                result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address,
+                                   progress=not quiet, fanout=fanout)
     except ConsistentexError as exc:
         _fail(str(exc))
     c = result["counts"]
@@ -506,7 +629,10 @@ def demo(
             tmp = out_dir / "demo_mesh.tmp.obj"
             trimesh.Trimesh(V, F, process=False).export(tmp)
             os.replace(tmp, mesh_path)
-            metrics = run_texture(str(mesh_path), out, None, None, cfg, progress=not quiet)
+            with _stoppable(out):
+                metrics = _finished(out, _demo_mesh(mesh_path), str(mesh_path), None, None, cfg)
+                if metrics is None:
+                    metrics = run_texture(str(mesh_path), out, None, None, cfg, progress=not quiet)
     except ConsistentexError as exc:
         _fail(str(exc))
     _summary(metrics, out)
@@ -537,12 +663,18 @@ def server_start(
 
 
 @server_app.command("stop")
-def server_stop() -> None:
-    """Stop the kept server (later runs start a temporary one again)."""
+def server_stop(
+    wait: bool = typer.Option(False, "--wait", help="While runs use the server, wait for them to end, then stop it."),
+    force: bool = typer.Option(False, "--force", help="Stop it even while runs use it (they go on with a temporary server of their own)."),
+) -> None:
+    """Stop the kept server (later runs start a temporary one again). Refused while runs use it,
+    unless --wait or --force."""
     from consistentex.flows.server import stop_server
 
+    if wait and force:
+        _fail("--wait and --force exclude each other")
     try:
-        st = stop_server()
+        st = stop_server(force=force, wait=wait, on_wait=_say)
     except ConsistentexError as exc:
         _fail(str(exc))
     typer.echo(f"stopped the Prefect server at {st.url} (pid {st.pid})" if st else "no kept server was running")
@@ -664,10 +796,17 @@ def config_cmd(
         typer.echo(f"    {r['description']}")
 
 
+def _demo_mesh(path: Path):
+    from consistentex.mesh import load_mesh
+
+    return load_mesh(path)
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         app()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # before or after a run (during one, _stoppable answers)
         typer.echo("consistentex: interrupted", err=True)
         sys.exit(130)
 

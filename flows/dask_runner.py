@@ -5,12 +5,13 @@ imports it when a run starts Dask."""
 
 from __future__ import annotations
 
+import logging
 import os
 
 from distributed.diagnostics.plugin import WorkerPlugin
 from prefect_dask import DaskTaskRunner
 
-from .runtime import _warm_in_background, drain_prefect_services, limit_threads
+from .runtime import ENGINE_LOG_ENV, _warm_in_background, drain_prefect_services, limit_threads, route_engine_logs
 
 
 class WorkerSetup(WorkerPlugin):
@@ -28,6 +29,8 @@ class WorkerSetup(WorkerPlugin):
 
     def setup(self, worker) -> None:  # noqa: D401 - distributed's hook
         os.environ.update(self.env)
+        if self.env.get(ENGINE_LOG_ENV):  # this worker's engine lines go to the run's log, not its terminal
+            route_engine_logs(self.env[ENGINE_LOG_ENV], level=logging.WARNING)
         limit_threads(int(self.env.get("OMP_NUM_THREADS", "1")))
         if self.warm:
             import threading

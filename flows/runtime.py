@@ -33,6 +33,9 @@ from typing import Iterator
 
 log = logging.getLogger("consistentex")
 
+#: The script that ends a temporary server when its run dies (:mod:`consistentex.flows.watchdog`).
+WATCHDOG = Path(__file__).with_name("watchdog.py")
+
 #: One thread per worker process for every threaded library the tasks use.
 THREAD_ENV = {
     "OMP_NUM_THREADS": "1",
@@ -53,6 +56,45 @@ def current_api_url() -> str | None:
     return str(url) if url else (os.environ.get("PREFECT_API_URL") or None)
 
 
+#: Top-level loggers of the engines (Prefect, Dask, the web stack under them): their lines go to
+#: the run's engine log (:func:`route_engine_logs`), never to the terminal.
+ENGINE_LOGGERS = ("prefect", "prefect_dask", "distributed", "dask", "uvicorn", "fastapi", "httpx", "httpcore",
+                  "tornado", "asyncio", "websockets", "sqlalchemy", "aiosqlite", "alembic", "docket", "fakeredis")
+#: Engine loggers whose INFO lines are one per HTTP request: warnings and up only.
+QUIET_ENGINE_LOGGERS = {"httpx": logging.WARNING, "httpcore": logging.WARNING}
+#: Environment variable naming the engine log, so that Dask workers write there too.
+ENGINE_LOG_ENV = "CONSISTENTEX_ENGINE_LOG"
+
+
+def route_engine_logs(path: str | os.PathLike, level: int = logging.INFO) -> logging.Handler:
+    """Send this process's engine log lines (:data:`ENGINE_LOGGERS` and their children) to the
+    file ``path`` (appended; created on the first line) at ``level`` and up, and none to the
+    terminal: their console handlers are removed and they stop propagating to the root logger.
+    Handlers that are not streams (Prefect's API log handler, the UI's record) stay. Call it
+    after Prefect is imported (its logging set-up adds a console handler); sets
+    :data:`ENGINE_LOG_ENV` so that workers started later do the same. Returns the file handler."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, delay=True, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s pid %(process)d %(levelname)-7s %(name)s: %(message)s"))
+    roots = set(ENGINE_LOGGERS)
+    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in roots]
+    for name in names + list(roots):
+        lg = logging.getLogger(name)
+        for h in list(lg.handlers):
+            if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler):
+                lg.removeHandler(h)
+            elif isinstance(h, logging.FileHandler) and getattr(h, "_consistentex_engine", False):
+                lg.removeHandler(h)  # an earlier call's file
+    handler._consistentex_engine = True
+    for name in roots:
+        lg = logging.getLogger(name)
+        lg.addHandler(handler)
+        lg.propagate = False
+        lg.setLevel(max(level, QUIET_ENGINE_LOGGERS.get(name, logging.NOTSET)))
+    os.environ[ENGINE_LOG_ENV] = str(path)
+    return handler
+
+
 def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     """Environment for Dask worker processes: one thread per library, this process's Prefect API
     (so that workers never start an ephemeral server), analytics off."""
@@ -61,7 +103,7 @@ def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     url = current_api_url()
     if url:
         env["PREFECT_API_URL"] = url
-    for k in ("PYOPENGL_PLATFORM", "PREFECT_HOME", "CONSISTENTEX_MESHES", "PREFECT_API_SSL_CERT_FILE"):
+    for k in ("PYOPENGL_PLATFORM", "PREFECT_HOME", "CONSISTENTEX_MESHES", "PREFECT_API_SSL_CERT_FILE", ENGINE_LOG_ENV):
         if os.environ.get(k):
             env[k] = os.environ[k]
     env.update(extra or {})
@@ -240,10 +282,15 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
         shutil.copyfile(template, home_dir / "prefect.db")
     log_path = home_dir / "server.log"
     t0 = time.perf_counter()
+    server = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port),
+              "--no-ui", "--analytics-off"]
     with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
-                                 "--port", str(port), "--no-ui", "--analytics-off"],
-                                env=env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+        # In a session of its own (a Ctrl-C reaches the run, which then stops it in order), under
+        # a watchdog that ends it when this process dies without doing so (SIGKILL, an unhandled
+        # SIGTERM): no server outlives its run.
+        proc = subprocess.Popen([sys.executable, str(WATCHDOG), str(os.getpid()), "--", *server],
+                                env=env, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
+                                start_new_session=True)
     saved = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_API_SSL_CERT_FILE")}
     try:
         while not _healthy(url):
@@ -339,7 +386,8 @@ ensure_prefect_server.last_start_seconds = None
 
 
 def _stop(proc: subprocess.Popen, grace: float = 15.0) -> None:
-    """Stop the server we started: SIGTERM to its own process group, SIGKILL after ``grace`` s."""
+    """Stop the server we started: SIGTERM to its own process group (the watchdog passes it on
+    and waits for the server), SIGKILL after ``grace`` s."""
     if proc.poll() is not None:
         return
     try:

@@ -191,15 +191,120 @@ def use_kept_server(timeout: float = HEALTH_TIMEOUT_S) -> str | None:
     the server's small CA file when unset) in ``os.environ`` and returns the URL. Call it before
     Prefect reads its settings (the CLI does, first thing before a flow).
     """
-    if os.environ.get("PREFECT_API_URL"):
+    if os.environ.get("PREFECT_API_URL") or os.environ.get(NO_KEPT_SERVER_ENV):
         return None
     st = read_state()
     if st is None or not healthy(st.url, timeout):
         return None
+    if not _register_user():
+        return None  # a start or stop of the kept server is under way: a temporary server instead
     os.environ["PREFECT_API_URL"] = st.url
     if st.ca_file and os.path.isfile(st.ca_file) and not os.environ.get("PREFECT_API_SSL_CERT_FILE"):
         os.environ["PREFECT_API_SSL_CERT_FILE"] = st.ca_file
     return st.url
+
+
+# --- runs that use the kept server ----------------------------------------------------------
+
+#: Set (to anything) in a process that must not use the kept server (a run that lost it goes
+#: on with a temporary one).
+NO_KEPT_SERVER_ENV = "CONSISTENTEX_NO_KEPT_SERVER"
+_USER_FD: dict = {}
+
+
+def users_dir() -> Path:
+    """One file per process that uses the kept server, each held under an exclusive flock for
+    that process's life (released by the OS however it ends): ``server.runs/`` next to the
+    state file."""
+    return state_path().parent / "server.runs"
+
+
+def _register_user(wait_s: float = 2.0) -> bool:
+    """Record this process as a user of the kept server (once per process), under the state
+    lock so that a ``stop`` cannot slip in between its check and our registration. False when
+    the state lock stays busy for ``wait_s`` (a start or stop is running)."""
+    if "fd" in _USER_FD:
+        return True
+    d = users_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    lock = os.open(state_path().with_name(state_path().name + ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        t0 = time.perf_counter()
+        while True:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                if time.perf_counter() - t0 > wait_s:
+                    return False
+                time.sleep(0.05)
+        fd = os.open(d / f"{os.getpid()}", os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        what = " ".join(sys.argv[1:3]) or "python"
+        os.write(fd, f"pid {os.getpid()} (consistentex {what}), since {time.strftime('%H:%M:%S')}".encode())
+        _USER_FD["fd"] = fd
+        return True
+    finally:
+        os.close(lock)
+
+
+def release_user() -> None:
+    """Stop counting this process as a user of the kept server (it no longer talks to it)."""
+    fd = _USER_FD.pop("fd", None)
+    if fd is not None:
+        (users_dir() / f"{os.getpid()}").unlink(missing_ok=True)
+        os.close(fd)
+
+
+def server_users() -> list[str]:
+    """The processes using the kept server now, one line each; stale files (their process
+    ended) are removed."""
+    d = users_dir()
+    out = []
+    for f in sorted(d.glob("*")) if d.is_dir() else []:
+        if f.name == str(os.getpid()) and "fd" in _USER_FD:
+            continue
+        try:
+            fd = os.open(f, os.O_RDWR)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            out.append(f.read_text(errors="replace").strip() or f"pid {f.name}")
+        else:
+            f.unlink(missing_ok=True)
+        finally:
+            os.close(fd)
+    return out
+
+
+class ServerWatch:
+    """Probe the kept server's health from a daemon thread while a run uses it; after
+    ``misses`` failed probes in a row (``every`` s apart), call ``on_lost(url)`` once, from that
+    thread. A run uses it to go on without the server (:func:`consistentex.flows.cli`)."""
+
+    def __init__(self, url: str, on_lost, every: float = 2.0, misses: int = 3):
+        import threading
+
+        self.url, self.on_lost, self.every, self.misses = url, on_lost, every, misses
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="consistentex-server-watch", daemon=True)
+
+    def start(self) -> "ServerWatch":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _run(self) -> None:
+        missed = 0
+        while not self._stop.wait(self.every):
+            missed = 0 if healthy(self.url) else missed + 1
+            if missed >= self.misses and not self._stop.is_set():
+                self.on_lost(self.url)
+                return
 
 
 def start_server(port: int | None = None, timeout: float = 120.0) -> tuple[ServerState, bool]:
@@ -301,22 +406,50 @@ def _kill_group(pid: int, grace: float = 15.0) -> bool:
     return True
 
 
-def stop_server(grace: float = 15.0) -> ServerState | None:
+class ServerInUse(ServerError):
+    """``stop`` was asked while runs use the kept server (the message names them)."""
+
+
+def stop_server(grace: float = 15.0, force: bool = False, wait: bool = False, on_wait=None,
+                poll: float = 1.0) -> ServerState | None:
     """Stop the kept server (SIGTERM to its process group, SIGKILL after ``grace`` s) and remove
     the state file. Returns the state of the server stopped, or None when none was running (a
-    stale state file is removed too)."""
-    with _state_lock():
-        st = read_state()
-        if st is None:
-            state_path().unlink(missing_ok=True)
-            return None
-        stopped = None
-        if _alive(st.pid) and _is_prefect_server(st.pid):
-            if not _kill_group(st.pid, grace):
-                raise ServerError(f"cannot stop the Prefect server pid {st.pid}: permission denied")
-            stopped = st
+    stale state file is removed too).
+
+    While runs use it (:func:`server_users`) it is not stopped: :class:`ServerInUse` names them,
+    unless ``wait`` (stop it once they have ended; ``on_wait(message)`` is called once) or
+    ``force`` (stop it now: those runs notice within seconds and go on with a temporary server).
+    """
+    said = False
+    while True:
+        with _state_lock():
+            st = read_state()
+            users = server_users() if st is not None and _alive(st.pid) and not force else []
+            if not users:
+                return _stop_locked(st, grace)
+        msg = (f"the kept Prefect server at {st.url} is in use by {len(users)} run{'s' * (len(users) > 1)} "
+               f"({'; '.join(users)})")
+        if not wait:
+            raise ServerInUse(f"{msg}; `consistentex server stop --wait` stops it when they end, `--force` stops "
+                              "it now (they go on with a temporary server)")
+        if on_wait is not None and not said:
+            on_wait(f"{msg}; waiting for them to end")
+            said = True
+        time.sleep(poll)
+
+
+def _stop_locked(st: ServerState | None, grace: float) -> ServerState | None:
+    """Stop ``st``'s server and remove the state file (the caller holds the state lock)."""
+    if st is None:
         state_path().unlink(missing_ok=True)
-        return stopped
+        return None
+    stopped = None
+    if _alive(st.pid) and _is_prefect_server(st.pid):
+        if not _kill_group(st.pid, grace):
+            raise ServerError(f"cannot stop the Prefect server pid {st.pid}: permission denied")
+        stopped = st
+    state_path().unlink(missing_ok=True)
+    return stopped
 
 
 def describe(status: ServerStatus) -> str:

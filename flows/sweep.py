@@ -37,113 +37,37 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.tasks import exponential_backoff
 
-from consistentex import __version__
 from consistentex.errors import ConsistentexError, InputError
 from consistentex.fileio import atomic_write
-from consistentex.manifest import Case, case_overrides, load_manifest, parse_methods
-from consistentex.sweep_summary import case_row, method_table, table_records, write_summary_csv, write_summary_html
+from consistentex.manifest import Case, load_manifest
+from consistentex.sweep_summary import case_row, table_records
 
-CASE_FILE = "case.json"
-#: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
-DEFAULT_METHODS = ("full",)
+from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has always offered them)
+    CASE_FILE,
+    DEFAULT_METHODS,
+    Unit,
+    _one_line,
+    _write_marker,
+    plan,
+    read_marker,
+    sweep_record,
+    unit_key,
+    write_summaries,
+)
+
 #: texture_sweep's ways of spreading a sweep over the cluster (module doc).
 FANOUTS = ("cases", "pairs")
 #: Retries of a case after a transient failure (a lost worker, a killed process, an OS error);
 #: the delays grow 2 s, 4 s, ... Bad input is never retried (:func:`transient`).
 CASE_RETRIES = 2
 RETRY_BACKOFF_S = 2.0
-
-
-# --- the plan ----------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Unit:
-    """One case run with one method: where it goes and its resolved config (or why it has none)."""
-
-    case: Case
-    method: str  # variant name (consistentex.manifest.VARIANTS)
-    out: Path
-    config: dict | None
-    key: str
-    error: str | None = None  # a config that does not validate: the case fails without running
-
-    @property
-    def name(self) -> str:
-        return f"{self.case.id}/{self.method}"
-
-
-def unit_key(case: Case, config: dict | None) -> str:
-    """What a finished case's result depends on: its resolved config, its input files' paths and
-    sizes and times, and the package version."""
-    from consistentex.tasks.store import config_hash
-
-    files = {}
-    for name in ("mesh", "views", "texture"):
-        p = getattr(case, name)
-        if p is not None:
-            try:
-                st = os.stat(p)
-                files[name] = [str(p), st.st_size, st.st_mtime_ns]
-            except OSError:
-                files[name] = [str(p), None, None]
-    return config_hash({"config": config, "files": files, "version": __version__})
-
-
-def plan(cases: list[Case], out: str | Path, methods=None, sets=None) -> list[Unit]:
-    """Every (case, method) of the sweep, in manifest order then method order.
-
-    ``methods``: variant names for the rows without a ``method`` cell (default ``full``);
-    ``sets``: ``key=value`` overrides for every case, before the variant's and the row's own.
-    Pair tasks run in the case's own worker (``runtime.workers=1``, no address)."""
-    from consistentex.config import load_config
-
-    methods = parse_methods(methods or ()) or DEFAULT_METHODS
-    units = []
-    for case in cases:
-        for v in case.methods or methods:
-            method, overrides = case_overrides(case, v)
-            out_dir = Path(out) / case.id / v
-            try:
-                cfg = load_config(None, [*(sets or ()), *overrides, "runtime.workers=1", "runtime.dask_address=null"],
-                                  method=method).model_dump(mode="json")
-                err = None
-            except ConsistentexError as exc:
-                cfg, err = None, f"{type(exc).__name__}: {_one_line(exc)}"
-            units.append(Unit(case, v, out_dir, cfg, unit_key(case, cfg), err))
-    return units
-
-
-def _one_line(exc: BaseException) -> str:
-    s = str(exc).strip().splitlines()
-    return s[0] if s else type(exc).__name__
-
-
-def read_marker(unit: Unit) -> dict | None:
-    """The unit's ``case.json`` when it says done for this key and the run's outputs are there."""
-    p = unit.out / CASE_FILE
-    try:
-        m = json.loads(p.read_text())
-    except (OSError, ValueError):
-        return None
-    if m.get("status") != "done" or m.get("key") != unit.key:
-        return None
-    if not all((unit.out / f).is_file() for f in ("metrics.json", "report.html")):
-        return None
-    return m
-
-
-def _write_marker(unit: Unit, row: dict) -> None:
-    unit.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(unit.out / CASE_FILE, json.dumps({"status": row["status"], "key": unit.key, "row": row}, indent=2))
 
 
 def _report_link(unit: Unit, sweep_dir: Path) -> str:
@@ -377,11 +301,7 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     out_dir = Path(out)
     units = plan(cases, out_dir, methods, sets)
     with run_lock(out_dir):
-        atomic_write(out_dir / "sweep.json", json.dumps({
-            "manifest": str(Path(manifest).resolve()), "methods": list(parse_methods(methods or ()) or DEFAULT_METHODS),
-            "sets": list(sets or ()), "version": __version__,
-            "runs": [{"case": u.case.id, "method": u.method, "out": str(u.out), "key": u.key} for u in units]},
-            indent=2))
+        atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
         rows: dict[str, dict] = {}
         todo = []
         for u in units:
@@ -407,10 +327,7 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
         else:
             _progress_artifact(len(units), len(units))
         ordered = [rows[u.name] for u in units]
-        write_summary_csv(out_dir / "summary.csv", ordered)
-        write_summary_html(out_dir / "summary.html", ordered, title=f"consistentex sweep: {Path(manifest).name}",
-                           note=f"{len(todo)} run now, {len(units) - len(todo)} finished before.")
-        table = method_table(ordered)
+        table = write_summaries(out_dir, manifest, ordered, ran=len(todo))
         try:
             from prefect.artifacts import create_table_artifact
 

@@ -95,6 +95,7 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     ctx = RunContext.create(out_dir / "run.zarr", m, str(Path(mesh).resolve()), cfg, out_dir.resolve(),
                             texture=str(Path(texture).resolve()) if texture else None,
                             views_path=str(Path(views).resolve()) if views else None)
+    ctx.forget_finished()
     atomic_write(out_dir / "config.yaml", cfg.to_yaml())
     store = str(ctx.store.path)
     fp = ""
@@ -109,6 +110,7 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
         else:
             fp = stage(store) if stage is cameras_task else stage(store, fp)
     report_task(store, fp, {"total (flow)": round(time.perf_counter() - t_start, 3)})
+    ctx.record_finished()
     return json.loads((out_dir / "metrics.json").read_text())
 
 

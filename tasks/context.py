@@ -45,6 +45,23 @@ class RunContext:
         store.root.attrs.update({"config": config.model_dump(mode="json"), "run": run})
         return cls(store, config, str(mesh_path), Path(out_dir), texture, views_path)
 
+    def record_finished(self) -> None:
+        """Say in the store that this run ended with every output written: the run's identity
+        (:func:`run_identity`) and the groups complete now. A later command with the same
+        identity finds it with :func:`finished_run` without starting anything."""
+        self.store.root.attrs["finished_run"] = {
+            "key": run_identity(self.store.root.attrs.get("mesh", ""), self.config, self.run_paths()),
+            "groups": self.store.complete_groups()}
+
+    def forget_finished(self) -> None:
+        """A run is starting: until it ends, the store holds no finished run."""
+        if "finished_run" in self.store.root.attrs:
+            del self.store.root.attrs["finished_run"]
+
+    def run_paths(self) -> dict:
+        return {"mesh_path": self.mesh_path, "texture": self.texture, "views_path": self.views_path,
+                "out_dir": str(self.out_dir)}
+
     @classmethod
     def load(cls, store_path: str | Path) -> "RunContext":
         store = RunStore.open_existing(store_path)
@@ -64,6 +81,47 @@ class RunContext:
         if self._cameras is None:
             self._cameras = unstack_cameras({k: self.store.read("cameras", k) for k in ("K", "R", "t", "size")})
         return self._cameras
+
+
+def run_paths(mesh: str, out: str, views: str | None = None, texture: str | None = None) -> dict:
+    """The input and output paths of a run as its store records them (absolute)."""
+    return {"mesh_path": str(Path(mesh).resolve()), "texture": str(Path(texture).resolve()) if texture else None,
+            "views_path": str(Path(views).resolve()) if views else None, "out_dir": str(Path(out).resolve())}
+
+
+def run_identity(mesh_fingerprint: str, config: RunConfig, paths: dict) -> str:
+    """What a finished run's outputs depend on: the mesh, every config section but ``runtime``
+    (where work runs changes no result), the run's paths and the package version."""
+    from consistentex import __version__
+
+    cfg = config.model_dump(mode="json")
+    cfg.pop("runtime", None)
+    return config_hash({"mesh": mesh_fingerprint, "config": cfg, "paths": paths, "version": __version__})
+
+
+#: The files a finished run has written outside its store.
+FINISHED_OUTPUTS = ("textured.glb", "report.html", "metrics.json")
+
+
+def finished_run(out: str | Path, mesh_fingerprint: str, config: RunConfig, paths: dict) -> dict | None:
+    """The metrics of the run in ``out`` when it finished with exactly this identity and nothing
+    of it is missing since (every group it completed still intact, its output files there);
+    else None. Reads only: no store is created or changed, nothing heavy is imported."""
+    import json
+
+    out = Path(out)
+    if not all((out / f).is_file() for f in FINISHED_OUTPUTS) or not (out / "run.zarr").is_dir():
+        return None
+    try:
+        store = RunStore.open_existing(out / "run.zarr", mode="r")
+        rec = dict(store.root.attrs).get("finished_run") or {}
+        if rec.get("key") != run_identity(mesh_fingerprint, config, paths):
+            return None
+        if not rec.get("groups") or not all(store.intact(g) for g in rec["groups"]):
+            return None
+        return json.loads((out / "metrics.json").read_text())
+    except Exception:  # anything unreadable: the normal run decides
+        return None
 
 
 def thread_limits() -> None:

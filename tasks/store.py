@@ -192,11 +192,12 @@ class RunStore:
         return cls(root, p)
 
     @classmethod
-    def open_existing(cls, path: str | Path) -> "RunStore":
-        """Open a store without checking mesh or config (for workers and readers)."""
+    def open_existing(cls, path: str | Path, mode: str = "r+") -> "RunStore":
+        """Open a store without checking mesh or config (for workers and readers; ``mode="r"``
+        to read only)."""
         p = Path(path)
         try:
-            return cls(zarr.open_group(str(p), mode="r+"), p)
+            return cls(zarr.open_group(str(p), mode=mode), p)
         except Exception as exc:
             raise StoreError(f"cannot open run store {p}: {exc}") from None
 
@@ -211,6 +212,20 @@ class RunStore:
         if not (bool(m) and m.get("complete") is True and m.get("config_hash") == stage_hash and m.get("inputs") == inputs):
             return False
         return self.intact(stage)
+
+    def complete_groups(self) -> list[str]:
+        """Every group of the store (nested ones as ``iter/0/color``) with a completion marker."""
+        out = []
+
+        def walk(group, prefix):
+            for name, sub in group.groups():
+                path = f"{prefix}{name}"
+                if (dict(sub.attrs).get("marker") or {}).get("complete") is True:
+                    out.append(path)
+                walk(sub, path + "/")
+
+        walk(self.root, "")
+        return sorted(out)
 
     def intact(self, stage: str) -> bool:
         """True when ``stage`` has a completion marker and every array it lists exists with the

@@ -1,0 +1,144 @@
+"""The plan of a sweep, without Prefect: its units (case x method), their keys and markers, and
+the summary of a sweep whose every unit is finished, so that a rerun with nothing to do answers
+in seconds, before Prefect, a server or a cluster starts (:func:`summarize_if_finished`).
+:mod:`consistentex.flows.sweep` runs the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from consistentex import __version__
+from consistentex.errors import ConsistentexError
+from consistentex.fileio import atomic_write
+from consistentex.manifest import Case, case_overrides, load_manifest, parse_methods
+from consistentex.sweep_summary import case_row, method_table, write_summary_csv, write_summary_html
+
+CASE_FILE = "case.json"
+#: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
+DEFAULT_METHODS = ("full",)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One case run with one method: where it goes and its resolved config (or why it has none)."""
+
+    case: Case
+    method: str  # variant name (consistentex.manifest.VARIANTS)
+    out: Path
+    config: dict | None
+    key: str
+    error: str | None = None  # a config that does not validate: the case fails without running
+
+    @property
+    def name(self) -> str:
+        return f"{self.case.id}/{self.method}"
+
+
+def unit_key(case: Case, config: dict | None) -> str:
+    """What a finished case's result depends on: its resolved config, its input files' paths and
+    sizes and times, and the package version."""
+    from consistentex.tasks.store import config_hash
+
+    files = {}
+    for name in ("mesh", "views", "texture"):
+        p = getattr(case, name)
+        if p is not None:
+            try:
+                st = os.stat(p)
+                files[name] = [str(p), st.st_size, st.st_mtime_ns]
+            except OSError:
+                files[name] = [str(p), None, None]
+    return config_hash({"config": config, "files": files, "version": __version__})
+
+
+def plan(cases: list[Case], out: str | Path, methods=None, sets=None) -> list[Unit]:
+    """Every (case, method) of the sweep, in manifest order then method order.
+
+    ``methods``: variant names for the rows without a ``method`` cell (default ``full``);
+    ``sets``: ``key=value`` overrides for every case, before the variant's and the row's own.
+    Pair tasks run in the case's own worker (``runtime.workers=1``, no address)."""
+    from consistentex.config import load_config
+
+    methods = parse_methods(methods or ()) or DEFAULT_METHODS
+    units = []
+    for case in cases:
+        for v in case.methods or methods:
+            method, overrides = case_overrides(case, v)
+            out_dir = Path(out) / case.id / v
+            try:
+                cfg = load_config(None, [*(sets or ()), *overrides, "runtime.workers=1", "runtime.dask_address=null"],
+                                  method=method).model_dump(mode="json")
+                err = None
+            except ConsistentexError as exc:
+                cfg, err = None, f"{type(exc).__name__}: {_one_line(exc)}"
+            units.append(Unit(case, v, out_dir, cfg, unit_key(case, cfg), err))
+    return units
+
+
+def _one_line(exc: BaseException) -> str:
+    s = str(exc).strip().splitlines()
+    return s[0] if s else type(exc).__name__
+
+
+def read_marker(unit: Unit) -> dict | None:
+    """The unit's ``case.json`` when it says done for this key and the run's outputs are there."""
+    p = unit.out / CASE_FILE
+    try:
+        m = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    if m.get("status") != "done" or m.get("key") != unit.key:
+        return None
+    if not all((unit.out / f).is_file() for f in ("metrics.json", "report.html")):
+        return None
+    return m
+
+
+def _write_marker(unit: Unit, row: dict) -> None:
+    unit.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(unit.out / CASE_FILE, json.dumps({"status": row["status"], "key": unit.key, "row": row}, indent=2))
+
+
+def sweep_record(manifest: str, methods, sets, units: list[Unit]) -> str:
+    """``sweep.json``: what was asked (manifest, methods, overrides, version) and the plan."""
+    return json.dumps({
+        "manifest": str(Path(manifest).resolve()), "methods": list(parse_methods(methods or ()) or DEFAULT_METHODS),
+        "sets": list(sets or ()), "version": __version__,
+        "runs": [{"case": u.case.id, "method": u.method, "out": str(u.out), "key": u.key} for u in units]},
+        indent=2)
+
+
+def write_summaries(out_dir: Path, manifest: str, rows: list[dict], ran: int) -> dict:
+    """``summary.csv`` and ``summary.html`` of the sweep's rows (in plan order); returns the
+    per-method table."""
+    write_summary_csv(out_dir / "summary.csv", rows)
+    write_summary_html(out_dir / "summary.html", rows, title=f"consistentex sweep: {Path(manifest).name}",
+                       note=f"{ran} run now, {len(rows) - ran} finished before.")
+    return method_table(rows)
+
+
+def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, cases: list[Case] | None = None) -> dict | None:
+    """When every unit of the sweep is finished already (done, or failed for a config that does
+    not validate), write its summaries again and return what :func:`texture_sweep` would
+    (``{"rows", "table", "counts", "ran": 0}``); else None and nothing written. Call it under the
+    sweep folder's lock."""
+    out_dir = Path(out)
+    units = plan(cases if cases is not None else load_manifest(manifest), out_dir, methods, sets)
+    rows = []
+    for u in units:
+        marker = read_marker(u)
+        if marker is not None:
+            rows.append(marker["row"])
+        elif u.error is not None:
+            rows.append(case_row(u.case.id, u.method, "failed", error=u.error))
+        else:
+            return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
+    table = write_summaries(out_dir, manifest, rows, ran=0)
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "failed")}
+    return {"rows": rows, "table": table, "counts": counts, "ran": 0}
