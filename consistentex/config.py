@@ -27,6 +27,7 @@ from .align.config import AlignConfig, ColorConfig, RuntimeConfig, WarpConfig
 from .errors import ConfigError
 from .generate.config import GenerateConfig
 from .perturb import PerturbConfig
+from .presets import METHOD_DEFAULTS, method_default
 from .rig import RigConfig
 from .select.config import SelectConfig
 from .stitch.config import MvsConfig, StitchConfig
@@ -100,19 +101,23 @@ class RunConfig(BaseModel):
 
     @model_validator(mode="before")
     @classmethod
-    def _select_follows_method(cls, data: Any) -> Any:
-        # 'select' unset (or None): on for the paper's method, off for the baselines.
-        if isinstance(data, dict) and data.get("select") is None:
-            data = {**data, "select": data.get("method", "full") == "full"}
-        # 'bake.seam_leveling' unset: on for 'mvs', off for 'full' (see BakeConfig)
-        if isinstance(data, dict):
-            bake = data.get("bake") or {}
-            bake = bake.model_dump() if isinstance(bake, BaseModel) else dict(bake)
-            if bake.get("seam_leveling") is None:
-                bake = {**bake, "seam_leveling": data.get("method", "full") == "mvs"}
-            if bake.get("blend_sigma") is None:  # unset: on for 'full' (see BakeConfig)
-                bake = {**bake, "blend_sigma": 0.1 if data.get("method", "full") == "full" else 0.0}
-            data = {**data, "bake": bake}
+    def _defaults_follow_method(cls, data: Any) -> Any:
+        # Fields left unset (None) take their method's default (consistentex.presets.METHOD_DEFAULTS).
+        if not isinstance(data, dict):
+            return data
+        method = data.get("method", "full")
+        data = dict(data)
+        for field in METHOD_DEFAULTS:
+            section, _, leaf = field.rpartition(".")
+            if not section:
+                if data.get(leaf) is None:
+                    data[leaf] = method_default(field, method)
+                continue
+            sub = data.get(section) or {}
+            sub = sub.model_dump() if isinstance(sub, BaseModel) else dict(sub)
+            if sub.get(leaf) is None:
+                sub[leaf] = method_default(field, method)
+            data[section] = sub
         return data
 
     def stage_hash(self, *parts: str) -> str:

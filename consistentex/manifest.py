@@ -43,27 +43,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError
-
-#: The rows of the paper-style table: a baseline or the full method with an ablation, each the
-#: ``method`` of the run plus the config overrides that make the variant.
-VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "average": ("average", ()),
-    "best-view": ("best-view", ()),
-    "mvs": ("mvs", ()),
-    "full": ("full", ()),
-    "full-no-select": ("full", ("select=false",)),
-    "full-no-align": ("full", ("alternation.align=false",)),
-    "full-1-iter": ("full", ("alternation.iterations=1",)),
-}
-#: ``--method all``: every variant, in the table's order.
-PAPER_TABLE: tuple[str, ...] = tuple(VARIANTS)
+from .presets import PAPER_TABLE, SWITCHES, VARIANTS, iterations_override  # noqa: F401  (VARIANTS, PAPER_TABLE: public here too)
 
 COLUMNS = ("id", "mesh", "views", "synthetic", "texture", "seed", "method", "flags")
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 _TRUE = {"1", "true", "yes", "y", "on"}
 _FALSE = {"", "0", "false", "no", "n", "off"}
-_SWITCHES = {"--select": "select=true", "--no-select": "select=false", "--no-align": "alternation.align=false",
-             "--allow-missing-texture": "allow_missing_texture=true"}
+_SWITCHES = SWITCHES
 
 
 @dataclass(frozen=True)
@@ -141,7 +127,7 @@ def parse_flags(flags, where: str = "flags") -> tuple[str, ...]:
             n = tok.split("=", 1)[1]
             if not n.isdigit() or int(n) < 1:
                 raise InputError(f"{where}: {tok!r} needs a positive integer, e.g. --iterations=2")
-            out.append(f"alternation.iterations={int(n)}")
+            out.append(iterations_override(int(n)))
         elif tok.startswith("--up="):
             u = tok.split("=", 1)[1].strip().lower()
             u = u if u[:1] in "+-" else f"+{u}"

@@ -19,6 +19,8 @@ from typing import List, Optional
 import typer
 
 from consistentex.errors import ConsistentexError
+from consistentex.presets import DEMO_SETTINGS as DEMO_PRESET
+from consistentex.presets import SWITCHES, iterations_override
 
 CONTEXT = {"help_option_names": ["-h", "--help"]}
 app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings=CONTEXT, rich_markup_mode=None,
@@ -401,11 +403,11 @@ def texture(
                 _fail(f"--up {up}: glTF is Y-up by its specification (the file's axes are converted on load); --up is for other formats")
             sets.append(f"rig.up={u}")
         if no_align:
-            sets.append("alternation.align=false")
+            sets.append(SWITCHES["--no-align"])
         if iterations is not None:
-            sets.append(f"alternation.iterations={iterations}")
+            sets.append(iterations_override(iterations))
         if allow_missing_texture:
-            sets.append("allow_missing_texture=true")
+            sets.append(SWITCHES["--allow-missing-texture"])
         for ov in sets:
             if "=" not in ov:
                 _fail(f"override {ov!r} must look like key.sub=value")
@@ -595,13 +597,8 @@ def sweep(
         raise typer.Exit(code=1)
 
 
-#: What the demo changes from the defaults: 256 x 256 views keep the paper's method (the default
-#: method) within about 2 minutes on 2 cores.
-# Each view is aligned with its 4 largest overlaps (align.max_neighbours; the default 8): the
-# demo selects 21 of its 26 candidates, and on 2 cores without a kept Prefect server it took 138 s
-# with 8, 120 s with 6 and 106 s with 4, its PSNR within 0.02 dB. The warp samples every third
-# pixel (warp.stride=3; the default at 256 px is 2): 112 -> 97 s, 23.31 -> 23.30 dB back to back.
-DEMO_SETTINGS = ["rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3", "alternation.iterations=2"]
+#: What the demo changes from the defaults (consistentex.presets.DEMO_SETTINGS).
+DEMO_SETTINGS = list(DEMO_PRESET)
 
 
 @app.command()
