@@ -12,8 +12,6 @@ the run store.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Any, Literal
 
@@ -25,6 +23,7 @@ from . import __version__
 # numba, scipy or cv2, so the CLI answers bad input fast.
 from .align.config import AlignConfig, ColorConfig, RuntimeConfig, WarpConfig
 from .errors import ConfigError
+from .hashing import stable_hash
 from .generate.config import GenerateConfig
 from .perturb import PerturbConfig
 from .presets import METHOD_DEFAULTS, method_default
@@ -128,10 +127,10 @@ class RunConfig(BaseModel):
         d = self.model_dump(mode="json")
         sel = {p: d[p] for p in parts}
         sel["__version__"] = version
-        return hashlib.sha256(json.dumps(sel, sort_keys=True).encode()).hexdigest()[:16]
+        return stable_hash(sel)
 
     def hash(self) -> str:
-        return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
+        return stable_hash(self.model_dump(mode="json"))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

@@ -63,6 +63,11 @@ def _version(value: bool) -> None:
 def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                        help="Print the version and exit.")) -> None:
     """Consistent textures for 3D meshes from inconsistent views."""
+    if os.environ.get("PREFECT_HOME"):  # Prefect makes only its last folder (and warns) on import
+        try:
+            Path(os.environ["PREFECT_HOME"]).expanduser().mkdir(parents=True, exist_ok=True)
+        except OSError:
+            pass  # Prefect says what is wrong with it
 
 
 # --- Prefect's own files and environment ----------------------------------------------------
@@ -124,8 +129,11 @@ def _prefect_env() -> None:
     use_kept_server()
     own = not os.environ.get("PREFECT_HOME")
     home = prefect_home()
+    try:
+        home.mkdir(parents=True, exist_ok=True)  # Prefect itself would make only its last folder (and warn)
+    except OSError:
+        pass  # Prefect says what is wrong with it
     if own:
-        home.mkdir(parents=True, exist_ok=True)
         os.environ["PREFECT_HOME"] = str(home)
         if not os.environ.get("PREFECT_API_URL"):
             _hold_prefect_home(home, _prune_prefect_home)
@@ -504,9 +512,10 @@ def flows(
 
             ctx = RunContext.load(store)
             for stage in ("render", "views", "select"):
-                if not ctx.store.has(stage) or not ctx.store.attrs(stage).get("marker", {}).get("complete"):
+                state = ctx.store.stage_state(stage)
+                if state in ("absent", "unfinished"):
                     _fail(f"run store {store} has no complete {stage!r} stage: run `consistentex texture` to the end first")
-                if not ctx.store.intact(stage):
+                if state == "damaged":
                     _fail(f"run store {store}: the data of stage {stage!r} is missing or incomplete; "
                           f"rerun `consistentex texture` into {run_dir} to repair it")
             address = dask_address or _runtime(ctx.config).dask_address

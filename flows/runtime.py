@@ -198,6 +198,9 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool 
     """
     from .dask_runner import ConsistentexDaskTaskRunner
 
+    engine_log = os.environ.get(ENGINE_LOG_ENV)
+    if engine_log:  # importing distributed added a terminal handler to its logger: back to the file
+        route_engine_logs(engine_log)  # (the cluster keeps its handlers at warnings and up)
     env = worker_env()
     if address:
         return ConsistentexDaskTaskRunner(address=address, worker_env=env, warm=warm, store_path=store_path)

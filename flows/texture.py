@@ -20,12 +20,24 @@ from consistentex.tasks.alternate import (
     warp_task,
 )
 from consistentex.tasks.finish import bake_task, evaluate_task, report_task
-from consistentex.tasks.stages import cameras_task, label_task, render_task, select_task, views_task
+from consistentex.tasks.stages import cameras_task, imported_task, label_task, render_task, select_task, views_task
 
 from .align import needs_server, pair_task_runner, pairs_on_runner
 
-BEFORE = (cameras_task, render_task, views_task, select_task)
-AFTER = (bake_task, evaluate_task)
+
+class _StageBar:
+    """One call per stage, in order, on a progress bar (each stage times itself in the store)."""
+
+    def __init__(self, n: int, progress: bool):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=n, desc="texture", unit="stage", disable=not progress, leave=False)
+
+    def __call__(self, name: str, task, *args):
+        self.bar.set_postfix_str(name)
+        out = task(*args)
+        self.bar.update()
+        return out
 
 
 @flow(name="alternate", validate_parameters=False)
@@ -85,8 +97,6 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     """
     import json
 
-    from tqdm import tqdm
-
     t_start = time.perf_counter()
     cfg = RunConfig.model_validate(config or {})
     m = load_mesh(mesh, max_faces=cfg.max_faces, missing_texture="warn" if cfg.allow_missing_texture else "error")
@@ -98,18 +108,21 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     ctx.forget_finished()
     atomic_write(out_dir / "config.yaml", cfg.to_yaml())
     store = str(ctx.store.path)
-    fp = ""
-    stages = BEFORE + (("alternate",) if cfg.method == "full" else (label_task,)) + AFTER
-    bar = tqdm(stages, desc="texture", unit="stage", disable=not progress, leave=False)
-    for stage in bar:
-        bar.set_postfix_str(getattr(stage, "name", stage))
-        if stage == "alternate":
-            runner = pair_task_runner(ctx) if cfg.alternation.align else None
-            sub = alternate.with_options(task_runner=runner) if runner is not None else alternate
-            fp = sub(store, progress)
-        else:
-            fp = stage(store) if stage is cameras_task else stage(store, fp)
-    report_task(store, fp, {"total (flow)": round(time.perf_counter() - t_start, 3)})
+    stage = _StageBar(8 if views else 7, progress)
+    if views:
+        stage("import-views", imported_task, store)
+    fp = stage("cameras", cameras_task, store)
+    fp = stage("render", render_task, store, fp)
+    fp = stage("generate-views", views_task, store, fp)                 # Stage I
+    fp = stage("select-views", select_task, store, fp)                  # Stage II
+    if cfg.method == "full":                                            # Stages III and IV, alternated
+        runner = pair_task_runner(ctx) if cfg.alternation.align else None
+        fp = stage("alternate", alternate.with_options(task_runner=runner) if runner else alternate, store, progress)
+    else:
+        fp = stage("label-faces", label_task, store, fp)                # a baseline's labels
+    fp = stage("bake-export", bake_task, store, fp)
+    fp = stage("evaluate", evaluate_task, store, fp)
+    stage("report", report_task, store, fp, {"total (flow)": round(time.perf_counter() - t_start, 3)})
     ctx.record_finished()
     return json.loads((out_dir / "metrics.json").read_text())
 

@@ -29,7 +29,7 @@ from consistentex.align.pairs import PairFlow
 from .blocks import view_blocks
 from .context import RunContext, as_index
 from .flows_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
-from .runner import StageOutput, StageSpec, run_stage
+from .runner import StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
 COLOR, WARP, LABELS = COLOR_STAGE, "iter/{t}/warp", "iter/{t}/labels"
@@ -63,7 +63,7 @@ def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
 
 # --- Stage III a ------------------------------------------------------------------------------
 
-def _color(ctx: RunContext, t: int) -> StageOutput:
+def compute_color(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.color import adjust_colors
     from consistentex.align.pairs import overlapping_pairs
 
@@ -82,7 +82,6 @@ def _color(ctx: RunContext, t: int) -> StageOutput:
                        per_view=("images", "c0", "c1"))
 
 
-COLOR_SPEC = StageSpec(COLOR, ("color",), lambda t: ["render", "views", "select"], _color)
 
 
 # --- Stage III c ------------------------------------------------------------------------------
@@ -111,7 +110,7 @@ def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
     return flows, focus
 
 
-def _warp(ctx: RunContext, t: int) -> StageOutput:
+def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.warp import align_views
 
     sel, gb, cams = _selected(ctx)
@@ -138,13 +137,6 @@ def _warp(ctx: RunContext, t: int) -> StageOutput:
                         "controls": res.controls}, attrs, per_view=("images", "masks", "displacement"))
 
 
-# iter/0/flow and iter/<t>/flow both: which one the warp reads (flow_source) follows
-# alternation.reflow, and an iter/<t>/flow that appears or goes changes the fingerprint.
-# iter/<t-1>/warp: its controls start iteration t's warp (warp.warm_start).
-WARP_SPEC = StageSpec(WARP, ("warp",), lambda t: [COLOR, flow_stage(0), flow_stage(t), focus_stage(t)]
-                      + ([warp_stage(t - 1)] if t > 0 else []), _warp)
-
-
 # --- Stage IV ---------------------------------------------------------------------------------
 
 def stitch_images(ctx: RunContext, t: int, sel: np.ndarray) -> np.ndarray:
@@ -154,11 +146,11 @@ def stitch_images(ctx: RunContext, t: int, sel: np.ndarray) -> np.ndarray:
     return ctx.store.read("views", "images", sel)
 
 
-def _labels_upstream(t: int) -> list:
+def labels_upstream(t: int) -> list:
     return ["render", "views", "select", COLOR, warp_stage(t)] + ([labels_stage(t - 1)] if t > 0 else [])
 
 
-def _labels(ctx: RunContext, t: int) -> StageOutput:
+def compute_labels(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.stitch.labels import stitch_labels
 
     sel, gb, cams = _selected(ctx)
@@ -178,10 +170,9 @@ def _labels(ctx: RunContext, t: int) -> StageOutput:
     return StageOutput({"labels": labels}, attrs)
 
 
-LABELS_SPEC = StageSpec(LABELS, ("stitch",), _labels_upstream, _labels)
 
 
-def _focus(ctx: RunContext, t: int) -> StageOutput:
+def compute_focus(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.stitch.labels import focus_masks
 
     sel, gb, _ = _selected(ctx)
@@ -193,7 +184,6 @@ def _focus(ctx: RunContext, t: int) -> StageOutput:
                        {"focus_px": [int(a.sum() + b.sum()) for a, b in zip(fi, fj)]}, per_view=("focus_i", "focus_j"))
 
 
-FOCUS_SPEC = StageSpec("iter/{t1}/focus", ("stitch",), lambda t: [labels_stage(t), flow_stage(0)], _focus)
 
 
 # --- Prefect tasks ----------------------------------------------------------------------------
@@ -201,25 +191,25 @@ FOCUS_SPEC = StageSpec("iter/{t1}/focus", ("stitch",), lambda t: [labels_stage(t
 @task(name="color-adjust", task_run_name="color", **TASK_OPTS)
 def color_task(store_path: str) -> str:
     """Stage III a -> ``iter/0/color``."""
-    return run_stage(store_path, COLOR_SPEC, 0)
+    return run_stage(store_path, registry().COLOR, 0)
 
 
 @task(name="joint-warp", task_run_name="warp-{t}", **TASK_OPTS)
 def warp_task(store_path: str, t: int) -> str:
     """Stage III c -> ``iter/<t>/warp``."""
-    return run_stage(store_path, WARP_SPEC, t)
+    return run_stage(store_path, registry().WARP, t)
 
 
 @task(name="stitch-labels", task_run_name="labels-{t}", **TASK_OPTS)
 def stitch_task(store_path: str, t: int) -> str:
     """Stage IV -> ``iter/<t>/labels``."""
-    return run_stage(store_path, LABELS_SPEC, t)
+    return run_stage(store_path, registry().LABELS, t)
 
 
 @task(name="focus", task_run_name="focus-{t}", **TASK_OPTS)
 def focus_task(store_path: str, t: int) -> str:
     """The cuts of ``iter/<t>/labels`` dilated -> ``iter/<t+1>/focus``."""
-    return run_stage(store_path, FOCUS_SPEC, t)
+    return run_stage(store_path, registry().FOCUS, t)
 
 
 # --- after the loop ---------------------------------------------------------------------------
@@ -255,15 +245,10 @@ def bake_sources(ctx: RunContext):
     return views, displacement_warp({int(v): disp[k] for k, v in enumerate(sel)}), leveling_views
 
 
-@task(name="final-labels", task_run_name="final-labels-{t}", **TASK_OPTS)
-def final_labels_task(store_path: str, t: int) -> str:
-    """The labels of the last alternation ``t`` -> ``labels/`` (with where their images are)."""
-    ctx = RunContext.load(store_path)
+def compute_final_labels(ctx: RunContext, t: int) -> StageOutput:
+    """The labels of the last alternation ``t`` -> ``labels/``, with the per-iteration record
+    and where the images they label are."""
     s = ctx.store
-    src = labels_stage(t)
-    h = ctx.config.stage_hash("method", "alternation", "stitch")
-    if s.is_complete("labels", h, s.fingerprint(src)):
-        return s.fingerprint("labels")
     per_iter = []
     for k in range(t + 1):
         a = s.attrs(labels_stage(k))
@@ -277,5 +262,11 @@ def final_labels_task(store_path: str, t: int) -> str:
     attrs = {"method": "full", "iterations_run": t + 1, "alternation": per_iter,
              "images_from": warp_stage(t) if ctx.config.alternation.align else "views",
              "color_residual_before": c.get("residual_before"), "color_residual_after": c.get("residual_after")}
-    s.write_stage("labels", {"labels": s.read(src, "labels")}, h, s.fingerprint(src), attrs)
-    return s.fingerprint("labels")
+    return StageOutput({"labels": s.read(labels_stage(t), "labels")}, attrs)
+
+
+@task(name="final-labels", task_run_name="final-labels-{t}", **TASK_OPTS)
+def final_labels_task(store_path: str, t: int) -> str:
+    """The labels of the last alternation ``t`` -> ``labels/`` (with where their images are)."""
+    return run_stage(store_path, registry().FINAL_LABELS, t)
+

@@ -14,7 +14,7 @@ from consistentex.mesh import validate_mesh
 
 from .alternate import bake_sources
 from .context import RunContext, as_index
-from .runner import StageOutput, StageSpec, run_stage
+from .runner import StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
@@ -54,14 +54,12 @@ def _bake(ctx: RunContext, t: int) -> StageOutput:
                        attrs)
 
 
-BAKE_SPEC = StageSpec("bake", ("bake", "method"), lambda t: ["render", "views", "select", "labels"], _bake,
-                      outputs=lambda ctx: [ctx.out_dir / f for f in OUTPUT_FILES])
 
 
 @task(name="bake-export", **TASK_OPTS)
 def bake_task(store_path: str, upstream: str = "") -> str:
     """Bake the labelled views into a UV atlas, export GLB and OBJ -> ``bake/`` + files."""
-    return run_stage(store_path, BAKE_SPEC)
+    return run_stage(store_path, registry().BAKE)
 
 
 def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> dict:
@@ -160,26 +158,43 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     return StageOutput(arrays, {"metrics": json.loads(json.dumps(metrics, default=float))}, per_view=tuple(arrays))
 
 
-EVALUATE_SPEC = StageSpec("metrics", ("eval", "rig", "seed"), lambda t: ["bake", "labels"], _evaluate,
-                          outputs=lambda ctx: [ctx.out_dir / "metrics.json"])
 
 
 @task(name="evaluate", **TASK_OPTS)
 def evaluate_task(store_path: str, upstream: str = "") -> str:
     """Metrics -> ``metrics/`` and ``metrics.json`` (see :func:`_evaluate`)."""
-    return run_stage(store_path, EVALUATE_SPEC)
+    return run_stage(store_path, registry().METRICS)
+
+
+#: The flow's own timings (``{name: seconds}``, e.g. its total) for the report: attributes of
+#: this group (apart from the stages' ``timings``), written by :func:`record_flow_timings`.
+FLOW_TIMINGS = "flow_timings"
+
+
+def record_flow_timings(store_path: str, timings: dict) -> None:
+    """Keep the flow's own timings (not a stage's) for the report."""
+    g = RunContext.load(store_path).store.root.require_group(FLOW_TIMINGS)
+    g.attrs.update({k: round(float(v), 3) for k, v in timings.items()})
 
 
 @task(name="report", **TASK_OPTS)
-def report_task(store_path: str, upstream: str, extra_timings: dict | None = None) -> str:
+def report_task(store_path: str, upstream: str = "", extra_timings: dict | None = None) -> str:
+    """``report.html`` (:func:`compute_report`); ``extra_timings`` (the flow's total) are
+    recorded for it first. Returns its fingerprint."""
+    if extra_timings:
+        record_flow_timings(store_path, extra_timings)
+    return run_stage(store_path, registry().REPORT)
+
+
+def compute_report(ctx: RunContext, t: int) -> StageOutput:
     """``report.html``: candidates, labels on renders, result vs ground truth, metrics, timings."""
     from consistentex.report import write_report
 
-    ctx = RunContext.load(store_path)
     s = ctx.store
     metrics = dict(s.attrs("metrics").get("metrics", {}))
     timings = {k: {"seconds": v} for k, v in metrics.get("timings_s", {}).items()}
-    for k, v in (extra_timings or {}).items():
+    flow_timings = s.attrs(FLOW_TIMINGS) if s.has(FLOW_TIMINGS) else {}
+    for k, v in flow_timings.items():
         timings[k] = {"seconds": v}
     views_attrs = s.attrs("views")
     corrupted = views_attrs.get("perturbation", {}).get("content", {}).get("views")
@@ -211,7 +226,7 @@ def report_task(store_path: str, upstream: str, extra_timings: dict | None = Non
                  selected=as_index(s.read("select", "indices")).tolist() if ctx.config.select else None,
                  label_views=label_views, evaluation=evaluation, metrics=table, timings=timings,
                  inputs_vs_result=_inputs_vs_result(ctx), **_alignment_pictures(ctx))
-    return str(ctx.out_dir / "report.html")
+    return StageOutput({}, {"path": str(ctx.out_dir / "report.html")})
 
 
 def _inputs_vs_result(ctx: RunContext, n: int = 4):
@@ -282,3 +297,4 @@ def _strict(obj):
 
 def _write_json(path: Path, obj: dict) -> None:
     atomic_write(path, json.dumps(_strict(obj), indent=2, default=float, allow_nan=False))
+

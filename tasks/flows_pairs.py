@@ -1,6 +1,6 @@
 """Stage III b, the pairwise flows f_ij / f_ji: the run's one fan-out stage (each pair an item).
 
-``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is the stage spec :data:`FLOW`
+``iter/<t>/flow/`` (layout in :mod:`consistentex.tasks.store`) is the stage spec :data:`consistentex.tasks.registry().FLOWS`
 with a pairs :class:`~consistentex.tasks.runner.FanOut`: the runner plans the pairs and creates
 every array (one pair per chunk, so pair tasks in different processes write disjoint chunks),
 the pair tasks fill one slot per pair and set its ``done`` flag, and the marker comes last
@@ -10,7 +10,7 @@ the pair tasks fill one slot per pair and set its ``done`` flag, and the marker 
 The Prefect tasks here wrap those three steps: ``prepare_pairs_task`` (in the parent process),
 ``pair_flows_task`` for a batch of ``runtime.pairs_per_task`` pairs (a Prefect task on a Dask
 worker costs about 0.4 s of orchestration; submitted largest overlap first) and
-``finish_pairs_task``; ``run_stage(store, FLOW, t)`` runs all three in one process.
+``finish_pairs_task``; ``run_stage(store, registry().FLOWS, t)`` runs all three in one process.
 
 Focus masks (later alternations, written by Stage IV of alternation t-1): when the store holds
 ``iter/<t>/focus/`` with ``pairs (P', 2)``, ``focus_i (P', H, W) bool`` and ``focus_j``, the
@@ -28,7 +28,7 @@ from consistentex.fileio import atomic_write, png_bytes
 from consistentex.render import subset_gbuffers
 
 from .context import RunContext, as_index
-from .runner import FanOut, FanPlan, StageSpec, fan_finish, fan_items, fan_prepare, is_done
+from .runner import FanPlan, fan_finish, fan_items, fan_prepare, is_done, registry
 from .stages import TASK_OPTS, load_gbuffers
 
 #: the per-pair arrays the flows fill (the runner adds ``seconds``, ``task_span`` and ``done``)
@@ -74,7 +74,7 @@ def source_images(ctx: RunContext, views) -> np.ndarray:
     return s.read("views", "images", idx)
 
 
-def _plan(ctx: RunContext, t: int) -> FanPlan:
+def plan_flows(ctx: RunContext, t: int) -> FanPlan:
     """The overlapping pairs of the selected views (each view with its ``align.max_neighbours``
     largest overlaps), largest estimated overlap first."""
     s = ctx.store
@@ -109,7 +109,7 @@ def _focus_masks(ctx: RunContext, t: int) -> dict:
     return {(int(i), int(j)): k for k, (i, j) in enumerate(fp.tolist())}
 
 
-def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
+def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
     """The flows of ``pairs``, one pair at a time; the views' G-buffers, cameras and images are
     read once for the batch."""
     s = ctx.store
@@ -134,18 +134,9 @@ def _compute(ctx: RunContext, t: int, slots: list, pairs: list):
                f"({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px")
 
 
-#: Stage III b as a fan-out stage spec: one item per overlapping pair of selected views.
-FLOW = StageSpec(
-    name="iter/{t}/flow",
-    sections=("align",),
-    upstream=lambda t: ["render", "views", "select", COLOR_STAGE, focus_stage(t)],
-    fanout=FanOut(key="pairs", plan=_plan, compute=_compute),
-)
-
-
 def flow_stage_complete(ctx: RunContext, t: int) -> bool:
     """Whether ``iter/<t>/flow`` is complete for the run's current config and inputs."""
-    return is_done(ctx, FLOW, t)
+    return is_done(ctx, registry().FLOWS, t)
 
 
 def _pairs(ctx: RunContext, t: int) -> list[list[int]]:
@@ -160,19 +151,19 @@ def _overlap_px(ctx: RunContext, t: int) -> np.ndarray:
 @task(name="prepare-pairs", **TASK_OPTS)
 def prepare_pairs_task(store_path: str, t: int = 0) -> dict:
     """List the overlapping pairs of the selected views and create ``iter/<t>/flow/``
-    (:func:`~consistentex.tasks.runner.fan_prepare` of :data:`FLOW`).
+    (:func:`~consistentex.tasks.runner.fan_prepare` of :data:`consistentex.tasks.registry().FLOWS`).
 
     Returns a small dict: ``{"stage", "complete", "pairs": [[i, j], ...], "todo": [[i, j], ...]}``
     (``todo``: the pairs not yet computed, largest estimated overlap first; empty when the stage
     is complete).
     """
-    return fan_prepare(store_path, FLOW, t)
+    return fan_prepare(store_path, registry().FLOWS, t)
 
 
 @task(name="pair-flow", task_run_name="pair-{i}-{j}", tags=["consistentex-pairs"], **TASK_OPTS)
 def pair_flow_task(store_path: str, t: int, i: int, j: int) -> str:
     """f_ij / f_ji of views ``i < j`` -> their slot of ``iter/<t>/flow/``. Returns a short line."""
-    return fan_items(store_path, FLOW, t, [[i, j]])[0]
+    return fan_items(store_path, registry().FLOWS, t, [[i, j]])[0]
 
 
 @task(name="pair-flows", task_run_name="pair-batch-from-{pairs[0][0]}-{pairs[0][1]}", tags=["consistentex-pairs"],
@@ -181,7 +172,7 @@ def pair_flows_task(store_path: str, t: int, pairs: list) -> list[str]:
     """:func:`pair_flow_task` for a batch of pairs in one task (``runtime.pairs_per_task``): the
     store opened and the views' inputs read once; each pair written, and marked done, as soon as
     it is computed. Returns one line per pair."""
-    return fan_items(store_path, FLOW, t, pairs)
+    return fan_items(store_path, registry().FLOWS, t, pairs)
 
 
 def batches(todo: list, size: int) -> list[list]:
@@ -194,7 +185,7 @@ def batches(todo: list, size: int) -> list[list]:
 @task(name="finish-pairs", **TASK_OPTS)
 def finish_pairs_task(store_path: str, t: int = 0, results: list[str] | None = None) -> str:
     """Check every pair of ``iter/<t>/flow/`` is done, then write the completion marker."""
-    return fan_finish(store_path, FLOW, t)
+    return fan_finish(store_path, registry().FLOWS, t)
 
 
 @task(name="flows-picture", **TASK_OPTS)
@@ -229,3 +220,4 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     # mean |view i - view j| in O_ij, uint8 levels: through the geometry, then also the flow
     s.root[stage].attrs["picture_error_before_after"] = errors
     return str(path)
+

@@ -123,6 +123,14 @@ class StageSpec:
         return self.name.format(t=int(t), t1=int(t) + 1)
 
 
+def registry():
+    """The ordered stage registry, :mod:`consistentex.tasks.specs` (imported on first use: it
+    imports the stage modules' compute functions, which name their specs through this)."""
+    from . import specs
+
+    return specs
+
+
 def stage_key(ctx: RunContext, spec: StageSpec, t: int) -> tuple[str, str]:
     """``(config hash, inputs fingerprint)`` of ``spec`` at alternation ``t`` for this run."""
     s = ctx.store

@@ -21,7 +21,7 @@ from consistentex.render import GBuffers, render_gbuffers
 from consistentex.rig import default_rig
 
 from .context import RunContext, as_index
-from .runner import StageOutput, StageSpec, run_stage, stage_key
+from .runner import StageOutput, registry, run_stage
 
 log = logging.getLogger("consistentex")
 
@@ -40,39 +40,43 @@ def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:
 
 # --- the stages before the loop, as stage specs (run by tasks.runner.run_stage) -------------
 
-def _sources(ctx: RunContext) -> str:
+def input_sources(ctx: RunContext) -> str:
     """What a stage reading the run's input files depends on besides its config: their paths."""
     return f"|{ctx.texture}|{ctx.views_path}"
 
 
-def _cameras_salt(ctx: RunContext) -> str:
+def cameras_salt(ctx: RunContext) -> str:
     gen = ctx.config.generate
     many = gen.prompt and not ctx.views_path and gen.candidates_per_pose > 1
-    return _sources(ctx) + (f"|x{gen.candidates_per_pose}" if many else "")
+    return input_sources(ctx) + (f"|x{gen.candidates_per_pose}" if many else "")
 
 
-def _cameras(ctx: RunContext, t: int) -> StageOutput:
+def compute_imported(ctx: RunContext, t: int) -> StageOutput:
+    """Views made elsewhere (``--views``): their images, masks (when any) and cameras."""
+    from consistentex.cameras import stack_cameras
+    from consistentex.views_io import load_transforms
+
+    imported = load_transforms(ctx.views_path, ctx.mesh)
+    arrays = {"images": imported.images, **({"masks": imported.masks} if imported.masks is not None else {})}
+    per_view = tuple(arrays)
+    arrays.update({f"camera_{k}": v for k, v in stack_cameras(imported.cameras).items()})
+    return StageOutput(arrays, {"names": list(imported.names)}, per_view=per_view)
+
+
+def compute_cameras(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.cameras import stack_cameras
 
-    if ctx.views_path:
-        from consistentex.views_io import load_transforms
+    if ctx.views_path:  # the imported views' cameras (the ``imported`` stage read them)
+        return StageOutput({k: ctx.store.read("imported", f"camera_{k}") for k in ("K", "R", "t", "size")})
+    cams = default_rig(ctx.config.rig)
+    if ctx.config.generate.prompt:  # Stage I by diffusion: the rig once per candidate set
+        from consistentex.generate.stage import repeat_cameras
 
-        imported = load_transforms(ctx.views_path, ctx.mesh)
-        cams = imported.cameras
-        h, _ = stage_key(ctx, CAMERAS_SPEC, t)
-        ctx.store.write_stage("imported", {"images": imported.images,
-                                           **({"masks": imported.masks} if imported.masks is not None else {})}, h,
-                              per_view=True)
-    else:
-        cams = default_rig(ctx.config.rig)
-        if ctx.config.generate.prompt:  # Stage I by diffusion: the rig once per candidate set
-            from consistentex.generate.stage import repeat_cameras
-
-            cams = repeat_cameras(cams, ctx.config.generate.candidates_per_pose)
+        cams = repeat_cameras(cams, ctx.config.generate.candidates_per_pose)
     return StageOutput(stack_cameras(cams))
 
 
-def _render(ctx: RunContext, t: int) -> StageOutput:
+def compute_render(ctx: RunContext, t: int) -> StageOutput:
     gb = render_gbuffers(ctx.mesh, ctx.cameras(), albedo=None)
     return StageOutput({k: getattr(gb, k) for k in RENDER_KEYS}, per_view=RENDER_KEYS)
 
@@ -86,7 +90,7 @@ def run_perturbation(cfg, overrides: dict | None = None):
     return p.model_copy(update={"seed": p.seed + cfg.seed})
 
 
-def _views(ctx: RunContext, t: int) -> StageOutput:
+def compute_views(ctx: RunContext, t: int) -> StageOutput:
     cfg = ctx.config
     gb = load_gbuffers(ctx)
     attrs = {}
@@ -115,15 +119,15 @@ def _views(ctx: RunContext, t: int) -> StageOutput:
     # The candidates in nerfstudio's format, to edit in other tools and bring back with --views.
     from consistentex.views_io import save_transforms
 
-    save_transforms(_transforms_path(ctx), ctx.mesh, ctx.cameras(), arrays["images"], arrays["masks"])
+    save_transforms(transforms_path(ctx), ctx.mesh, ctx.cameras(), arrays["images"], arrays["masks"])
     return StageOutput(arrays, attrs, per_view=tuple(arrays))
 
 
-def _transforms_path(ctx: RunContext) -> Path:
+def transforms_path(ctx: RunContext) -> Path:
     return ctx.out_dir / "candidates" / "transforms.json"
 
 
-def _select(ctx: RunContext, t: int) -> StageOutput:
+def compute_select(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.select.stage import select_candidates
 
     n = len(ctx.cameras())
@@ -138,7 +142,7 @@ def _select(ctx: RunContext, t: int) -> StageOutput:
                         "outliers": np.flatnonzero(st.outliers).tolist()})
 
 
-def _labels(ctx: RunContext, t: int) -> StageOutput:
+def compute_baseline_labels(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.stitch.methods import label_faces
 
     sel = as_index(ctx.store.read("select", "indices"))
@@ -147,48 +151,47 @@ def _labels(ctx: RunContext, t: int) -> StageOutput:
     return StageOutput({"labels": np.where(res.labels >= 0, sel[np.clip(res.labels, 0, None)], -1)}, res.attrs)
 
 
-def _labels_sections(cfg) -> tuple:
+def baseline_labels_sections(cfg) -> tuple:
     # 'average' labels by visibility alone: its labels do not depend on the mvs section
     return ("method",) + (("mvs",) if cfg.method != "average" else ())
-
-
-CAMERAS_SPEC = StageSpec("cameras", ("rig",), lambda t: [], _cameras, salt=_cameras_salt)
-RENDER_SPEC = StageSpec("render", ("rig",), lambda t: ["cameras"], _render)
-VIEWS_SPEC = StageSpec("views", ("perturb", "seed", "generate"), lambda t: ["cameras", "render"], _views,
-                       salt=_sources, outputs=lambda ctx: [_transforms_path(ctx)])
-SELECT_SPEC = StageSpec("select", ("selection", "select"), lambda t: ["render", "views"], _select)
-BASELINE_LABELS_SPEC = StageSpec("labels", _labels_sections, lambda t: ["render", "views", "select"], _labels)
 
 
 # The tasks keep an ``upstream`` argument (the previous stage's fingerprint, which orders them in
 # a flow); what a stage depends on is its spec's upstream groups.
 
+@task(name="import-views", **TASK_OPTS)
+def imported_task(store_path: str) -> str:
+    """Views made elsewhere (``--views``): images, masks and cameras -> ``imported/``."""
+    return run_stage(store_path, registry().IMPORTED)
+
+
 @task(name="cameras", **TASK_OPTS)
 def cameras_task(store_path: str) -> str:
     """Candidate cameras: the default rig (synthetic runs) or the imported views' cameras."""
-    return run_stage(store_path, CAMERAS_SPEC)
+    return run_stage(store_path, registry().CAMERAS)
 
 
 @task(name="render", **TASK_OPTS)
 def render_task(store_path: str, upstream: str = "") -> str:
     """G-buffers of every candidate camera -> ``render/``."""
-    return run_stage(store_path, RENDER_SPEC)
+    return run_stage(store_path, registry().RENDER)
 
 
 @task(name="generate-views", **TASK_OPTS)
 def views_task(store_path: str, upstream: str = "") -> str:
     """Stage I: the candidate RGB views -> ``views/`` (imported, generated from the prompt by
     diffusion, or synthetic with ground truth), and ``candidates/transforms.json``."""
-    return run_stage(store_path, VIEWS_SPEC)
+    return run_stage(store_path, registry().VIEWS)
 
 
 @task(name="select-views", **TASK_OPTS)
 def select_task(store_path: str, upstream: str = "") -> str:
     """Stage II: sequential-SDP view selection -> ``select/`` (all views when selection is off)."""
-    return run_stage(store_path, SELECT_SPEC)
+    return run_stage(store_path, registry().SELECT)
 
 
 @task(name="label-faces", **TASK_OPTS)
 def label_task(store_path: str, upstream: str = "") -> str:
     """Per-face view labels of a baseline method -> ``labels/`` (labels index the candidates)."""
-    return run_stage(store_path, BASELINE_LABELS_SPEC)
+    return run_stage(store_path, registry().BASELINE_LABELS)
+

@@ -65,8 +65,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
-import json
 import os
 import shutil
 import time
@@ -78,6 +76,7 @@ import numpy as np
 import zarr
 
 from consistentex.errors import StoreError
+from consistentex.hashing import stable_hash
 
 FORMAT_VERSION = 1
 LOCK_FILE = ".consistentex.lock"
@@ -147,10 +146,9 @@ def run_lock(folder: str | Path, wait: bool = False, on_wait: Callable[[str], No
 
 
 def config_hash(obj: Any) -> str:
-    """Stable 16-hex-digit hash of a JSON-able object (a resolved config, say)."""
-    if hasattr(obj, "model_dump"):
-        obj = obj.model_dump(mode="json")
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """Stable 16-hex-digit hash of a JSON-able object (a resolved config, say):
+    :func:`consistentex.hashing.stable_hash`, the project's one record hash."""
+    return stable_hash(obj)
 
 
 class RunStore:
@@ -212,6 +210,16 @@ class RunStore:
         if not (bool(m) and m.get("complete") is True and m.get("config_hash") == stage_hash and m.get("inputs") == inputs):
             return False
         return self.intact(stage)
+
+    def stage_state(self, stage: str) -> str:
+        """``"absent"`` (no such group), ``"unfinished"`` (no completion marker: never finished,
+        or being redone), ``"damaged"`` (marked complete but some data is missing: :meth:`intact`
+        is False) or ``"complete"``."""
+        if stage not in self.root:
+            return "absent"
+        if (self.attrs(stage).get("marker") or {}).get("complete") is not True:
+            return "unfinished"
+        return "complete" if self.intact(stage) else "damaged"
 
     def complete_groups(self) -> list[str]:
         """Every group of the store (nested ones as ``iter/0/color``) with a completion marker."""

@@ -413,3 +413,21 @@ def test_sweep_refuses_an_unknown_fanout_in_one_line(tmp_path):
     code, err = _run(["sweep", str(tmp_path / "cases.csv"), "--out", str(tmp_path / "out"), "--fanout", "threads"])
     assert code == 2 and "--fanout 'threads' is not one of cases, pairs" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_mesh_with_non_finite_vertices_is_refused_before_the_mesh_libraries_load(tmp_path):
+    """The first-contact check of a broken OBJ answers without importing trimesh, scipy or the
+    config models (what made it take seconds on a loaded machine)."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "nan.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 nan 0\nv 1 1 -inf  # two\nf 1 2 3\nf 2 3 4\n")
+    code = ("import sys\nfrom consistentex.flows.cli import main\n"
+            f"sys.argv = ['consistentex', 'texture', {str(bad)!r}, '--synthetic', '--out', {str(tmp_path / 'o')!r}]\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
+            "print(code, sorted(m for m in ('trimesh', 'scipy', 'consistentex.config') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.split("\n")[0] == "2 []", (r.stdout, r.stderr)
+    assert r.stderr.strip() == f"consistentex: error: {bad}: 2 vertices are not finite (first at index 2)"
+    assert not (tmp_path / "o").exists()

@@ -71,3 +71,73 @@ def test_loopback_server_starts_from_a_migrated_template(tmp_path, monkeypatch):
         assert "PREFECT_API_URL" not in os.environ and "PREFECT_API_SSL_CERT_FILE" not in os.environ
         assert not os.path.exists(ca)  # the temporary home is gone
     assert seconds[1] < seconds[0]  # measured 14 s -> 6 s
+
+
+def _descendants_alive(pids) -> list[int]:
+    return [p for p in pids if os.path.exists(f"/proc/{p}") and
+            open(f"/proc/{p}/stat").read().split(")")[-1].split()[0] != "Z"]
+
+
+@pytest.mark.parametrize("how", ["kill", "term"])
+def test_watchdog_ends_its_command_when_the_parent_dies(tmp_path, how):
+    """A parent that starts a command under the watchdog and is then SIGKILLed (or whose
+    watchdog is SIGTERMed): the command is ended within seconds."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pidfile = tmp_path / "pids"
+    parent_code = (
+        "import os, subprocess, sys, time\n"
+        f"w = subprocess.Popen([sys.executable, {str(runtime.WATCHDOG)!r}, str(os.getpid()), '--', sys.executable, "
+        "'-c', 'import time; time.sleep(120)'], start_new_session=True)\n"
+        "time.sleep(1.0)\n"
+        "kids = open(f'/proc/{w.pid}/task/{w.pid}/children').read().split()\n"
+        f"open({str(pidfile)!r}, 'w').write(' '.join([str(w.pid)] + kids))\n"
+        "time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", parent_code])
+    t0 = time.perf_counter()
+    while not (pidfile.exists() and len(pidfile.read_text().split()) == 2):
+        assert time.perf_counter() - t0 < 30, "the watchdog did not start its command"
+        time.sleep(0.1)
+    watchdog, command = (int(p) for p in pidfile.read_text().split())
+    assert _descendants_alive([watchdog, command]) == [watchdog, command]
+    if how == "kill":
+        parent.kill()
+    else:
+        os.kill(watchdog, signal.SIGTERM)
+    t0 = time.perf_counter()
+    while _descendants_alive([watchdog, command]):
+        assert time.perf_counter() - t0 < 10, f"still running: {_descendants_alive([watchdog, command])}"
+        time.sleep(0.1)
+    parent.kill()
+    parent.wait()
+
+
+def test_engine_lines_go_to_the_file_and_not_the_terminal(tmp_path, capfd):
+    import logging
+
+    lg = logging.getLogger("distributed.test_routing")
+    own = logging.getLogger("consistentex.test_routing")
+    console = logging.StreamHandler()
+    logging.getLogger("distributed").addHandler(console)
+    saved = {n: (logging.getLogger(n).propagate, logging.getLogger(n).level, list(logging.getLogger(n).handlers))
+             for n in runtime.ENGINE_LOGGERS}
+    try:
+        h = runtime.route_engine_logs(tmp_path / "engine.log")
+        lg.info("scheduler at tcp://x")
+        logging.getLogger("httpx").info("HTTP Request: GET /health")  # per-request noise: not even in the file
+        own.warning("a warning of ours")
+        h.flush()
+        err = capfd.readouterr().err
+        text = (tmp_path / "engine.log").read_text()
+        assert "scheduler at tcp://x" in text and "distributed.test_routing" in text and "HTTP Request" not in text
+        assert "scheduler at" not in err and "a warning of ours" not in text  # ours are not engine lines
+        assert own.propagate and console not in logging.getLogger("distributed").handlers
+        assert os.environ[runtime.ENGINE_LOG_ENV] == str(tmp_path / "engine.log")
+    finally:
+        os.environ.pop(runtime.ENGINE_LOG_ENV, None)
+        for n, (prop, level, handlers) in saved.items():
+            g = logging.getLogger(n)
+            g.propagate, g.level, g.handlers = prop, level, handlers

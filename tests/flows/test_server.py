@@ -86,10 +86,83 @@ def test_start_status_pickup_stop(private_cache, monkeypatch):
         # into os.environ at teardown, pointing every later test's subprocesses at a dead server
         os.environ.pop("PREFECT_API_URL")
         os.environ.pop("PREFECT_API_SSL_CERT_FILE")
+        assert server.server_users() == []  # this process is the user: not counted against itself
+        server.release_user()
     finally:
         r = CliRunner().invoke(app, ["server", "stop"])
     assert r.exit_code == 0 and f"stopped the Prefect server at {st.url} (pid {st.pid})" in r.output
     assert not server.healthy(st.url) and not server._alive(st.pid) and server.read_state() is None
+
+
+def _fake_server_state(cache, pid: int) -> None:
+    """A state file whose "server" is the live process ``pid`` (not a Prefect server: never
+    signalled, so the tests can use any process)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    state = server.ServerState(url="http://127.0.0.1:9/api", pid=pid, port=9, home=str(cache), log="x.log",
+                               ca_file=None, prefect_version="0", started=0.0)
+    (cache / "server.json").write_text(json.dumps(state.__dict__))
+
+
+def _user(cache, seconds: float) -> subprocess.Popen:
+    """Another process that registers as a user of the kept server and exits after ``seconds``."""
+    code = (f"import time; from consistentex.flows import server; server._register_user(); print('in', flush=True); "
+            f"time.sleep({seconds})")
+    p = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "XDG_CACHE_HOME": str(cache.parent)},
+                         stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "in"
+    return p
+
+
+def test_stop_is_refused_while_runs_use_the_server_unless_forced(private_cache):
+    keeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        _fake_server_state(private_cache, keeper.pid)
+        user = _user(private_cache, 60)
+        try:
+            with pytest.raises(server.ServerInUse) as e:
+                server.stop_server()
+            msg = str(e.value)
+            assert f"pid {user.pid} " in msg and "in use by 1 run" in msg and "--wait" in msg and "--force" in msg
+            assert "\n" not in msg and server.read_state() is not None  # nothing stopped, state kept
+            r = CliRunner().invoke(app, ["server", "stop"])
+            assert r.exit_code == 2 and "in use by 1 run" in r.output
+            assert server.stop_server(force=True) is None  # not a Prefect server: state removed, nothing signalled
+            assert server.read_state() is None and keeper.poll() is None
+        finally:
+            user.kill()
+            user.wait()
+        # the user is gone: its file is stale and no longer counts
+        _fake_server_state(private_cache, keeper.pid)
+        assert server.server_users() == []
+    finally:
+        keeper.kill()
+
+
+def test_stop_wait_stops_once_the_runs_have_ended(private_cache):
+    import time
+
+    keeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        _fake_server_state(private_cache, keeper.pid)
+        user = _user(private_cache, 1.5)
+        said = []
+        t0 = time.perf_counter()
+        server.stop_server(wait=True, on_wait=said.append, poll=0.1)
+        waited = time.perf_counter() - t0
+        assert user.wait(5) == 0 and waited > 0.5  # it waited for the user to end
+        assert len(said) == 1 and "waiting for them to end" in said[0] and server.read_state() is None
+    finally:
+        keeper.kill()
+
+
+def test_watch_calls_back_once_when_the_server_stops_answering():
+    import threading
+
+    lost = []
+    done = threading.Event()
+    w = server.ServerWatch("http://127.0.0.1:9/api", lambda url: (lost.append(url), done.set()), every=0.05, misses=3)
+    w.start()
+    assert done.wait(10) and lost == ["http://127.0.0.1:9/api"]
 
 
 def test_no_server_url_left_behind():

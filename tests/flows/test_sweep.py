@@ -241,6 +241,12 @@ def test_sigkill_rerun_gives_the_same_summary_and_writes_nothing_outside(cases, 
     assert {p: p.stat().st_mtime_ns for p in finished} == finished  # not redone
     # (the first sweep's rows as returned: a later test reruns its folder with another config)
     assert _det(read_summary_csv(out / "summary.csv")) == _det(swept[1]["rows"])
+    # once more, nothing to do: answered from the case markers before Prefect or a cluster starts
+    # (the API it is given is dead: anything that used it would fail)
+    again = _cli(args, {**env, "PREFECT_API_URL": "http://127.0.0.1:9/api"}, cwd=sandbox / "cwd")
+    log = again.communicate(timeout=120)[0]
+    assert again.returncode == 0 and "is up to date" in log and "3 done, 0 failed (0 run now)" in log, log[-3000:]
+    assert _det(read_summary_csv(out / "summary.csv")) == _det(swept[1]["rows"])
     # nothing outside DIR, Prefect's home and the temporary folder (Dask scratch, server home)
     assert _tree(cases.parent) == before
     assert not _tree(sandbox / "cwd") and not _tree(sandbox / "home")
