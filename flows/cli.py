@@ -223,6 +223,8 @@ def engine_session(folder: str | Path):
     command's own, stopped with it (also when the command is killed: its watchdog)."""
     from consistentex.flows import server as kept
 
+    # Prefect reads its settings when imported: nothing of it may be imported before this point
+    # (the flows below are imported inside the session), or the kept server's URL comes too late.
     _prefect_env()
     kept_url = os.environ.get("PREFECT_API_URL") if kept._USER_FD else None
     import prefect.flow_engine
@@ -253,10 +255,10 @@ def engine_session(folder: str | Path):
 
 def run_texture(mesh: str, out: str, views: str | None, texture: str | None, config, progress: bool = True) -> dict:
     """The texture flow in this process (after the checks; inside the run folder's lock)."""
-    from consistentex.flows.texture import run_texture_mesh
-
     try:
         with engine_session(out):
+            from consistentex.flows.texture import run_texture_mesh  # Prefect: after its environment is set
+
             return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
                                     progress=progress)
     except RuntimeError as exc:
@@ -521,14 +523,15 @@ def flows(
             address = dask_address or _runtime(ctx.config).dask_address
             if address:
                 _check_scheduler(address)
-            from consistentex.flows.align import run_pairwise_flows
-            from consistentex.tasks.flows_pairs import flow_stage
-
             try:
                 with _stoppable(run_dir), engine_session(run_dir):
+                    from consistentex.flows.align import run_pairwise_flows  # Prefect: after its environment
+
                     run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
             except OSError as exc:  # the cluster went away, or a store / output write failed
                 _fail(f"flows of {store} failed: {exc}")
+            from consistentex.tasks.flows_pairs import flow_stage
+
             st = flow_stage(iteration)
             secs = ctx.store.read(st, "seconds")
     except ConsistentexError as exc:
@@ -587,11 +590,11 @@ def sweep(
         if result is not None:
             _say(f"{out} is up to date (every case of {manifest} finished with this config): nothing to do")
         else:
-            from consistentex.flows.sweep import run_sweep
-
             if not os.environ.get(RESUMED_ENV):
                 _say(f"{len(cases)} cases from {manifest} into {out}")
             with _stoppable(out), engine_session(out):
+                from consistentex.flows.sweep import run_sweep  # Prefect: after its environment is set
+
                 result = run_sweep(manifest, out, methods or None, list(overrides), workers, dask_address,
                                    progress=not quiet, fanout=fanout)
     except ConsistentexError as exc:

@@ -1,7 +1,7 @@
 """The Dask side of the runtime wiring: the task runner that registers :class:`WorkerSetup` on its
 cluster's workers. Its own module so that importing :mod:`consistentex.flows.runtime` (every CLI
 run) does not import distributed and prefect_dask; :func:`consistentex.flows.runtime.dask_task_runner`
-imports it when a run starts Dask."""
+imports it when a run starts Dask; it imports only :mod:`consistentex.flows.worker_setup`."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import os
 from distributed.diagnostics.plugin import WorkerPlugin
 from prefect_dask import DaskTaskRunner
 
-from .runtime import ENGINE_LOG_ENV, _warm_in_background, drain_prefect_services, limit_threads, route_engine_logs
+from .worker_setup import ENGINE_LOG_ENV, _warm_in_background, drain_prefect_services, limit_threads, route_engine_logs
 
 
 class WorkerSetup(WorkerPlugin):

@@ -31,21 +31,21 @@ from pathlib import Path
 from typing import Iterator
 
 
+from .worker_setup import (  # noqa: F401  (public here too, as before)
+    ENGINE_LOG_ENV,
+    ENGINE_LOGGERS,
+    QUIET_ENGINE_LOGGERS,
+    THREAD_ENV,
+    drain_prefect_services,
+    limit_threads,
+    route_engine_logs,
+    warm_worker,
+)
+
 log = logging.getLogger("consistentex")
 
 #: The script that ends a temporary server when its run dies (:mod:`consistentex.flows.watchdog`).
 WATCHDOG = Path(__file__).with_name("watchdog.py")
-
-#: One thread per worker process for every threaded library the tasks use.
-THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "VECLIB_MAXIMUM_THREADS": "1",
-    "NUMEXPR_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
-
 
 def current_api_url() -> str | None:
     """The Prefect API this process talks to (``PREFECT_API_URL`` or a temporary setting such as
@@ -54,45 +54,6 @@ def current_api_url() -> str | None:
 
     url = get_current_settings().api.url
     return str(url) if url else (os.environ.get("PREFECT_API_URL") or None)
-
-
-#: Top-level loggers of the engines (Prefect, Dask, the web stack under them): their lines go to
-#: the run's engine log (:func:`route_engine_logs`), never to the terminal.
-ENGINE_LOGGERS = ("prefect", "prefect_dask", "distributed", "dask", "uvicorn", "fastapi", "httpx", "httpcore",
-                  "tornado", "asyncio", "websockets", "sqlalchemy", "aiosqlite", "alembic", "docket", "fakeredis")
-#: Engine loggers whose INFO lines are one per HTTP request: warnings and up only.
-QUIET_ENGINE_LOGGERS = {"httpx": logging.WARNING, "httpcore": logging.WARNING}
-#: Environment variable naming the engine log, so that Dask workers write there too.
-ENGINE_LOG_ENV = "CONSISTENTEX_ENGINE_LOG"
-
-
-def route_engine_logs(path: str | os.PathLike, level: int = logging.INFO) -> logging.Handler:
-    """Send this process's engine log lines (:data:`ENGINE_LOGGERS` and their children) to the
-    file ``path`` (appended; created on the first line) at ``level`` and up, and none to the
-    terminal: their console handlers are removed and they stop propagating to the root logger.
-    Handlers that are not streams (Prefect's API log handler, the UI's record) stay. Call it
-    after Prefect is imported (its logging set-up adds a console handler); sets
-    :data:`ENGINE_LOG_ENV` so that workers started later do the same. Returns the file handler."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(path, delay=True, encoding="utf-8")
-    handler.setFormatter(logging.Formatter("%(asctime)s pid %(process)d %(levelname)-7s %(name)s: %(message)s"))
-    roots = set(ENGINE_LOGGERS)
-    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in roots]
-    for name in names + list(roots):
-        lg = logging.getLogger(name)
-        for h in list(lg.handlers):
-            if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler):
-                lg.removeHandler(h)
-            elif isinstance(h, logging.FileHandler) and getattr(h, "_consistentex_engine", False):
-                lg.removeHandler(h)  # an earlier call's file
-    handler._consistentex_engine = True
-    for name in roots:
-        lg = logging.getLogger(name)
-        lg.addHandler(handler)
-        lg.propagate = False
-        lg.setLevel(max(level, QUIET_ENGINE_LOGGERS.get(name, logging.NOTSET)))
-    os.environ[ENGINE_LOG_ENV] = str(path)
-    return handler
 
 
 def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
@@ -110,31 +71,6 @@ def worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def limit_threads(n: int = 1) -> dict:
-    """Cap the already-imported thread pools of this process at ``n`` (torch, numba, BLAS).
-
-    Environment variables only act on libraries not yet loaded; this also covers workers of an
-    existing cluster that imported them before. Returns what it set.
-    """
-    done = {}
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(n)
-        done["torch"] = n
-    if "numba" in sys.modules:
-        import numba
-
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-        done["numba"] = numba.get_num_threads()
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(n)
-        done["blas"] = n
-    except ImportError:
-        pass
-    return done
-
-
 def worker_report() -> dict:
     """What this process runs with: pid, thread env vars, numba/torch threads, Prefect API URL.
     (Run it in a worker, e.g. ``client.run(worker_report)``, to check a cluster's setup.)"""
@@ -149,34 +85,6 @@ def worker_report() -> dict:
     if "torch" in sys.modules:
         rep["torch_threads"] = sys.modules["torch"].get_num_threads()
     return rep
-
-
-def warm_worker(store_path: str | None = None) -> dict:
-    """Do a fresh worker's one-time work before its first task: import the task modules (Prefect's
-    task engine, zarr, numba: ~2 s), load the SIFT Flow kernels from numba's cache, and load the
-    run's mesh into this process's cache (``RunContext.mesh``). Returns seconds per step."""
-    done = {}
-    t0 = time.perf_counter()
-    import consistentex.tasks.flows_pairs  # noqa: F401  (what unpickling the first task imports)
-
-    done["imports_s"] = round(time.perf_counter() - t0, 3)
-    from consistentex.align.sift_flow import warm_up
-
-    done["kernels_s"] = round(warm_up(), 3)
-    if store_path:
-        from consistentex.tasks.context import RunContext
-
-        t0 = time.perf_counter()
-        RunContext.load(store_path).mesh
-        done["mesh_s"] = round(time.perf_counter() - t0, 3)
-    return done
-
-
-def _warm_in_background(store_path: str | None) -> None:
-    try:
-        log.debug("worker warm-up: %s", warm_worker(store_path))
-    except Exception as exc:  # a failed warm-up only costs the first task its time
-        log.warning("worker warm-up failed (the first task will do it): %s", exc)
 
 
 def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool = False,
@@ -218,23 +126,9 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool 
     return ConsistentexDaskTaskRunner(
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
-                        "dashboard_address": None},
+                        "dashboard_address": ":0"},  # a free port (8787 may be another cluster's)
         worker_env=env, warm=warm, store_path=store_path,
     )
-
-
-def drain_prefect_services(timeout: float = 10.0) -> None:
-    """Send this process's queued Prefect logs and events now (before its API server stops)."""
-    try:
-        from prefect.events.worker import EventsWorker
-        from prefect.logging.handlers import APILogWorker
-    except ImportError:  # pragma: no cover - prefect internals moved
-        return
-    for service in (APILogWorker, EventsWorker):
-        try:
-            service.drain_all(timeout=timeout, at_exit=False)
-        except Exception as exc:  # never fail a run while flushing telemetry
-            log.debug("draining %s failed: %s", service.__name__, exc)
 
 
 def _free_port() -> int:

@@ -19,10 +19,10 @@ attribute matches the stage key, prepare keeps the arrays and hands out only the
 done. :func:`run_stage` runs the three steps in this process; a flow fans the middle step out
 over its task runner (:func:`consistentex.flows.align.pairs_on_runner`).
 
-The stages before the loop (``cameras`` .. ``select``, a baseline's ``labels``) and after it
-(``bake``, ``metrics``) are specs of :mod:`consistentex.tasks.stages` and
-:mod:`consistentex.tasks.finish`, the loop's of :mod:`consistentex.tasks.alternate` and, for the
-pairwise flows (the one fan-out stage), :mod:`consistentex.tasks.flows_pairs`.
+Every stage of a run is a spec of the one ordered registry :mod:`consistentex.tasks.specs`; the
+compute functions live in :mod:`consistentex.tasks.stages` (before the loop),
+:mod:`consistentex.tasks.alternate` (the loop), :mod:`consistentex.tasks.flows_pairs` (the
+pairwise flows, the one fan-out stage) and :mod:`consistentex.tasks.finish` (after the loop).
 """
 
 from __future__ import annotations

@@ -3,9 +3,11 @@
 Layout (the brackets of DESIGN.md's data flow; n candidates, k selected, F faces, P pairs; the one
 place it is written down)::
 
-    run.zarr/                      attrs: format version, mesh fingerprint, config, run (paths)
+    run.zarr/                      attrs: format version, mesh fingerprint, config, run (paths),
+                                   finished_run (identity and groups of the last run that ended)
+      imported/                    imported runs only: images (n,H,W,3) u8, masks (n,H,W) bool as
+                                   read, camera_K, camera_R, camera_t, camera_size; attrs: names
       cameras/                     K (n,3,3), R (n,3,3), t (n,3), size (n,2): the candidate cameras
-      imported/                    imported runs only: images (n,H,W,3) u8, masks (n,H,W) bool as read
       render/                      G-buffers: face_id (n,H,W) int32, bary (n,H,W,3) f32,
                                    depth (n,H,W) f32, normal (n,H,W,3) f32, mask (n,H,W) bool
       views/                       Stage I: images (n,H,W,3) u8 sRGB, masks (n,H,W) bool,
@@ -40,7 +42,11 @@ place it is written down)::
                                    group whose images the bake uses), per-iteration table
       bake/                        texture (S,S,3) u8, vertices, faces, uv of the atlas
       metrics/                     held-out renders: result, truth, mask, face_id; attrs: metrics
+      report/                      no arrays: the marker of report.html; attrs: path
       timings/                     attrs only: seconds and peak RSS (MB) of every stage
+      flow_timings/                attrs only: the flow's own timings (its total) for the report
+
+The stages that write these groups, in order: :mod:`consistentex.tasks.specs`.
 
 Every array is chunked one view (or one pair) per chunk along its first axis, so tasks running
 in different processes write disjoint chunks safely (zarr 3 is safe across processes only for
