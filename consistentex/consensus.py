@@ -38,7 +38,8 @@ from .errors import InputError
 from .mesh import Mesh
 from .metrics import masked_psnr
 from .perturb import PerturbConfig, drift_fields, extend_beyond_mask, illumination_fields
-from .render import GBuffers, remap_points, surface_points
+from .render import GBuffers, surface_points
+from .sampling import remap, remap_points
 
 __all__ = ["CommonPart", "common_part", "consensus_at", "consensus_psnr"]
 
@@ -206,8 +207,7 @@ def _shifted(images: np.ndarray, shift: np.ndarray, stride: int = 1, mask: np.nd
         src = images[k].astype(np.float32)
         if mask is not None and mask[k].any():
             src = extend_beyond_mask(src, mask[k])
-        out.append(cv2.remap(src, xs + shift[k, ..., 0], ys + shift[k, ..., 1], cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE))
+        out.append(remap(src, xs + shift[k, ..., 0], ys + shift[k, ..., 1], cv2.BORDER_REPLICATE))
     return np.stack(out)
 
 

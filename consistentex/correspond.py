@@ -19,21 +19,8 @@ from .cameras import Camera
 from .errors import InputError
 from .mesh import Mesh
 from .render import GBuffers, surface_points
+from .sampling import bilinear
 from .tolerances import DEPTH_TOLERANCE
-
-
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of (H, W) or (H, W, C) ``img`` at float coordinates (no bounds check)."""
-    H, W = img.shape[:2]
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 2)
-    fx = (x - x0)[..., None] if img.ndim == 3 else x - x0
-    fy = (y - y0)[..., None] if img.ndim == 3 else y - y0
-    a = img[y0, x0]
-    b = img[y0, x0 + 1]
-    c = img[y0 + 1, x0]
-    d = img[y0 + 1, x0 + 1]
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
 
 
 def visible_in(points: np.ndarray, normals: np.ndarray | None, cam: Camera, gb_depth: np.ndarray, gb_mask: np.ndarray,
@@ -223,6 +210,6 @@ def vertex_observations(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images:
         uv, vis = visible_in(V, vn, cam, gb.depth[k], gb.mask[k], tol)
         x = np.clip(uv[vis, 0], 0, W - 1)
         y = np.clip(uv[vis, 1], 0, H - 1)
-        colors[k, vis] = _bilinear(images[k].astype(np.float32) / 255.0, x, y)
+        colors[k, vis] = bilinear(images[k].astype(np.float32) / 255.0, x, y)
         visible[k] = vis
     return colors, visible

@@ -33,6 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import ConfigError, InputError
+from .sampling import remap
 
 ContentMode = Literal["hue", "swap", "pattern"]
 
@@ -317,8 +318,8 @@ def extend_beyond_mask(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def apply_drift(image: np.ndarray, drift: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """Warp one image by a displacement field: ``output(x) = image(x + drift(x))``.
 
-    Bilinear ``cv2.remap`` with replicated borders. OpenCV quantizes sample positions to 1/32
-    pixel, so a sub-pixel shift is exact only to that precision.
+    Bilinear ``cv2.remap`` (:func:`consistentex.sampling.remap`) with replicated borders. OpenCV
+    quantizes sample positions to 1/32 pixel, so a sub-pixel shift is exact only to that precision.
 
     Parameters
     ----------
@@ -352,8 +353,7 @@ def apply_drift(image: np.ndarray, drift: np.ndarray, mask: np.ndarray | None = 
     gy, gx = np.mgrid[0:H, 0:W].astype(np.float32)
     map_x = gx + drift[..., 0].astype(np.float32)
     map_y = gy + drift[..., 1].astype(np.float32)
-    out = cv2.remap(np.ascontiguousarray(source), map_x, map_y, interpolation=cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
+    out = remap(source, map_x, map_y, cv2.BORDER_REPLICATE)
     out = out.reshape(image.shape)
     if mask is not None:
         out = np.where(mask.reshape(H, W, *([1] * (image.ndim - 2))), out, image)

@@ -27,6 +27,7 @@ import numpy as np
 from .cameras import Camera, camera_to_pyrender_pose
 from .errors import RenderError
 from .mesh import Mesh
+from .sampling import remap_points  # noqa: F401  (public here too; sample_texture uses it)
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -228,20 +229,6 @@ def sample_texture(mesh: Mesh, face_id: np.ndarray, bary: np.ndarray) -> np.ndar
         vals[sel] = remap_points(tex, x, y, cv2.BORDER_WRAP)
     out[m] = vals
     return out
-
-
-def remap_points(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np.ndarray:
-    """Bilinear samples ``(N, C)`` of ``img (H, W, C)`` at float pixel coordinates (cv2.remap)."""
-    import cv2
-
-    n = len(x)
-    cols = 1024
-    rows = max(1, -(-n // cols))
-    pad = rows * cols - n
-    xm = np.pad(x.astype(np.float32), (0, pad)).reshape(rows, cols)
-    ym = np.pad(y.astype(np.float32), (0, pad)).reshape(rows, cols)
-    out = cv2.remap(img, xm, ym, cv2.INTER_LINEAR, borderMode=border)
-    return out.reshape(rows * cols, -1)[:n]
 
 
 AlbedoFn = Callable[[np.ndarray], np.ndarray]

@@ -101,6 +101,7 @@ from consistentex.correspond import DEPTH_TOLERANCE, visible_in
 from consistentex.errors import ConfigError, InputError, SolverError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers, surface_points
+from consistentex.sampling import bilinear
 from consistentex.align.config import ColorConfig  # noqa: F401  (defined in the light config module)
 
 __all__ = ["ColorConfig", "ColorResult", "ColorProblem", "adjust_colors", "apply_color_controls",
@@ -256,18 +257,6 @@ def _lattice_laplacian(active: np.ndarray) -> sp.csr_matrix:
     return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of (H, W, C) float ``img`` at float positions (P,) -> (P, C)."""
-    H, W = img.shape[:2]
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 2)
-    fx = np.clip(x - x0, 0.0, 1.0)[:, None]
-    fy = np.clip(y - y0, 0.0, 1.0)[:, None]
-    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
-    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bot * fy
-
-
 # --------------------------------------------------------------------------------------------
 # the problem
 
@@ -415,7 +404,7 @@ def color_problem(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     t_j = np.empty_like(t_i)
     for j in np.unique(vj):
         m = vj == j
-        t_j[m] = _bilinear(work[j], q[m, 0], q[m, 1])
+        t_j[m] = bilinear(work[j], q[m, 0], q[m, 1], border="replicate")
     weight = np.ones(len(vi))
     if config.edge_gradient is not None:
         g2_i = np.zeros(len(vi))
@@ -427,7 +416,7 @@ def color_problem(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
             gy, gx = np.gradient(work[v], axis=(0, 1))
             g2 = ((gx * gx + gy * gy).mean(axis=-1))[..., None]
             g2_i[mi] = g2[p[mi, 1].astype(np.int64), p[mi, 0].astype(np.int64), 0]
-            g2_j[mj] = _bilinear(g2, q[mj, 0], q[mj, 1])[:, 0]
+            g2_j[mj] = bilinear(g2, q[mj, 0], q[mj, 1], border="replicate")[:, 0]
         weight = 1.0 / (1.0 + (g2_i + g2_j) / config.edge_gradient ** 2)
     return ColorProblem((n, H, W), config.L, used, vi, vj, p, q, t_i, t_j, weight, active_controls(fg, config.L), s)
 
@@ -741,7 +730,7 @@ def _mean_residual(images_u8: np.ndarray, prob: ColorProblem) -> float:
     b = np.empty_like(a)
     for j in np.unique(prob.view_j):
         m = prob.view_j == j
-        b[m] = _bilinear(f[j], prob.q[m, 0], prob.q[m, 1])
+        b[m] = bilinear(f[j], prob.q[m, 0], prob.q[m, 1], border="replicate")
     return float(np.linalg.norm(a - b, axis=1).mean())
 
 

@@ -42,6 +42,7 @@ from consistentex.correspond import correspondence, overlap_fractions
 from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.render import GBuffers, subset_gbuffers
+from consistentex.sampling import remap
 from consistentex.tolerances import ERODE_PX
 
 __all__ = ["PairFlow", "overlapping_pairs", "pair_overlaps", "pair_flow", "warped_into", "drift_residual", "pair_mask", "warp_to_view", "subset_gbuffers", "flow_window",
@@ -162,8 +163,7 @@ def drift_residual(mesh: Mesh, gb: GBuffers, cams: list[Camera], i: int, j: int,
     grid = np.stack([xx, yy], -1)
 
     def at(a, pos):
-        return cv2.remap(np.ascontiguousarray(a, dtype=np.float32), np.ascontiguousarray(pos[..., 0]),
-                         np.ascontiguousarray(pos[..., 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return remap(np.asarray(a, dtype=np.float32), pos[..., 0], pos[..., 1], cv2.BORDER_REPLICATE)
 
     def nearest(mask, pos):
         xi = np.clip(np.rint(pos[..., 0]).astype(int), 0, W - 1)
@@ -248,7 +248,7 @@ def warp_to_view(image_j: np.ndarray, coords: np.ndarray, valid: np.ndarray, fil
     """
     mx = np.ascontiguousarray(coords[..., 0], dtype=np.float32)
     my = np.ascontiguousarray(coords[..., 1], dtype=np.float32)
-    w = cv2.remap(np.ascontiguousarray(image_j), mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    w = remap(image_j, mx, my, cv2.BORDER_REPLICATE)
     w = w.reshape(fill.shape)
     out = np.where(valid[..., None], w, fill)
     if extend is not None and valid.any():
@@ -335,7 +335,7 @@ def reduced_sift_flow(source: np.ndarray, target: np.ndarray, mask: np.ndarray,
     ys = (np.arange(h, dtype=np.float32) + 0.5) / reduce - 0.5
     xs = (np.arange(w, dtype=np.float32) + 0.5) / reduce - 0.5
     mx, my = np.meshgrid(xs, ys)
-    up = cv2.remap(f, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) * float(reduce)
+    up = remap(f, mx, my, cv2.BORDER_REPLICATE) * float(reduce)
     up[~mask] = 0.0
     return up.astype(np.float32)
 

@@ -84,6 +84,7 @@ from scipy.sparse import linalg as splinalg
 
 from consistentex.align.ffd import Lattice, basis, dense_displacement, identity_controls, lattice_laplacian, local_offsets
 from consistentex.errors import ConfigError, InputError
+from consistentex.sampling import bilinear_with_gradient, remap
 from consistentex.align.config import WarpConfig  # noqa: F401  (defined in the light config module)
 
 __all__ = ["WarpConfig", "WarpResult", "PairTerms", "ViewBlock", "align_views", "apply_deformation",
@@ -135,49 +136,8 @@ class WarpResult:
 
 
 # ---------------------------------------------------------------------------------------------
-# bilinear lookups
-
-
-def _bilinear(field_: np.ndarray, xy: np.ndarray, cell_ok: np.ndarray | None = None):
-    """Bilinear lookup of ``field_ (H, W, C)`` at ``xy (N, 2)`` with its derivative.
-
-    Returns ``value (N, C)``, ``d/dx (N, C)``, ``d/dy (N, C)`` (float64) and ``ok (N,) bool``: xy
-    inside ``[0, W-1] x [0, H-1]`` and (when given) ``cell_ok (H-1, W-1)`` true at its cell.
-    Points outside the image take the values of the nearest border cell (``ok`` False).
-    """
-    xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
-    has_cells = cell_ok is not None
-    cells = np.ascontiguousarray(cell_ok) if has_cells else np.ones((1, 1), dtype=bool)
-    return _bilinear_kernel(np.ascontiguousarray(field_), xy, cells, has_cells)
-
-
-@njit(cache=True)
-def _bilinear_kernel(field_, xy, cells, has_cells):  # pragma: no cover (numba)
-    H, W, C = field_.shape
-    N = xy.shape[0]
-    val = np.empty((N, C))
-    ddx = np.empty((N, C))
-    ddy = np.empty((N, C))
-    ok = np.empty(N, dtype=np.bool_)
-    for n in range(N):
-        x, y = xy[n, 0], xy[n, 1]
-        inside = (x >= 0) and (x <= W - 1) and (y >= 0) and (y <= H - 1)
-        x0 = int(min(max(np.floor(x), 0.0), W - 2.0))
-        y0 = int(min(max(np.floor(y), 0.0), H - 2.0))
-        if has_cells:
-            inside = inside and cells[y0, x0]
-        ok[n] = inside
-        fx = x - x0
-        fy = y - y0
-        for c in range(C):
-            a = np.float64(field_[y0, x0, c])
-            b = np.float64(field_[y0, x0 + 1, c])
-            cc = np.float64(field_[y0 + 1, x0, c])
-            d = np.float64(field_[y0 + 1, x0 + 1, c])
-            val[n, c] = (a * (1 - fx) + b * fx) * (1 - fy) + (cc * (1 - fx) + d * fx) * fy
-            ddx[n, c] = (b - a) * (1 - fy) + (d - cc) * fy
-            ddy[n, c] = (cc - a) * (1 - fx) + (d - b) * fx
-    return val, ddx, ddy, ok
+# which cells of a correspondence map bilinear lookups may read
+# (the lookups themselves: consistentex.sampling.bilinear_with_gradient)
 
 
 def _cell_ok(coords: np.ndarray, overlap: np.ndarray, max_jump: float) -> np.ndarray:
@@ -233,11 +193,11 @@ def flow_confidence(p: np.ndarray, f_ab: np.ndarray, f_ba: np.ndarray, mask_b: n
     if mode in ("fb", "both"):
         pi = np.rint(p).astype(np.int64)
         x1 = p + f_ab[pi[:, 1], pi[:, 0]].astype(np.float64)
-        q1, _, _, ok1 = _bilinear(corr_ab[0], x1, corr_ab[2])
-        fb_, _, _, ok2 = _bilinear(f_ba, q1)
+        q1, _, _, ok1 = bilinear_with_gradient(corr_ab[0], x1, corr_ab[2])
+        fb_, _, _, ok2 = bilinear_with_gradient(f_ba, q1)
         qi = np.clip(np.rint(q1).astype(np.int64), 0, [f_ba.shape[1] - 1, f_ba.shape[0] - 1])
         ok2 &= mask_b[qi[:, 1], qi[:, 0]]
-        p2, _, _, ok3 = _bilinear(corr_ba[0], q1 + fb_, corr_ba[2])
+        p2, _, _, ok3 = bilinear_with_gradient(corr_ba[0], q1 + fb_, corr_ba[2])
         e2 = ((p2 - p) ** 2).sum(1)
         w *= np.where(ok1 & ok2 & ok3, np.exp(-0.5 * e2 / config.fb_sigma_px ** 2), 0.0)
     if mode in ("texture", "both"):
@@ -337,7 +297,7 @@ def prepare_pair_terms(i: int, j: int, lattice: Lattice, sample_mask: np.ndarray
     ys, xs = np.nonzero(sel)
     p = np.stack([xs, ys], -1).astype(np.float64)
     q = corr_ij[0][ys, xs].astype(np.float64)
-    back, _, _, ok = _bilinear(corr_ji[0], q, corr_ji[2])
+    back, _, _, ok = bilinear_with_gradient(corr_ji[0], q, corr_ji[2])
     ok &= ((back - p) ** 2).sum(1) < 1.0
     p, q, back = p[ok], q[ok], back[ok]
     f = f_ij[p[:, 1].astype(np.int64), p[:, 0].astype(np.int64)].astype(np.float64)
@@ -372,7 +332,7 @@ def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
     iq = terms.base_q[:, None] + off[None]
     ui = np.stack([(terms.A * ci[0][ip]).sum(1), (terms.A * ci[1][ip]).sum(1)], -1)
     uj = np.stack([(terms.B * cj[0][iq]).sum(1), (terms.B * cj[1][iq]).sum(1)], -1)
-    g, gx, gy, ok = _bilinear(terms.field, terms.q + uj, terms.cell_ok)
+    g, gx, gy, ok = bilinear_with_gradient(terms.field, terms.q + uj, terms.cell_ok)
     M = np.stack([gx, gy], -1)
     return ui + terms.f - (g - terms.gq), M, ok
 
@@ -747,15 +707,15 @@ def apply_deformation(images: np.ndarray, masks: np.ndarray | None, controls: np
         d = dense_displacement(lat, controls[v]).astype(np.float32)
         disp[v] = d
         mx, my = xx + d[..., 0], yy + d[..., 1]
-        mm = cv2.remap(masks[v].astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) > 0.5
+        mm = remap(masks[v].astype(np.float32), mx, my, cv2.BORDER_REPLICATE) > 0.5
         src = images[v]
         if masks[v].any() and not masks[v].all():
             _, (iy, ix) = distance_transform_edt(~masks[v], return_indices=True)
             ext = src[iy, ix]
         else:
             ext = src
-        a = cv2.remap(np.ascontiguousarray(ext), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        b = cv2.remap(np.ascontiguousarray(src), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        a = remap(ext, mx, my, cv2.BORDER_REPLICATE)
+        b = remap(src, mx, my, cv2.BORDER_REPLICATE)
         out[v] = np.where(mm[..., None], a, b)
         out_m[v] = mm
     return out, out_m, disp

@@ -28,7 +28,8 @@ from ..cameras import Camera
 from ..correspond import DEPTH_TOLERANCE, visible_in
 from ..errors import InputError
 from ..mesh import Mesh
-from ..render import GBuffers, remap_points, subset_gbuffers
+from ..render import GBuffers, subset_gbuffers
+from ..sampling import remap_points
 from .atlas import Atlas, rasterize_uv
 
 ColorFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]

@@ -40,10 +40,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..cameras import Camera
-from ..correspond import _bilinear, visible_in
+from ..correspond import visible_in
 from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers
+from ..sampling import bilinear
 from .graph import face_adjacency
 from .mvs import face_view_stats, normalize_quality
 from .config import StitchConfig  # noqa: F401  (defined in the light config module)
@@ -140,8 +141,8 @@ def view_sharpness(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.n
         if not ok.any():
             continue
         img = images[v].astype(np.float32) / 255.0
-        c0 = _bilinear(img, np.clip(uv0[ok, 0], 0, W - 1), np.clip(uv0[ok, 1], 0, H - 1))
-        c1 = _bilinear(img, np.clip(uv1[ok, 0], 0, W - 1), np.clip(uv1[ok, 1], 0, H - 1))
+        c0 = bilinear(img, np.clip(uv0[ok, 0], 0, W - 1), np.clip(uv0[ok, 1], 0, H - 1))
+        c1 = bilinear(img, np.clip(uv1[ok, 0], 0, W - 1), np.clip(uv1[ok, 1], 0, H - 1))
         diff[v, ok] = ((c0 - c1) ** 2).mean(-1)  # squared: the L1 sum across an edge does not change with blur
         both[v] = ok
     rows, rhs, wts = [], [], []
@@ -239,7 +240,7 @@ def seam_costs(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarr
         vis[v] = ok
         if ok.any():
             img = images[v].astype(np.float32) / 255.0
-            col[v, ok] = _bilinear(img, np.clip(uv[ok, 0], 0, W - 1), np.clip(uv[ok, 1], 0, H - 1))
+            col[v, ok] = bilinear(img, np.clip(uv[ok, 0], 0, W - 1), np.clip(uv[ok, 1], 0, H - 1))
     col = col.reshape(k, E, S, 3)
     vis = vis.reshape(k, E, S)
     mc = mean_color.astype(np.float64)

@@ -33,6 +33,7 @@ from ..cameras import Camera
 from ..errors import InputError, SolverError
 from ..mesh import Mesh
 from ..render import GBuffers
+from ..sampling import bilinear
 from .graph import face_adjacency
 
 
@@ -91,7 +92,7 @@ def _sample_seam_edges(mesh: Mesh, cam: Camera, view: np.ndarray, gb: GBuffers |
                        v0: np.ndarray, v1: np.ndarray, cfg: LevelingConfig) -> tuple[np.ndarray, np.ndarray]:
     """Linearly weighted mean colour ``(m, 3)`` along edges from vertex ``v0`` to ``v1`` in one view,
     and ``(m,) bool`` whether any sample was usable."""
-    from ..correspond import _bilinear, visible_in
+    from ..correspond import visible_in
 
     V = mesh.unit_vertices
     H, W = view.shape[:2]
@@ -113,7 +114,7 @@ def _sample_seam_edges(mesh: Mesh, cam: Camera, view: np.ndarray, gb: GBuffers |
         ok = (z > 0) & np.isfinite(uv).all(axis=1)
     x = np.clip(np.nan_to_num(uv[:, 0]), 0, W - 1)
     y = np.clip(np.nan_to_num(uv[:, 1]), 0, H - 1)
-    col = _bilinear(view.astype(np.float32) / 255.0, x, y).astype(np.float64)
+    col = bilinear(view.astype(np.float32) / 255.0, x, y).astype(np.float64)
     w = (1.0 - t) * ok
     wsum = np.bincount(row, weights=w, minlength=len(v0))
     out = np.zeros((len(v0), 3))

@@ -42,6 +42,7 @@ from ..cameras import Camera
 from ..errors import InputError, SolverError
 from ..mesh import Mesh
 from ..render import GBuffers
+from ..sampling import bilinear
 from .graph import face_adjacency, seam_edges
 from .config import MvsConfig  # noqa: F401  (defined in the light config module)
 
@@ -136,7 +137,7 @@ def face_view_stats(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str
     they own pixels in ``gbuffers.face_id``; with ``cameras`` and ``subpixel_faces`` also where a
     face owns no pixel but its centroid passes the depth test (see :class:`MvsConfig`).
     """
-    from ..correspond import _bilinear, visible_in
+    from ..correspond import visible_in
 
     if mode not in ("gmi", "area"):
         raise InputError(f"data term mode must be 'gmi' or 'area', got {mode!r}")
@@ -184,10 +185,10 @@ def face_view_stats(mesh: Mesh, gbuffers: GBuffers, views: np.ndarray, mode: str
                     d2 = puv[:, 2] - puv[:, 0]
                     area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
                     if mode == "gmi":
-                        quality[sel, k] = _bilinear(gm, x, y) * area
+                        quality[sel, k] = bilinear(gm, x, y) * area
                     else:
                         quality[sel, k] = area
-                    color[sel, k] = _bilinear(img, x, y).astype(np.float32)
+                    color[sel, k] = bilinear(img, x, y).astype(np.float32)
                     seen[sel, k] = True
     return FaceViewStats(quality, color, seen)
 

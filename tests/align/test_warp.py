@@ -62,37 +62,6 @@ def test_ffd_matches_scipy_bspline():
     np.testing.assert_allclose(dense[pix[:, 1], pix[:, 0]] + pix, evaluate(lat, c, pix.astype(float)), atol=1e-9)
 
 
-def test_bilinear_lookup_matches_scipy():
-    """The lookup of the data term against scipy's order-1 spline (values), central differences
-    of it (derivatives), and the in-image / cell flags by hand."""
-    from scipy import ndimage
-
-    from consistentex.align.warp import _bilinear
-
-    rng = np.random.default_rng(3)
-    H, W = 23, 31
-    field_ = rng.normal(size=(H, W, 2)).astype(np.float32)
-    xy = np.c_[rng.uniform(-2, W + 1, 400), rng.uniform(-2, H + 1, 400)]
-    cells = rng.random((H - 1, W - 1)) > 0.2
-    val, ddx, ddy, ok = _bilinear(field_, xy, cells)
-    inside = (xy[:, 0] >= 0) & (xy[:, 0] <= W - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= H - 1)
-    x0 = np.clip(np.floor(xy[:, 0]), 0, W - 2).astype(int)
-    y0 = np.clip(np.floor(xy[:, 1]), 0, H - 2).astype(int)
-    np.testing.assert_array_equal(ok, inside & cells[y0, x0])
-    np.testing.assert_array_equal(_bilinear(field_, xy)[3], inside)
-    p = xy[inside]
-    for c in range(2):
-        ref = ndimage.map_coordinates(field_[..., c].astype(np.float64), [p[:, 1], p[:, 0]], order=1)
-        np.testing.assert_allclose(val[inside, c], ref, atol=1e-9)
-    # derivatives: central differences inside a cell (away from its borders)
-    q = np.c_[rng.integers(0, W - 1, 200) + rng.uniform(0.1, 0.9, 200), rng.integers(0, H - 1, 200) + rng.uniform(0.1, 0.9, 200)]
-    _, gx, gy, _ = _bilinear(field_, q)
-    h = 1e-4
-    for d, g in ((np.array([h, 0.0]), gx), (np.array([0.0, h]), gy)):
-        num = (_bilinear(field_, q + d)[0] - _bilinear(field_, q - d)[0]) / (2 * h)
-        np.testing.assert_allclose(g, num, atol=1e-6)
-
-
 def test_lattice_laplacian_is_edge_sum():
     L = 5
     x = np.random.default_rng(3).normal(size=(L, L))

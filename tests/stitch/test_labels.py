@@ -98,7 +98,8 @@ def test_infeasible_where_a_view_does_not_see_the_face(six):
 
 def test_seam_costs_against_direct_sampling(six):
     """phi_ff'(a, b) recomputed for a few edges by projecting the edge points by hand."""
-    from consistentex.correspond import _bilinear, visible_in
+    from consistentex.correspond import visible_in
+    from consistentex.sampling import bilinear as _bilinear
 
     mesh, cams, gb = six
     images, _ = _corrupt(gb, 2)

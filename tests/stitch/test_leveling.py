@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from consistentex.cameras import Camera, intrinsics, look_at
-from consistentex.correspond import _bilinear
+from consistentex.sampling import bilinear
 from consistentex.errors import InputError
 from consistentex.mesh import Mesh
 from consistentex.stitch.graph import face_adjacency, seam_edges
@@ -91,7 +91,7 @@ def _midpoint_jump(mesh, cams, views, labels, corner):
         for v in np.unique(lab):
             sel = lab == v
             uv, _ = cams[v].project(X[sel])
-            col[sel] = _bilinear(views[v].astype(np.float32) / 255, np.clip(uv[:, 0], 0, W - 1), np.clip(uv[:, 1], 0, H - 1))
+            col[sel] = bilinear(views[v].astype(np.float32) / 255, np.clip(uv[:, 0], 0, W - 1), np.clip(uv[:, 1], 0, H - 1))
         sides.append(col + off)
     return float(np.abs(sides[0] - sides[1]).mean())
 
