@@ -26,7 +26,7 @@ from _common import write_results  # noqa: E402
 def evaluate_both(run_dir: Path) -> dict:
     from consistentex.bake.atlas import uv_atlas
     from consistentex.bake.bake import bake
-    from consistentex.metrics import evaluate_texture, held_out_cameras
+    from consistentex.metrics import eval_cameras, evaluate_texture
     from consistentex.mesh import validate_mesh
     from consistentex.synthetic import ground_truth
     from consistentex.tasks.alternate import bake_images
@@ -41,8 +41,7 @@ def evaluate_both(run_dir: Path) -> dict:
     cams = ctx.cameras()
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
     gt = ground_truth(ctx.mesh, ctx.texture, seed=cfg.seed)
-    ev_cams = held_out_cameras(cfg.eval.held_out_views, cams[0].width, cams[0].height, seed=cfg.seed,
-                               fov_deg=cfg.rig.fov_deg, margin=cfg.rig.margin, up=cfg.rig.up)
+    ev_cams = eval_cameras(cfg, cams)
     images, gb = bake_images(ctx), load_gbuffers(ctx)
     labels, sel = as_index(s.read("labels", "labels")), as_index(s.read("select", "indices"))
     row = {"run": run_dir.name, "mesh": Path(ctx.mesh_path).name,

@@ -157,16 +157,15 @@ def _setup(mesh_name: str, size: int, seed: int):
     return cfg, mesh, path, cams, gt, gb.mask, clean, wrong
 
 
-def score(obj: Path, to_unit: np.ndarray, gt, cfg, n_eval: int) -> dict:
-    """Held-out PSNR/SSIM of a textured OBJ whose vertices ``to_unit`` maps into the unit frame."""
+def score(obj: Path, to_unit: np.ndarray, gt, cfg, n_eval: int, cams: list) -> dict:
+    """Held-out PSNR/SSIM of a textured OBJ whose vertices ``to_unit`` maps into the unit frame, on
+    the ``n_eval`` cameras the run's metrics stage uses (``cams``: the views' cameras)."""
     from consistentex.mesh import load_mesh
-    from consistentex.metrics import evaluate_texture, held_out_cameras
+    from consistentex.metrics import eval_cameras, evaluate_texture
 
     res = load_mesh(obj)
     res = type(res)(res.vertices, res.faces, res.uv, res.textures, res.face_material, to_unit, "result")
-    cams = held_out_cameras(n_eval, cfg.rig.width, cfg.rig.height, seed=cfg.seed, fov_deg=cfg.rig.fov_deg,
-                            margin=cfg.rig.margin, up=cfg.rig.up)
-    ev = evaluate_texture(res, gt.mesh if gt.albedo == "texture" else gt.albedo, cams)
+    ev = evaluate_texture(res, gt.mesh if gt.albedo == "texture" else gt.albedo, eval_cameras(cfg, cams, n_eval))
     return {"psnr": round(float(ev["psnr"]), 2), "ssim": round(float(ev["ssim"]), 4)}
 
 
@@ -214,7 +213,7 @@ def main() -> None:
                 if r.returncode != 0:
                     row["error"] = (r.stderr.strip().splitlines() or ["?"])[-1]
                 else:
-                    row.update(score(out / "textured.obj", mesh.to_unit, gt, cfg, a.held_out))
+                    row.update(score(out / "textured.obj", mesh.to_unit, gt, cfg, a.held_out, cams))
                 rows.append(row)
                 print(f"  {mesh_name:6s} {kind:9s} {str(row['level']):6s} {method:20s} "
                       + (f"PSNR {row['psnr']:6.2f}  SSIM {row['ssim']:.3f}  wall {row['wall_s']:6.1f} s"

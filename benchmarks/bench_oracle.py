@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_results  # noqa: E402
 
 from consistentex.consensus import CommonPart, common_part, consensus_psnr  # noqa: E402
-from consistentex.metrics import held_out_cameras  # noqa: E402
+from consistentex.metrics import eval_cameras  # noqa: E402
 from consistentex.render import render_gbuffers  # noqa: E402
 from consistentex.tasks.context import RunContext  # noqa: E402
 from consistentex.tasks.stages import load_gbuffers, run_perturbation  # noqa: E402
@@ -40,8 +40,7 @@ from consistentex.tasks.stages import load_gbuffers, run_perturbation  # noqa: E
 def held_out(ctx: RunContext) -> tuple[list, object]:
     """The run's held-out cameras (as its evaluate stage makes them) and their G-buffers."""
     cfg, cams = ctx.config, ctx.cameras()
-    eval_cams = held_out_cameras(cfg.eval.held_out_views, cams[0].width, cams[0].height, seed=cfg.seed,
-                                 fov_deg=cfg.rig.fov_deg, margin=cfg.rig.margin, up=cfg.rig.up)
+    eval_cams = eval_cameras(cfg, cams)
     return eval_cams, render_gbuffers(ctx.mesh, eval_cams, albedo=None)
 
 

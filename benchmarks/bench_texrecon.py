@@ -89,7 +89,7 @@ def main() -> None:
     a = ap.parse_args()
     if not Path(a.texrecon).is_file():
         raise SystemExit(f"texrecon not found at {a.texrecon}: pass --texrecon PATH to a build of MVS-Texturing")
-    cfg, mesh, _, _, gt, _, _, _ = _setup(a.mesh, a.size, a.seed)
+    cfg, mesh, _, cams, gt, _, _, _ = _setup(a.mesh, a.size, a.seed)
     rows = []
     for case in sorted(p for p in a.work.iterdir() if (p / "views" / "transforms.json").is_file()):
         views = load_transforms(case / "views" / "transforms.json", mesh)
@@ -112,7 +112,7 @@ def main() -> None:
             row["error"] = (r.stderr.strip().splitlines() or r.stdout.strip().splitlines() or ["?"])[-1]
         else:
             # texrecon's OBJ is in the unit frame we gave it: identity, not load_mesh's normalization
-            row.update(score(tex / "out" / "textured.obj", np.eye(4), gt, cfg, a.held_out))
+            row.update(score(tex / "out" / "textured.obj", np.eye(4), gt, cfg, a.held_out, cams))
         rows.append(row)
         print(f"  {case.name:20s} texrecon " + (f"PSNR {row['psnr']:6.2f}  SSIM {row['ssim']:.3f}  wall {row['wall_s']:5.1f} s"
                                                if "psnr" in row else f"error: {row['error']}"), flush=True)

@@ -14,7 +14,8 @@ never claimed to colour do not count:
 * :func:`coverage`: area-weighted fraction of faces labelled or seen.
 
 :func:`held_out_cameras` are evaluation viewpoints that the default rig does not contain;
-:func:`evaluate_texture` renders a result and the ground truth from them and scores the pair.
+:func:`eval_cameras` are the ones a run is scored on (the metrics stage and the benchmarks that
+rescore a run call it, so they agree); :func:`evaluate_texture` renders a result and the ground truth from them and scores the pair.
 :class:`StageTimer` records wall time and peak memory per named stage.
 """
 
@@ -343,6 +344,31 @@ def held_out_cameras(
             R, t = look_at(dist * d, np.zeros(3), upv)
             cams.append(Camera(K, R, t, width, height, name=f"heldout{len(cams):03d}"))
     return cams
+
+
+def eval_cameras(config, cameras: Sequence[Camera], n: int | None = None) -> list[Camera]:
+    """The held-out cameras a run is evaluated on (its metrics stage's, issue #26).
+
+    :func:`held_out_cameras` with the run's seed and ``rig`` framing (``fov_deg``, ``margin``,
+    ``up``), at the image size of the run's candidate cameras: ``cameras[0]``, not
+    ``config.rig``, so that runs on imported views (whose size is theirs) are scored at their size.
+
+    Parameters
+    ----------
+    config : consistentex.config.RunConfig (uses ``eval.held_out_views``, ``seed`` and ``rig``)
+    cameras : the run's candidate cameras (one image size)
+    n : how many; None: ``config.eval.held_out_views``
+
+    Returns
+    -------
+    list of n :class:`~consistentex.cameras.Camera`, OpenCV convention, unit frame
+    """
+    if not cameras:
+        raise InputError("eval_cameras needs the run's candidate cameras (for the image size), got none")
+    rig = config.rig
+    n = config.eval.held_out_views if n is None else n
+    return held_out_cameras(n, cameras[0].width, cameras[0].height, seed=config.seed, fov_deg=rig.fov_deg,
+                            margin=rig.margin, up=rig.up)
 
 
 def view_angles_deg(a: Sequence[Camera], b: Sequence[Camera]) -> np.ndarray:

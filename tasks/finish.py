@@ -96,7 +96,7 @@ def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> 
 def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     """Metrics -> ``metrics/`` and ``metrics.json``: held-out PSNR/SSIM (when ground truth
     exists), seam error, coverage, stage times."""
-    from consistentex.metrics import coverage, evaluate_texture, held_out_cameras, seam_error
+    from consistentex.metrics import coverage, eval_cameras, evaluate_texture, seam_error
     from consistentex.synthetic import ground_truth
 
     cfg = ctx.config
@@ -129,9 +129,7 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
     arrays = {}
     synthetic = ctx.store.attrs("views").get("source") == "synthetic"
     if n_eval > 0:
-        w, hgt = cams[0].width, cams[0].height
-        eval_cams = held_out_cameras(n_eval, w, hgt, seed=cfg.seed, fov_deg=cfg.rig.fov_deg, margin=cfg.rig.margin,
-                                     up=cfg.rig.up)
+        eval_cams = eval_cameras(cfg, cams)
         if synthetic:
             gt = ground_truth(mesh, ctx.texture, seed=cfg.seed)
             ev = evaluate_texture(result, gt.mesh if gt.albedo == "texture" else gt.albedo, eval_cams)

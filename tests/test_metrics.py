@@ -9,6 +9,7 @@ from consistentex.errors import InputError
 from consistentex.metrics import (
     StageTimer,
     coverage,
+    eval_cameras,
     evaluate_texture,
     held_out_cameras,
     masked_psnr,
@@ -178,6 +179,29 @@ def test_held_out_cameras_are_not_rig_views_and_frame_unit_sphere(seed):
     assert held_out_cameras(5, 32, 32)[0].width == 32 and len(held_out_cameras(5, 32, 32)) == 5
     with pytest.raises(InputError):
         held_out_cameras(0)
+
+
+def test_eval_cameras_take_the_runs_image_size_seed_and_framing():
+    """The metrics stage's cameras: the candidate cameras' size (imported views may differ from
+    config.rig), the run's seed, fov, margin and up axis, eval.held_out_views of them."""
+    from consistentex.config import RunConfig
+
+    cfg = RunConfig.model_validate({"seed": 3, "rig": {"width": 512, "height": 512, "fov_deg": 30.0, "margin": 1.3,
+                                                        "up": "+z"}, "eval": {"held_out_views": 5}})
+    cams = default_rig(RigConfig(width=80, height=60))  # not the config's size
+    got = eval_cameras(cfg, cams)
+    assert len(got) == 5 and {(c.width, c.height) for c in got} == {(80, 60)}
+    want = held_out_cameras(5, 80, 60, seed=3, fov_deg=30.0, margin=1.3, up="+z")
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g.K, w.K)
+        np.testing.assert_array_equal(g.R, w.R)
+        np.testing.assert_array_equal(g.t, w.t)
+    # the seed rotates the rings: another seed, other cameras
+    other = eval_cameras(cfg.model_copy(update={"seed": 4}), cams)
+    assert not np.allclose(other[0].R, got[0].R)
+    assert len(eval_cameras(cfg, cams, n=2)) == 2
+    with pytest.raises(InputError, match="candidate cameras"):
+        eval_cameras(cfg, [])
 
 
 # ----------------------------------------------------------------------------- timer
