@@ -19,11 +19,58 @@ def test_defaults_are_the_library_defaults():
     assert r == RuntimeConfig() and r.workers == 2 and r.dask_address is None
 
 
-def test_runtime_fields_are_part_of_no_stage_hash():
+def _stage_specs() -> dict:
+    """Every StageSpec the tasks package defines, found in its modules' globals (a new stage is
+    picked up without editing this test): ``{"module.NAME": spec}``, each spec once (a module
+    that imports another's spec does not count it twice)."""
+    import importlib
+    import pkgutil
+
+    import consistentex.tasks as pkg
+    from consistentex.tasks.runner import StageSpec
+
+    specs, seen = {}, set()
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        mod = importlib.import_module(f"{pkg.__name__}.{info.name}")
+        for attr, obj in vars(mod).items():
+            if isinstance(obj, StageSpec) and id(obj) not in seen:
+                seen.add(id(obj))
+                specs[f"{info.name}.{attr}"] = obj
+    return specs
+
+
+def _configs() -> list:
+    """A config per method, with and without selection: the cases a callable ``sections`` may
+    answer differently."""
+    methods = RunConfig.model_fields["method"].annotation.__args__
+    return [RunConfig(method=m, select=s) for m in methods for s in (False, True)]
+
+
+def test_runtime_is_in_no_stage_specs_sections():
+    """What would make a rerun redo finished stages because of where it runs: a stage spec that
+    lists ``runtime`` among the config sections of its hash. Checked on the specs themselves."""
+    specs = _stage_specs()
+    # the stages of every method are all found (not an empty loop that passes by accident)
+    groups = sorted(spec.group(0) for spec in specs.values())
+    assert groups == sorted(["cameras", "render", "views", "select", "labels", "bake", "metrics",
+                             "iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "iter/1/focus"]), groups
+    fields = set(RunConfig.model_fields)
+    for cfg in _configs():
+        for name, spec in specs.items():
+            sections = spec.sections(cfg) if callable(spec.sections) else spec.sections
+            assert "runtime" not in sections, (name, cfg.method, sections)
+            assert set(sections) <= fields, (name, sections)
+
+
+def test_runtime_fields_change_no_stage_hash():
+    """The hash each stage spec computes (its sections' stage_hash) is the same for two configs
+    that differ only in ``runtime``, and differs when a section the spec lists changes."""
     base = RunConfig()
-    moved = RunConfig(runtime=RuntimeConfig(workers=7, dask_address="tcp://10.0.0.1:8786"))
-    for section in ("align", "rig", "selection", "method"):
-        assert base.stage_hash(section) == moved.stage_hash(section)
+    moved = RunConfig(runtime=RuntimeConfig(workers=7, dask_address="tcp://10.0.0.1:8786", pairs_per_task=3))
+    assert base.hash() != moved.hash()  # the runtime change is a change of the config
+    for name, spec in _stage_specs().items():
+        sections = spec.sections(base) if callable(spec.sections) else spec.sections
+        assert base.stage_hash(*sections) == moved.stage_hash(*sections), name
     assert "workers" not in AlignConfig().stage_dict()
     assert AlignConfig(min_overlap=0.2).stage_dict() != AlignConfig().stage_dict()
     assert RunConfig(align=AlignConfig(sift_flow=SiftFlowConfig(wsize=3))).stage_hash("align") != base.stage_hash("align")
