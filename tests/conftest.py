@@ -73,30 +73,42 @@ def duck():
     return load_mesh(mesh_path("duck", "Duck.glb"))
 
 
+def nearest_hits(mesh, origin: np.ndarray, dirs: np.ndarray, edge_eps: float = 0.0,
+                 chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force ray cast (Moeller-Trumbore, every triangle tested): the ray parameter
+    ``t (N,) float64`` of the nearest hit of each ray ``origin (3,) + t * dirs (N, 3)`` and its
+    face ``(N,) int64`` (``inf`` and -1 for a miss). ``edge_eps`` widens every triangle by that
+    much in barycentric terms (points exactly on an edge then hit it)."""
+    tri = mesh.unit_vertices[mesh.faces]
+    A, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    t_hit = np.full(len(dirs), np.inf)
+    fid = np.full(len(dirs), -1)
+    for s in range(0, len(dirs), chunk):
+        dd = dirs[s : s + chunk][:, None, :]
+        p = np.cross(dd, e2[None])
+        det = (e1[None] * p).sum(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(np.abs(det) < 1e-15, np.nan, det)
+            tv = (origin - A)[None]
+            u = (tv * p).sum(-1) * inv
+            q = np.cross(tv, e1[None])
+            v = (dd * q).sum(-1) * inv
+            t = (e2[None] * q).sum(-1) * inv
+            ok = (u >= -edge_eps) & (v >= -edge_eps) & (u + v <= 1 + edge_eps) & (t > 1e-9)
+        t = np.where(ok, t, np.inf)
+        j = np.argmin(t, axis=1)
+        best = t[np.arange(len(j)), j]
+        hit = np.isfinite(best)
+        t_hit[s : s + chunk] = best
+        fid[s : s + chunk][hit] = j[hit]
+    return t_hit, fid
+
+
 def brute_force_face_ids(mesh, cam, row_step: int = 1) -> np.ndarray:
     """Independent reference: nearest ray-triangle hit of every pixel ray (of every
     ``row_step``-th pixel row), all triangles tested; ``(H // row_step, W)``."""
     o, d = cam.pixel_rays()
     d = d[::row_step]
     rows = d.shape[0]
-    d = d.reshape(-1, 3)
-    tri = mesh.unit_vertices[mesh.faces]
-    A, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    fid = np.full(len(d), -1)
-    for s in range(0, len(d), 256):
-        dd = d[s : s + 256][:, None, :]
-        p = np.cross(dd, e2[None])
-        det = (e1[None] * p).sum(-1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(np.abs(det) < 1e-15, np.nan, det)
-            tv = (o - A)[None]
-            u = (tv * p).sum(-1) * inv
-            q = np.cross(tv, e1[None])
-            v = (dd * q).sum(-1) * inv
-            t = (e2[None] * q).sum(-1) * inv
-            ok = (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
-        t = np.where(ok, t, np.inf)
-        j = np.argmin(t, axis=1)
-        hit = np.isfinite(t[np.arange(len(j)), j])
-        fid[s : s + 256][hit] = j[hit]
+    _, fid = nearest_hits(mesh, o, d.reshape(-1, 3))
     return fid.reshape(rows, cam.width)

@@ -20,6 +20,8 @@ from consistentex.stitch.labels import (
 )
 from consistentex.stitch.trws import mrf_energy
 
+from ..conftest import nearest_hits
+
 VIEWS = [0, 1, 2, 3, 8, 9]  # two rings' worth of neighbours around spot
 
 
@@ -96,10 +98,37 @@ def test_infeasible_where_a_view_does_not_see_the_face(six):
         assert not np.isfinite(cost[back & ~owns, k]).any()
 
 
-def test_seam_costs_against_direct_sampling(six):
-    """phi_ff'(a, b) recomputed for a few edges by projecting the edge points by hand."""
-    from consistentex.correspond import visible_in
-    from consistentex.sampling import bilinear as _bilinear
+def _ray_cast_visible(mesh, cam, pts: np.ndarray, normals: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Independent visibility (no depth map): no triangle (all of them tested) meets the ray
+    from the camera centre to each surface point ``pts (N, 3)`` more than ``tol`` before it, the
+    point projects inside the image and ``normals (N, 3)`` face the camera. Returns ``(N,) bool``
+    and the points' pixel positions ``(N, 2) float64``, projected by hand."""
+    o = cam.center
+    d = pts - o
+    dist = np.linalg.norm(d, axis=1)
+    first, _ = nearest_hits(mesh, o, d / dist[:, None], edge_eps=1e-9, chunk=128)
+    xc = pts @ cam.R.T + cam.t
+    x = cam.K[0, 0] * xc[:, 0] / xc[:, 2] + cam.K[0, 2]
+    y = cam.K[1, 1] * xc[:, 1] / xc[:, 2] + cam.K[1, 2]
+    inside = (x >= -0.5) & (x <= cam.width - 0.5) & (y >= -0.5) & (y <= cam.height - 0.5)
+    facing = np.einsum("ij,ij->i", normals, o[None] - pts) > 0
+    return (first >= dist - tol) & inside & facing, np.c_[x, y]
+
+
+def test_seam_costs_against_ray_cast_and_scipy(six):
+    """phi_ff'(a, b) for every pair of views on a sample of edges, recomputed without the code's
+    helpers: colours by scipy's order-1 spline (not consistentex.sampling) at positions projected
+    by hand, visibility by a brute-force ray cast (not the depth-map test).
+
+    The code's depth-map test (nearest pixel's depth within DEPTH_TOLERANCE) is stricter than
+    the ray cast on slanted surfaces at 96 px (the nearest pixel centre's depth is off by the
+    slope), so per edge it may use fewer of the samples, or none (then phi falls back to the two
+    faces' mean colours): phi must be the seam cost plus the mean colour difference over some
+    non-empty subset of the samples the ray cast sees in both views, or that fallback.
+    """
+    from itertools import combinations
+
+    from consistentex.tolerances import DEPTH_TOLERANCE
 
     mesh, cams, gb = six
     images, _ = _corrupt(gb, 2)
@@ -113,27 +142,42 @@ def test_seam_costs_against_direct_sampling(six):
     assert np.all(phi[:, ~np.eye(k, dtype=bool)] >= cfg.seam_cost - 1e-12)
     L = np.linalg.norm(mesh.unit_vertices[edges[:, 0]] - mesh.unit_vertices[edges[:, 1]], axis=1)
     np.testing.assert_allclose(w, L / L.mean())
-    rng = np.random.default_rng(0)
-    checked = 0
-    for e in rng.choice(len(pairs), 1500, replace=False):
-        a, b = 0, 1
-        u, v = mesh.unit_vertices[edges[e]]
-        ts = (np.arange(cfg.edge_samples) + 1) / (cfg.edge_samples + 1)
-        pts = u[None] * (1 - ts)[:, None] + v[None] * ts[:, None]
-        n = mesh.face_normals()[pairs[e]].sum(0)
-        n = np.repeat((n / np.linalg.norm(n))[None], len(pts), 0)
-        ca, va = [], []
-        for view in (a, b):
-            uv, ok = visible_in(pts, n, cams[view], gb.depth[view], gb.mask[view])
-            va.append(ok)
-            ca.append(_bilinear(images[view].astype(np.float32) / 255, np.clip(uv[:, 0], 0, 95), np.clip(uv[:, 1], 0, 95)))
-        both = va[0] & va[1]
-        if not both.any():
-            continue
-        want = cfg.seam_cost + np.abs(ca[0] - ca[1]).mean(1)[both].mean()
-        assert phi[e, a, b] == pytest.approx(want, abs=1e-5)
-        checked += 1
-    assert checked > 50
+    sample = np.random.default_rng(0).choice(len(pairs), 400, replace=False)
+    S = cfg.edge_samples
+    ts = (np.arange(S) + 1) / (S + 1)
+    u, v = mesh.unit_vertices[edges[sample, 0]], mesh.unit_vertices[edges[sample, 1]]
+    pts = (u[:, None] * (1 - ts)[None, :, None] + v[:, None] * ts[None, :, None]).reshape(-1, 3)
+    n = mesh.face_normals()[pairs[sample]].sum(1)
+    n = np.repeat(n / np.linalg.norm(n, axis=1, keepdims=True), S, axis=0)
+    vis, col = [], []
+    for view in range(k):
+        ok, xy = _ray_cast_visible(mesh, cams[view], pts, n, DEPTH_TOLERANCE)
+        img = images[view].astype(np.float64) / 255
+        # mode 'nearest' reads the border sample outside the image, as clipping the position does
+        c = np.stack([ndimage.map_coordinates(img[..., ch], [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+                      for ch in range(3)], -1)
+        vis.append(ok.reshape(-1, S))
+        col.append(c.reshape(-1, S, 3))
+    subsets = [list(c) for r in range(1, S + 1) for c in combinations(range(S), r)]
+    f0, f1 = pairs[sample, 0], pairs[sample, 1]
+    subset, fallback, compared = 0, 0, 0
+    for a in range(k):
+        for b in range(a + 1, k):
+            both = vis[a] & vis[b]
+            diff = np.abs(col[a] - col[b]).mean(-1)  # (edges, S)
+            fb = 0.5 * (np.abs(mc[f0, a] - mc[f0, b]).mean(-1) + np.abs(mc[f1, a] - mc[f1, b]).mean(-1))
+            for e in np.flatnonzero(both.any(1)):
+                got = phi[sample[e], a, b] - cfg.seam_cost
+                compared += 1
+                if min(abs(got - diff[e, sub].mean()) for sub in subsets if both[e, sub].all()) < 1e-5:
+                    subset += 1
+                elif abs(got - fb[e]) < 1e-5:
+                    fallback += 1
+    assert compared > 1000
+    # a few samples the depth test accepts and the ray cast does not (occlusion boundaries);
+    # measured: 794 of 1157 by a subset, 361 by the fallback, 2 by neither
+    assert (subset + fallback) / compared > 0.98, (subset, fallback, compared)
+    assert subset / compared > 0.6, (subset, fallback, compared)  # colours compared on most edges
 
 
 def test_stitch_labels_avoids_the_corrupted_view_and_reports_its_energy(six):
