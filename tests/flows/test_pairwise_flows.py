@@ -99,6 +99,61 @@ def test_fan_out_stores_every_pair_equal_to_serial(store, serial, dask_run):
     # fan-out is measured by benchmarks/bench_pairwise_flows.py.)
 
 
+def _through_geometry(gb, cams, images, i: int, j: int) -> np.ndarray:
+    """View j's colours brought into view i by the surface, without the library's maps: each
+    pixel's point from view i's depth (``origin + depth * ray``), projected into view j by hand,
+    sampled by scipy's order-1 spline. ``(H, W, 3) float64``, uint8 levels."""
+    from scipy import ndimage
+
+    o, d = cams[i].pixel_rays()
+    X = o + gb.depth[i][..., None].astype(np.float64) * d
+    c = cams[j]
+    xc = X @ c.R.T + c.t
+    x = c.K[0, 0] * xc[..., 0] / xc[..., 2] + c.K[0, 2]
+    y = c.K[1, 1] * xc[..., 1] / xc[..., 2] + c.K[1, 2]
+    img = images[j].astype(np.float64)
+    return np.stack([ndimage.map_coordinates(img[..., ch], [y, x], order=1, mode="nearest") for ch in range(3)], -1)
+
+
+def _error_through(view_i: np.ndarray, warped: np.ndarray, f: np.ndarray, mask: np.ndarray) -> float:
+    """Sum over ``mask`` of the mean |view i(p) - warped(p + f(p))| (scipy bilinear), uint8 levels."""
+    from scipy import ndimage
+
+    yy, xx = np.mgrid[0 : mask.shape[0], 0 : mask.shape[1]].astype(np.float64)
+    at = [yy + f[..., 1], xx + f[..., 0]]
+    s = np.stack([ndimage.map_coordinates(warped[..., ch], at, order=1, mode="nearest") for ch in range(3)], -1)
+    return float(np.abs(view_i.astype(np.float64) - s).mean(-1)[mask].sum())
+
+
+def test_stored_flows_bring_view_j_closer_to_view_i(store, dask_run):
+    """An independent check of what the fan-out stored (the serial loop above is the same
+    pair_flow): view j brought into view i by the geometry (by hand, scipy sampling) and then
+    moved by the stored f_ij matches view i better than without it, on every pair, both ways.
+    The views here are too small (62-px overlaps at 96 px) for drift_residual's ground truth,
+    which needs eroded overlaps; measured: 14284 against 16912 levels over the 4 pairs (0.84),
+    a flow stored in the other direction's slot or another pair's gives 1.0, a negated one 1.1."""
+    from consistentex.tasks.context import RunContext
+    from consistentex.tasks.stages import load_gbuffers
+
+    ctx = RunContext.load(store)
+    s = ctx.store
+    gb, cams, images = load_gbuffers(ctx), ctx.cameras(), s.read("views", "images")
+    st = "iter/0/flow"
+    before = after = 0.0
+    for k, (i, j) in enumerate(s.read(st, "pairs").tolist()):
+        pair_before = pair_after = 0.0
+        for a, b, f, m in ((i, j, "f_ij", "mask_i"), (j, i, "f_ji", "mask_j")):
+            warped = _through_geometry(gb, cams, images, a, b)
+            mask = np.asarray(s.read(st, m, k), dtype=bool)
+            flow = np.asarray(s.read(st, f, k), dtype=np.float64)
+            assert mask.any() and not flow[~mask].any()
+            pair_before += _error_through(images[a], warped, np.zeros_like(flow), mask)
+            pair_after += _error_through(images[a], warped, flow, mask)
+        assert pair_after < pair_before, ((i, j), pair_after, pair_before)
+        before, after = before + pair_before, after + pair_after
+    assert after < 0.9 * before, (after, before)
+
+
 def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
     from consistentex.errors import StoreError
     from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, pair_flows_task, prepare_pairs_task
