@@ -18,13 +18,30 @@ TINY = ["rig.width=96", "rig.height=96", "rig.n_azimuth=6", "rig.elevations_deg=
         "eval.held_out_views=3", "runtime.workers=1", "alternation.iterations=2", "alternation.tol=0"]
 
 
+def _run(out, extra: list[str] = ()) -> dict:
+    cfg = load_config(None, TINY + list(extra))
+    return texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
+                        texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("full") / "spot"
-    cfg = load_config(None, TINY)
-    m = texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out),
-                     texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
-    return out, m
+    return out, _run(out)
+
+
+@pytest.fixture(scope="module")
+def noalign_run(tmp_path_factory):
+    """The 'no alignment' ablation of the same case (colour adjustment and labels, no warp)."""
+    out = tmp_path_factory.mktemp("noalign") / "spot"
+    return out, _run(out, ["alternation.align=false"])
+
+
+@pytest.fixture(scope="module")
+def average_run(tmp_path_factory):
+    """The 'average' baseline on the same views."""
+    out = tmp_path_factory.mktemp("average") / "spot"
+    return out, _run(out, ["method=average"])
 
 
 def test_full_runs_the_alternation_and_records_it(full_run):
@@ -81,13 +98,34 @@ def test_reflow_recomputes_the_flows_of_later_iterations_on_the_focus(full_run, 
     assert f1.sum() < np.asarray(g["iter/0/flow/mask_i"][:]).sum()
 
 
-def test_full_is_the_default_and_ablations_are_recorded(tmp_path):
-    cfg = load_config(None, TINY + ["alternation.align=false"])
-    assert cfg.method == "full"
-    m = texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(tmp_path / "noalign"),
-                     texture=str(mesh_path("spot", "spot_texture.png")), config=cfg.model_dump(mode="json"))
+def test_full_beats_its_baselines_against_the_true_texture(full_run, noalign_run, average_run, spot):
+    """Against the ground truth (the synthetic views are perturbed renders of spot's own
+    texture): the held-out PSNR the run reports is recomputed by hand from its stored held-out
+    renders, whose truth is spot's texture rendered from the run's held-out cameras; and the
+    alignment is worth something: 'full' beats its no-alignment ablation and 'average' on the
+    same views (measured at this size: 20.73 dB against 18.41 and 18.78; clean views give 26.72)."""
+    from consistentex.metrics import eval_cameras
+    from consistentex.render import render_gbuffers
+    from consistentex.tasks.context import RunContext
+
+    out, m = full_run
+    ctx = RunContext.load(out / "run.zarr")
+    truth = np.asarray(ctx.store.read("metrics", "truth"))
+    result = np.asarray(ctx.store.read("metrics", "result")).astype(np.float64)
+    mask = np.asarray(ctx.store.read("metrics", "mask"), dtype=bool)
+    assert truth.shape[0] == 3 and mask.mean() > 0.1
+    np.testing.assert_array_equal(truth, render_gbuffers(spot, eval_cameras(ctx.config, ctx.cameras())).albedo)
+    mse = ((result - truth.astype(np.float64)) ** 2)[mask].mean()
+    assert m["psnr"] == pytest.approx(10 * np.log10(255.0**2 / mse), abs=1e-6)
+    for name, (_, base) in (("no alignment", noalign_run), ("average", average_run)):
+        assert m["psnr"] > base["psnr"] + 1.0, (name, m["psnr"], base["psnr"])
+
+
+def test_full_is_the_default_and_ablations_are_recorded(noalign_run):
+    assert load_config(None, TINY).method == "full"
+    out, m = noalign_run
     assert m["ablation"]["no_align"] is True and m["iterations_run"] == 1
-    g = zarr.open_group(str(tmp_path / "noalign" / "run.zarr"), mode="r")
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
     assert "iter/0/labels" in g and "iter/0/warp" not in g and m["coverage"] > 0.9
     assert g["bake"].attrs["through_warp"] is False  # no warp to sample through
 
