@@ -62,7 +62,10 @@ def perturb_sets(kind: str) -> list[str]:
     return [v for k, v in OFF.items() if k != kind]
 
 
-def run_case(work: Path, mesh: str, method: str, seed: int, size: int, perturb: str, extra: list[str]) -> dict:
+def case_command(work: Path, mesh: str, method: str, seed: int, size: int, perturb: str,
+                 extra: list[str]) -> tuple[list[str], Path]:
+    """The CLI command of one case (``python -m consistentex.flows.cli texture ...``, absolute
+    paths) and its run folder under ``work``."""
     args = list(METHODS[method])
     sets = [f"rig.width={size}", f"rig.height={size}", "bake.size=1024", "eval.held_out_views=6"] + extra
     if "CLEAN" in args:
@@ -76,6 +79,11 @@ def run_case(work: Path, mesh: str, method: str, seed: int, size: int, perturb: 
     out = work / f"{mesh}-{seed}-{perturb}-{tag}"
     cmd = [sys.executable, "-m", "consistentex.flows.cli", "texture", *mesh_args, "--synthetic", "--out", str(out),
            "--seed", str(seed), "--quiet", *args] + [x for s in sets for x in ("--set", s)]
+    return cmd, out
+
+
+def run_case(work: Path, mesh: str, method: str, seed: int, size: int, perturb: str, extra: list[str]) -> dict:
+    cmd, out = case_command(work, mesh, method, seed, size, perturb, extra)
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     row = {"mesh": mesh, "seed": seed, "perturb": perturb, "method": method, "size": size,
