@@ -15,7 +15,8 @@ never claimed to colour do not count:
 
 :func:`held_out_cameras` are evaluation viewpoints that the default rig does not contain;
 :func:`eval_cameras` are the ones a run is scored on (the metrics stage and the benchmarks that
-rescore a run call it, so they agree); :func:`evaluate_texture` renders a result and the ground truth from them and scores the pair.
+rescore a run call it, so they agree); :func:`evaluate_texture` renders a result and the ground
+truth from them and scores the pair.
 :class:`StageTimer` records wall time and peak memory per named stage.
 """
 

@@ -27,7 +27,7 @@ import numpy as np
 from .cameras import Camera, camera_to_pyrender_pose
 from .errors import RenderError
 from .mesh import Mesh
-from .sampling import remap_points  # noqa: F401  (public here too; sample_texture uses it)
+from .sampling import remap_points  # sample_texture's sampler; render.remap_points stays a public name
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 

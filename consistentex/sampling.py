@@ -150,7 +150,7 @@ def remap_points(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> 
     import cv2
 
     n = len(x)
-    # cv2.remap takes 2-D maps of at most 32767 columns: lay the points out in rows of 1024
+    # cv2.remap wants 2-D maps, each side below SHRT_MAX: lay the points out in rows of 1024
     cols = 1024
     rows = max(1, -(-n // cols))
     pad = rows * cols - n
