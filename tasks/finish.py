@@ -28,7 +28,7 @@ def _result_mesh(ctx: RunContext):
     return validate_mesh(V, F, uv=uv, textures=(tex,), face_material=np.zeros(len(F), np.int32), source="result")
 
 
-def _bake(ctx: RunContext, t: int) -> StageOutput:
+def compute_bake(ctx: RunContext, t: int) -> StageOutput:
     """The labelled views baked into a UV atlas (``consistentex.bake.bake.bake``), exported as
     GLB and OBJ (written before the marker: a bake killed after them is redone and rewrites them)."""
     from consistentex.bake.atlas import uv_atlas
@@ -91,7 +91,7 @@ def _consensus(ctx: RunContext, views: list[int], eval_cams: list, ev: dict) -> 
                           "seconds": round(time.perf_counter() - t0, 2)}}
 
 
-def _evaluate(ctx: RunContext, t: int) -> StageOutput:
+def compute_metrics(ctx: RunContext, t: int) -> StageOutput:
     """Metrics -> ``metrics/`` and ``metrics.json``: held-out PSNR/SSIM (when ground truth
     exists), seam error, coverage, stage times."""
     from consistentex.metrics import coverage, eval_cameras, evaluate_texture, seam_error
@@ -160,7 +160,7 @@ def _evaluate(ctx: RunContext, t: int) -> StageOutput:
 
 @task(name="evaluate", **TASK_OPTS)
 def evaluate_task(store_path: str, upstream: str = "") -> str:
-    """Metrics -> ``metrics/`` and ``metrics.json`` (see :func:`_evaluate`)."""
+    """Metrics -> ``metrics/`` and ``metrics.json`` (see :func:`compute_metrics`)."""
     return run_stage(store_path, registry().METRICS)
 
 

@@ -23,7 +23,7 @@ from .alternate import (
     labels_upstream,
     warp_stage,
 )
-from .finish import OUTPUT_FILES, _bake, _evaluate, compute_report
+from .finish import OUTPUT_FILES, compute_bake, compute_metrics, compute_report
 from .flows_pairs import compute_flows, flow_stage, focus_stage, plan_flows
 from .runner import FanOut, StageSpec
 from .stages import (
@@ -90,8 +90,8 @@ FINAL_LABELS = StageSpec(FINAL_LABELS_GROUP, ("method", "alternation", "stitch")
 # --- after the loop --------------------------------------------------------------------------------
 
 BAKE = StageSpec(BAKE_GROUP, ("bake", "method"), lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP, FINAL_LABELS_GROUP],
-                 _bake, outputs=lambda ctx: [ctx.out_dir / f for f in OUTPUT_FILES])
-METRICS = StageSpec(METRICS_GROUP, ("eval", "rig", "seed"), lambda t: [BAKE_GROUP, FINAL_LABELS_GROUP], _evaluate,
+                 compute_bake, outputs=lambda ctx: [ctx.out_dir / f for f in OUTPUT_FILES])
+METRICS = StageSpec(METRICS_GROUP, ("eval", "rig", "seed"), lambda t: [BAKE_GROUP, FINAL_LABELS_GROUP], compute_metrics,
                     outputs=lambda ctx: [ctx.out_dir / "metrics.json"])
 REPORT = StageSpec(REPORT_GROUP, _every_result_section,
                    lambda t: [VIEWS_GROUP, SELECT_GROUP, FINAL_LABELS_GROUP, BAKE_GROUP, METRICS_GROUP], compute_report,

@@ -52,8 +52,13 @@ def test_runtime_is_in_no_stage_specs_sections():
     specs = _stage_specs()
     # the stages of every method are all found (not an empty loop that passes by accident)
     groups = sorted(spec.group(0) for spec in specs.values())
-    assert groups == sorted(["cameras", "render", "views", "select", "labels", "bake", "metrics",
-                             "iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "iter/1/focus"]), groups
+    assert groups == sorted(["imported", "cameras", "render", "views", "select", "labels", "bake", "metrics",
+                             "report", "iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels",
+                             "iter/1/focus", "labels"]), groups  # 'labels': a baseline's and the loop's last
+    # and the registry lists each of them, in the order a run meets them
+    from consistentex.tasks.specs import STAGES
+
+    assert sorted(map(id, STAGES)) == sorted(map(id, specs.values()))
     fields = set(RunConfig.model_fields)
     for cfg in _configs():
         for name, spec in specs.items():
