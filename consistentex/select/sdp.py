@@ -22,7 +22,7 @@ enumeration, n <= 16) solve the same integer problem for comparison.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable, Literal
 
 import numpy as np
@@ -332,89 +332,32 @@ def select_views(
     t0 = time.perf_counter()
     fn = "select_views"
     s, S, lam, rows, fx = _validate(fn, scores, consistency, coverage, lam, fixed)
-    solver_u = str(solver).upper()
-    if solver_u not in _SOLVERS:
-        raise InputError(f"{fn}: solver must be one of {_SOLVERS}, got {solver!r}")
-    if formulation not in ("reduced", "masked"):
-        raise InputError(f"{fn}: formulation must be 'reduced' or 'masked', got {formulation!r}")
+    solver_u = _check_solver(fn, solver, formulation)
     n = s.shape[0]
     Crows = rows.rows[rows.minimal]
     max_rounds = n if max_rounds is None else int(max_rounds)
     chosen = list(fx)
-    z_rounds: list[np.ndarray] = []
-    objs: list[float] = []
-    statuses: list[str] = []
-    round_s: list[float] = []
+    log = _RoundLog()
     t_prep = time.perf_counter() - t0
     t_build = 0.0
     if not _covers(Crows, chosen):
-        import cvxpy as cp
-
-        kw = _solver_kwargs(solver_u, eps)
-        ok_status = {cp.OPTIMAL} | ({cp.OPTIMAL_INACCURATE} if accept_inaccurate else set())
-        if formulation == "masked":
-            tb = time.perf_counter()
-            prob, z, fix = _build_problem(s, S, lam, Crows)
-            t_build = time.perf_counter() - tb
-        while not _covers(Crows, chosen):
-            r = len(z_rounds) + 1
-            if r > max_rounds:
-                raise SolverError(
-                    f"{fn}: coverage not reached after max_rounds = {max_rounds} SDP rounds "
-                    f"(fixed {len(chosen)} of {n} views); expected max_rounds >= the views needed"
-                )
-            tr = time.perf_counter()
-            if formulation == "masked":
-                mask = np.zeros(n)
-                mask[chosen] = 1.0
-                fix.value = mask
-                U, const = np.arange(n), 0.0
-            else:
-                U, lin, S_UU, rows_U, const = _reduced_round(s, S, lam, Crows, chosen)
-                prob, z, fix = _build_problem(lin, S_UU, lam, rows_U)
-                fix.value = np.zeros(U.shape[0])
-            try:
-                prob.solve(solver=solver_u, warm_start=True, **kw)
-            except Exception as exc:  # cvxpy.SolverError and anything the solver binding raises
-                text = str(exc).strip()
-                msg = text.splitlines()[0] if text else ""
-                raise SolverError(
-                    f"{fn}: round {r}: solver {solver_u} failed ({type(exc).__name__}: {msg}); "
-                    "expected a solved SDP"
-                ) from None
-            round_s.append(time.perf_counter() - tr)
-            statuses.append(str(prob.status))
-            zu = None if z.value is None else np.asarray(z.value, dtype=np.float64).reshape(-1)
-            if prob.status not in ok_status or zu is None or not np.isfinite(zu).all():
-                raise SolverError(
-                    f"{fn}: round {r}: solver {solver_u} returned status {prob.status!r}; "
-                    "expected 'optimal'" + (" or 'optimal_inaccurate'" if accept_inaccurate else "")
-                )
-            zv = np.ones(n)
-            zv[U] = zu
-            zv[chosen] = 1.0
-            z_rounds.append(zv)
-            objs.append(float(prob.value) + const)
-            free = np.ones(n, dtype=bool)
-            free[chosen] = False
-            if batch_integral:
-                near1 = zv >= 1.0 - integral_tol
-                integral = bool(np.all((zv <= integral_tol) | near1))
-                cand = [int(i) for i in np.argsort(-zv, kind="stable") if free[i] and near1[i]]
-                if integral and _covers(Crows, chosen + cand):
-                    chosen.extend(cand)
-                    break
-            chosen.append(_pick(zv, free, s, S, lam, Crows, chosen, tie_tol))
+        # Eq. (SDP:Cons), one round per fixed view until every coverable face is covered
+        t_build = _sequential_rounds(
+            fn, s, S, lam, Crows, chosen, log, solver_u=solver_u, formulation=formulation,
+            eps=eps, max_rounds=max_rounds, batch_integral=batch_integral,
+            integral_tol=integral_tol, accept_inaccurate=accept_inaccurate, tie_tol=tie_tol,
+        )
     if prune and len(chosen) > len(fx):
+        # views fixed early can become redundant once later views cover their faces
         chosen = _reverse_delete(s, S, lam, Crows, chosen, set(fx), ties=True)
     total = time.perf_counter() - t0
     return SelectionResult(
         indices=tuple(chosen),
         objective=selection_objective(s, S, lam, chosen),
-        z_rounds=np.asarray(z_rounds, dtype=np.float64).reshape(len(z_rounds), n),
-        relaxed_objectives=np.asarray(objs, dtype=np.float64),
-        statuses=tuple(statuses),
-        timings={"prepare": t_prep, "build": t_build, "rounds": tuple(round_s), "total": total},
+        z_rounds=np.asarray(log.z_rounds, dtype=np.float64).reshape(len(log.z_rounds), n),
+        relaxed_objectives=np.asarray(log.objs, dtype=np.float64),
+        statuses=tuple(log.statuses),
+        timings={"prepare": t_prep, "build": t_build, "rounds": tuple(log.round_s), "total": total},
         uncovered_faces=rows.uncovered_faces,
         n_rows=int(Crows.shape[0]),
         method="sdp",
@@ -422,6 +365,116 @@ def select_views(
         lam=lam,
         solver=solver_u,
     )
+
+
+def _check_solver(fn: str, solver: str, formulation: str) -> str:
+    """The solver's upper-case name (one of ``_SOLVERS``); ``InputError`` on an unknown solver
+    or formulation."""
+    solver_u = str(solver).upper()
+    if solver_u not in _SOLVERS:
+        raise InputError(f"{fn}: solver must be one of {_SOLVERS}, got {solver!r}")
+    if formulation not in ("reduced", "masked"):
+        raise InputError(f"{fn}: formulation must be 'reduced' or 'masked', got {formulation!r}")
+    return solver_u
+
+
+@dataclass
+class _RoundLog:
+    """What each SDP round of :func:`select_views` left: its ``(n,) float64`` z (fixed views
+    at 1), its relaxed objective, cvxpy status and wall seconds."""
+
+    z_rounds: list = field(default_factory=list)
+    objs: list = field(default_factory=list)
+    statuses: list = field(default_factory=list)
+    round_s: list = field(default_factory=list)
+
+
+def _sequential_rounds(fn, s, S, lam, Crows, chosen, log, *, solver_u, formulation, eps,
+                       max_rounds, batch_integral, integral_tol, accept_inaccurate,
+                       tie_tol) -> float:
+    """Run the SDP rounds until the views of ``chosen`` cover every row of ``Crows``.
+
+    ``s`` (n,) float64, ``S`` (n, n) float64, ``Crows`` (rows, n) bool; ``chosen`` (list of
+    int) is extended in place, ``log`` (:class:`_RoundLog`) gets one entry per round. Returns
+    the seconds spent building the masked problem (0.0 for 'reduced').
+    """
+    import cvxpy as cp
+
+    n = s.shape[0]
+    kw = _solver_kwargs(solver_u, eps)
+    ok_status = {cp.OPTIMAL} | ({cp.OPTIMAL_INACCURATE} if accept_inaccurate else set())
+    t_build = 0.0
+    if formulation == "masked":
+        tb = time.perf_counter()
+        prob, z, fix = _build_problem(s, S, lam, Crows)
+        t_build = time.perf_counter() - tb
+    while not _covers(Crows, chosen):
+        r = len(log.z_rounds) + 1
+        if r > max_rounds:
+            raise SolverError(
+                f"{fn}: coverage not reached after max_rounds = {max_rounds} SDP rounds "
+                f"(fixed {len(chosen)} of {n} views); expected max_rounds >= the views needed"
+            )
+        tr = time.perf_counter()
+        if formulation == "masked":
+            mask = np.zeros(n)
+            mask[chosen] = 1.0
+            fix.value = mask
+            U, const = np.arange(n), 0.0
+        else:
+            U, lin, S_UU, rows_U, const = _reduced_round(s, S, lam, Crows, chosen)
+            prob, z, fix = _build_problem(lin, S_UU, lam, rows_U)
+            fix.value = np.zeros(U.shape[0])
+        zu = _solve_round(fn, r, prob, z, solver_u, kw, ok_status, accept_inaccurate, log, tr)
+        zv = np.ones(n)
+        zv[U] = zu
+        zv[chosen] = 1.0
+        log.z_rounds.append(zv)
+        log.objs.append(float(prob.value) + const)
+        free = np.ones(n, dtype=bool)
+        free[chosen] = False
+        if batch_integral:
+            cand = _integral_batch(zv, free, Crows, chosen, integral_tol)
+            if cand is not None:
+                chosen.extend(cand)
+                break
+        chosen.append(_pick(zv, free, s, S, lam, Crows, chosen, tie_tol))
+    return t_build
+
+
+def _solve_round(fn, r, prob, z, solver_u, kw, ok_status, accept_inaccurate, log, tr) -> np.ndarray:
+    """Solve round ``r``'s problem and check it; returns z of its (free) views, ``(m,)
+    float64``. Logs the round's wall seconds (since ``tr``) and status; ``SolverError`` when
+    the solver fails or returns no finite optimum."""
+    try:
+        prob.solve(solver=solver_u, warm_start=True, **kw)
+    except Exception as exc:  # cvxpy.SolverError and anything the solver binding raises
+        text = str(exc).strip()
+        msg = text.splitlines()[0] if text else ""
+        raise SolverError(
+            f"{fn}: round {r}: solver {solver_u} failed ({type(exc).__name__}: {msg}); "
+            "expected a solved SDP"
+        ) from None
+    log.round_s.append(time.perf_counter() - tr)
+    log.statuses.append(str(prob.status))
+    zu = None if z.value is None else np.asarray(z.value, dtype=np.float64).reshape(-1)
+    if prob.status not in ok_status or zu is None or not np.isfinite(zu).all():
+        raise SolverError(
+            f"{fn}: round {r}: solver {solver_u} returned status {prob.status!r}; "
+            "expected 'optimal'" + (" or 'optimal_inaccurate'" if accept_inaccurate else "")
+        )
+    return zu
+
+
+def _integral_batch(zv, free, Crows, chosen, integral_tol) -> list[int] | None:
+    """The free views with z near 1, largest z first, when the round's ``zv`` ((n,) float64) is
+    integral within ``integral_tol`` and those views complete the cover; else None."""
+    near1 = zv >= 1.0 - integral_tol
+    integral = bool(np.all((zv <= integral_tol) | near1))
+    cand = [int(i) for i in np.argsort(-zv, kind="stable") if free[i] and near1[i]]
+    if integral and _covers(Crows, chosen + cand):
+        return cand
+    return None
 
 
 def recover_coverage(coverage: np.ndarray, chosen: Iterable[int], k: int) -> np.ndarray:
