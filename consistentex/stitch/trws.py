@@ -429,12 +429,8 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     t0 = time.perf_counter()
     # (A per-edge pairwise array is checked for finiteness while it is copied, below.)
     U, ed, P, w = _check_problem(unary, edges, pairwise, edge_weight, keep_float32=True, check_per_edge=False)
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
-        raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
-    if not isinstance(tol, (int, float, np.floating, np.integer)) or not np.isfinite(tol) or tol < 0:
-        raise InputError(f"tol must be a finite number >= 0, got {tol!r}")
+    _check_stopping(max_iterations, tol)
     N, K = U.shape
-    E = len(ed)
     feas = np.isfinite(U)
     live = feas.any(axis=1)
     active = live[ed[:, 0]] & live[ed[:, 1]]
@@ -443,6 +439,48 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     init_lab = None if init is None else _check_labels(init, N, K, "init")
 
     # The internal problem: nodes in processing order, edges sorted by their ends' ranks.
+    perm, se, ea, eb = _chain_order(order, N, ed, ae)
+    # Pairwise kind: Potts O(K) messages when the shared matrix is c (1 - I) and c w >= 0.
+    kind, Pk, wk, Pe, spread_pw = _pairwise_kind(P, w, se, active, ae, K)
+    feas_i, live_i, Ui = _internal_unary(U, feas, live, perm, spread_pw)
+    wi = np.ascontiguousarray(wk[se])
+    # Slots: each edge twice, once at each end, grouped by node (see _pass).
+    ptr, nb, eid, side, twin, gamma = _slots(ea, eb, N)
+
+    # Starting labelling: init (repaired) or the cheapest feasible unary label.
+    cheapest, best_lab = _start_labels(init_lab, perm, feas_i, live_i, Ui)
+    best_e = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, best_lab))
+
+    if A == 0:
+        # No pairwise terms: the cheapest feasible label is optimal.
+        best_lab = cheapest
+        best_e = best_b = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, cheapest))
+        energies, bounds, reason, it = [best_e], [best_b], "trivial", 0
+    else:
+        best_lab, best_e, best_b, energies, bounds, it, reason = _iterate(
+            kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, ea, eb,
+            best_lab, best_e, max_iterations, tol)
+    out = np.full(N, -1, dtype=np.int32)
+    out[perm] = best_lab
+    return TrwsResult(out, best_e, best_b, energies, bounds, it, reason != "max_iterations",
+                      time.perf_counter() - t0, reason)
+
+
+def _check_stopping(max_iterations, tol) -> None:
+    """``InputError`` unless ``max_iterations`` is an int >= 1 and ``tol`` a finite number >= 0."""
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
+    if not isinstance(tol, (int, float, np.floating, np.integer)) or not np.isfinite(tol) or tol < 0:
+        raise InputError(f"tol must be a finite number >= 0, got {tol!r}")
+
+
+def _chain_order(order, N: int, ed: np.ndarray, ae: np.ndarray):
+    """Nodes in processing order and the active edges sorted by their ends' ranks.
+
+    ``ed`` (E, 2) int64, ``ae`` (A,) int64 the active edges. Returns ``perm`` (N,) int64 (the
+    ``r``-th node), ``se`` (A,) int64 (original edge of each sorted edge) and ``ea, eb`` (A,)
+    int64 (the ranks of its two ends, C-contiguous).
+    """
     perm = _node_order(order, N, ed[ae, 0], ed[ae, 1])
     rank = np.empty(N, dtype=np.int64)
     rank[perm] = np.arange(N)
@@ -450,14 +488,25 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     eo = np.argsort(np.minimum(ra, rb) * N + np.maximum(ra, rb), kind="stable")
     se = ae[eo]
     ea, eb = np.ascontiguousarray(ra[eo]), np.ascontiguousarray(rb[eo])
+    return perm, se, ea, eb
 
-    # Pairwise kind: Potts O(K) messages when the shared matrix is c (1 - I) and c w >= 0.
+
+def _pairwise_kind(P, w, se, active, ae, K: int):
+    """The message kind and its pairwise data.
+
+    ``P`` (K, K) or (E, K, K) float, ``w`` (E,) float64, ``se`` (A,) int64 sorted active edges,
+    ``active`` (E,) bool, ``ae`` (A,) int64. Returns ``kind`` (``_PER_EDGE``, ``_POTTS`` or
+    ``_SHARED``), ``Pk`` (K, K) shared matrix (or a (1, 1) placeholder), ``wk`` (E,) float64
+    edge weights (``c w`` for Potts), ``Pe`` (A, K, K) weighted per-edge terms in processing
+    order (float32 only when exact: float32 input, unit weights; else a (1, 1, 1) placeholder)
+    and ``spread_pw``, a bound on the spread of the pairwise energy.
+    """
     Pe = np.zeros((1, 1, 1))
     if P.ndim == 3:
         kind, Pk, wk = _PER_EDGE, np.zeros((1, 1)), w
         # The weighted terms, in processing order (float32 kept only when exact: unit weights).
         dt = np.float32 if P.dtype == np.float32 and (w == 1).all() else np.float64
-        Pe = np.empty((A, K, K), dtype=dt)
+        Pe = np.empty((len(se), K, K), dtype=dt)
         finite, spread_pw = _gather_edges(P, w, se, Pe)
         inactive = np.flatnonzero(~active)
         if not finite or (len(inactive) and not np.isfinite(P[inactive]).all()):
@@ -469,6 +518,16 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
         else:
             kind, Pk, wk = _SHARED, P, w
         spread_pw = float(np.abs(w[ae]).sum() * (P.max() - P.min()))
+    return kind, Pk, wk, Pe, spread_pw
+
+
+def _internal_unary(U, feas, live, perm, spread_pw: float):
+    """Unaries in processing order with infeasible labels at a finite high cost.
+
+    ``U`` (N, K) float64 (``+inf`` infeasible), ``feas`` (N, K) bool, ``live`` (N,) bool (has a
+    feasible label). Returns ``feas_i`` (N, K) bool, ``live_i`` (N,) bool and ``Ui`` (N, K)
+    float64, all in the order ``perm``.
+    """
     # Infeasible cost: above the spread of any feasible energy, so the LP never profits from it.
     hi_r = np.where(feas, U, -np.inf).max(axis=1)[live]
     lo_r = np.where(feas, U, np.inf).min(axis=1)[live]
@@ -477,9 +536,18 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     feas_i = np.ascontiguousarray(feas[perm])
     live_i = np.ascontiguousarray(live[perm])
     Ui = np.where(feas_i, U[perm], high + 1.0 + 2.0 * spread)
-    wi = np.ascontiguousarray(wk[se])
+    return feas_i, live_i, Ui
 
-    # Slots: each edge twice, once at each end, grouped by node (see _pass).
+
+def _slots(ea: np.ndarray, eb: np.ndarray, N: int):
+    """Each edge twice, once at each end, grouped by node (the layout :func:`_pass` walks).
+
+    ``ea, eb`` (A,) int64 end ranks. Returns ``ptr`` (N + 1,) int64 (node r's slots are
+    ``ptr[r]:ptr[r+1]``) and, per slot, ``nb`` (2A,) int64 the other end, ``eid`` (2A,) int64
+    the edge, ``side`` (2A,) int64 (0: the slot's node is ``ea``), ``twin`` (2A,) int64 the
+    slot at the other end; ``gamma`` (N,) float64 = 1 / max(in-, out-degree, 1).
+    """
+    A = len(ea)
     owner = np.concatenate([ea, eb])
     nbr = np.concatenate([eb, ea])
     so = np.argsort(owner * N + nbr, kind="stable")
@@ -495,8 +563,14 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
     n_out = np.bincount(owner[nb > owner], minlength=N)
     n_in = np.bincount(owner[nb < owner], minlength=N)
     gamma = 1.0 / np.maximum(np.maximum(n_in, n_out), 1)
+    return ptr, nb, eid, side, twin, gamma
 
-    # Starting labelling: init (repaired) or the cheapest feasible unary label.
+
+def _start_labels(init_lab, perm, feas_i, live_i, Ui):
+    """The cheapest feasible unary label per node, ``(N,) int64`` in processing order (-1 for
+    a node without one), and the starting labelling: ``init_lab`` ((N,) int or None, original
+    order) with its ``-1`` and infeasible entries replaced by the cheapest label."""
+    N = len(perm)
     cheapest = np.where(live_i, np.argmin(Ui, axis=1), -1).astype(np.int64)
     if init_lab is None:
         best_lab = cheapest
@@ -504,38 +578,41 @@ def trws(unary, edges, pairwise, edge_weight=None, max_iterations: int = 100, to
         li = init_lab[perm]
         ok = (li >= 0) & feas_i[np.arange(N), np.maximum(li, 0)]
         best_lab = np.ascontiguousarray(np.where(ok, li, cheapest))
-    best_e = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, best_lab))
+    return cheapest, best_lab
 
+
+def _iterate(kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, ea, eb,
+             best_lab, best_e, max_iterations: int, tol: float):
+    """TRW-S iterations (a forward pass, then a backward pass that returns the bound) until the
+    gap or the bound's rise falls under ``tol`` or ``max_iterations`` is reached.
+
+    The arrays are the internal problem (see :func:`_pass`); ``best_lab`` (N,) int64 and
+    ``best_e`` the starting labelling and its energy. Returns ``(best_lab, best_e, best_b,
+    energies, bounds, it, reason)``.
+    """
+    N, K = Ui.shape
+    A = len(ea)
     energies: list[float] = []
     bounds: list[float] = []
     best_b = -np.inf
     reason = "max_iterations"
     it = 0
-    if A == 0:
-        # No pairwise terms: the cheapest feasible label is optimal.
-        best_lab = cheapest
-        best_e = best_b = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, cheapest))
-        energies, bounds, reason = [best_e], [best_b], "trivial"
-    else:
-        msg = np.zeros((2 * A, K), dtype=np.float64)
-        labels = np.full(N, -1, dtype=np.int64)
-        for it in range(1, max_iterations + 1):
-            _pass(True, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels)
-            e_it = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, labels))
-            b_it = float(_pass(False, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i,
-                               msg, labels))
-            energies.append(e_it)
-            bounds.append(b_it)
-            if e_it < best_e:
-                best_e, best_lab = e_it, labels.copy()
-            prev_b, best_b = best_b, max(best_b, b_it)
-            if best_e - best_b <= tol * max(abs(best_e), 1e-300):
-                reason = "gap"
-                break
-            if it > 1 and best_b - prev_b <= tol * max(abs(best_b), 1e-300):
-                reason = "bound"
-                break
-    out = np.full(N, -1, dtype=np.int32)
-    out[perm] = best_lab
-    return TrwsResult(out, best_e, best_b, energies, bounds, it, reason != "max_iterations",
-                      time.perf_counter() - t0, reason)
+    msg = np.zeros((2 * A, K), dtype=np.float64)
+    labels = np.full(N, -1, dtype=np.int64)
+    for it in range(1, max_iterations + 1):
+        _pass(True, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i, msg, labels)
+        e_it = float(_energy(kind, Ui, ea, eb, Pk, Pe, wi, labels))
+        b_it = float(_pass(False, kind, Ui, feas_i, Pk, Pe, wi, ptr, nb, eid, side, twin, gamma, live_i,
+                           msg, labels))
+        energies.append(e_it)
+        bounds.append(b_it)
+        if e_it < best_e:
+            best_e, best_lab = e_it, labels.copy()
+        prev_b, best_b = best_b, max(best_b, b_it)
+        if best_e - best_b <= tol * max(abs(best_e), 1e-300):
+            reason = "gap"
+            break
+        if it > 1 and best_b - prev_b <= tol * max(abs(best_b), 1e-300):
+            reason = "bound"
+            break
+    return best_lab, best_e, best_b, energies, bounds, it, reason
