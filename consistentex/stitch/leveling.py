@@ -151,14 +151,7 @@ def seam_leveling(mesh: Mesh, labels: np.ndarray, cameras: list[Camera], views: 
     lab = np.asarray(labels).astype(np.int64).reshape(-1)
     F = mesh.n_faces
     n = len(cameras)
-    if lab.shape != (F,):
-        raise InputError(f"labels must have shape ({F},), got {np.asarray(labels).shape}")
-    if views.ndim != 4 or views.shape[0] != n or views.shape[3] != 3 or views.dtype != np.uint8:
-        raise InputError(f"views must be (n={n}, H, W, 3) uint8 sRGB, got {views.shape} {views.dtype}")
-    if lab.max(initial=-1) >= n or lab.min(initial=0) < -1:
-        raise InputError(f"labels must lie in [-1, {n - 1}], got [{lab.min()}, {lab.max()}]")
-    if gbuffers is not None and gbuffers.face_id.shape != views.shape[:3]:
-        raise InputError(f"G-buffers {gbuffers.face_id.shape} do not match views {views.shape[:3]}")
+    _check_inputs(labels, lab, F, n, views, gbuffers)
     faces = mesh.faces.astype(np.int64)
 
     # Vertex-label copies: one unknown per (vertex, label of a face around it).
@@ -170,12 +163,54 @@ def seam_leveling(mesh: Mesh, labels: np.ndarray, cameras: list[Camera], views: 
     if K == 0:
         return LevelingResult(corner, np.zeros((0, 3), np.float32), copy_vertex, copy_label, 0.0, 0.0, 0, time.perf_counter() - t0)
 
-    def copy_of(v, l):
-        key = v * n + l
-        i = np.clip(np.searchsorted(ckeys, key), 0, K - 1)
-        return np.where(ckeys[i] == key, i, -1)
-
     # Seam constraints: (vertex, label a < label b) over the seam edges at that vertex.
+    dv, do, dl1, dl2, dlen = _directed_seam_edges(mesh, faces, lab)
+    col, good = _seam_colours(mesh, cameras, views, gbuffers, cfg, dv, do, dl1, dl2)
+    f1, f2, ca, cb = _seam_constraints(dv, dl1, dl2, dlen, col, good, ckeys, n)
+    R = len(ca)
+
+    g = _solve_offsets(faces, ckeys, n, copy_vertex, copy_label, f1, f2, ca, cb, cfg)
+    if cfg.subtract_mean:
+        g = g - g.mean(axis=0, keepdims=True)
+    jump0 = f1 - f2
+    jump1 = jump0 + (g[ca] - g[cb]) if R else jump0
+    before = float(np.abs(jump0).mean()) if R else 0.0
+    after = float(np.abs(jump1).mean()) if R else 0.0
+    ci_face = _copy_of(ckeys, n, faces[on], lab[on, None])
+    corner[on] = g[ci_face].astype(np.float32)
+    return LevelingResult(corner, g.astype(np.float32), copy_vertex, copy_label, before, after, R, time.perf_counter() - t0)
+
+
+def _check_inputs(labels, lab: np.ndarray, F: int, n: int, views: np.ndarray, gbuffers) -> None:
+    """``InputError`` unless ``lab`` ((F,) int64) lies in [-1, n), ``views`` is ``(n, H, W, 3)
+    uint8`` and the G-buffers (if any) match the views."""
+    if lab.shape != (F,):
+        raise InputError(f"labels must have shape ({F},), got {np.asarray(labels).shape}")
+    if views.ndim != 4 or views.shape[0] != n or views.shape[3] != 3 or views.dtype != np.uint8:
+        raise InputError(f"views must be (n={n}, H, W, 3) uint8 sRGB, got {views.shape} {views.dtype}")
+    if lab.max(initial=-1) >= n or lab.min(initial=0) < -1:
+        raise InputError(f"labels must lie in [-1, {n - 1}], got [{lab.min()}, {lab.max()}]")
+    if gbuffers is not None and gbuffers.face_id.shape != views.shape[:3]:
+        raise InputError(f"G-buffers {gbuffers.face_id.shape} do not match views {views.shape[:3]}")
+
+
+def _copy_of(ckeys: np.ndarray, n: int, v, l):
+    """Index of the copy of vertex ``v`` for label ``l`` in the sorted keys ``ckeys`` ((K,)
+    int64, ``vertex * n + label``), -1 where there is none; int64 of the broadcast shape."""
+    K = len(ckeys)
+    key = v * n + l
+    i = np.clip(np.searchsorted(ckeys, key), 0, K - 1)
+    return np.where(ckeys[i] == key, i, -1)
+
+
+def _directed_seam_edges(mesh: Mesh, faces: np.ndarray, lab: np.ndarray):
+    """Mesh edges between two faces of different (valid) labels, of nonzero length, each twice:
+    once from each end vertex.
+
+    ``faces`` (F, 3) int64, ``lab`` (F,) int64. Returns ``dv, do`` (m,) int64 (the vertex and
+    the edge's other end), ``dl1 < dl2`` (m,) int64 (the two labels) and ``dlen`` (m,) float64
+    (3D length).
+    """
     pairs, edges = face_adjacency(faces, return_edges=True)
     la, lb = lab[pairs[:, 0]], lab[pairs[:, 1]]
     seam = (la >= 0) & (lb >= 0) & (la != lb)
@@ -188,15 +223,31 @@ def seam_leveling(mesh: Mesh, labels: np.ndarray, cameras: list[Camera], views: 
     dv = np.concatenate([e[:, 0], e[:, 1]])
     do = np.concatenate([e[:, 1], e[:, 0]])
     dl1, dl2, dlen = np.tile(l1, 2), np.tile(l2, 2), np.tile(length, 2)
+    return dv, do, dl1, dl2, dlen
+
+
+def _seam_colours(mesh, cameras, views, gbuffers, cfg: LevelingConfig, dv, do, dl1, dl2):
+    """Mean colour along each directed seam edge in the view of each of its two labels.
+
+    Returns ``col`` (2, m, 3) float64 (side 0: label ``dl1``, side 1: ``dl2``) and ``good``
+    (2, m) bool (some sample was usable).
+    """
     m = len(dv)
     col = np.zeros((2, m, 3))
     good = np.zeros((2, m), dtype=bool)
-    for k in range(n):
+    for k in range(len(cameras)):
         for side, ll in enumerate((dl1, dl2)):
             sel = np.flatnonzero(ll == k)
             if len(sel):
                 c, g = _sample_seam_edges(mesh, cameras[k], views[k], gbuffers, k, dv[sel], do[sel], cfg)
                 col[side, sel], good[side, sel] = c, g
+    return col, good
+
+
+def _seam_constraints(dv, dl1, dl2, dlen, col, good, ckeys, n: int):
+    """One constraint per (vertex, label a, label b): the length-weighted means ``f1, f2``
+    ((R, 3) float64) of the colours of its seam edges in views a and b, and the copies ``ca,
+    cb`` ((R,) int64) of the vertex for a and b. Edges unusable on either side are left out."""
     ok = good.all(axis=0)
     rows_key = np.stack([dv, dl1, dl2], axis=1)[ok]
     if len(rows_key):
@@ -206,26 +257,39 @@ def seam_leveling(mesh: Mesh, labels: np.ndarray, cameras: list[Camera], views: 
         wsum = np.bincount(inv, weights=w, minlength=len(ukey))
         f1 = np.stack([np.bincount(inv, weights=w * col[0, ok, c], minlength=len(ukey)) for c in range(3)], 1) / wsum[:, None]
         f2 = np.stack([np.bincount(inv, weights=w * col[1, ok, c], minlength=len(ukey)) for c in range(3)], 1) / wsum[:, None]
-        ca, cb = copy_of(ukey[:, 0], ukey[:, 1]), copy_of(ukey[:, 0], ukey[:, 2])
+        ca, cb = _copy_of(ckeys, n, ukey[:, 0], ukey[:, 1]), _copy_of(ckeys, n, ukey[:, 0], ukey[:, 2])
     else:
         f1 = f2 = np.zeros((0, 3))
         ca = cb = np.zeros(0, dtype=np.int64)
-    R = len(ca)
+    return f1, f2, ca, cb
 
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
 
-    A = sp.csr_matrix((np.r_[np.ones(R), -np.ones(R)], (np.r_[np.arange(R), np.arange(R)], np.r_[ca, cb])), shape=(R, K))
-    b = f2 - f1  # the authors' order: row (+1 a, -1 b) = color_b - color_a
-    # Smoothness: mesh edges (i, j) with a copy of the same label at both ends.
+def _smoothness_rows(faces, ckeys, n: int, copy_vertex, copy_label):
+    """Copy pairs ``(ci, cj)`` ((G,) int64) for the mesh edges (i, j) with a copy of the same
+    label at both ends."""
     me = _mesh_edges(faces)
     starts = np.searchsorted(copy_vertex, me[:, 0], side="left")
     counts = np.searchsorted(copy_vertex, me[:, 0], side="right") - starts
     er = np.repeat(np.arange(len(me)), counts)
     ci = np.repeat(starts, counts) + (np.arange(len(er)) - np.repeat(np.cumsum(counts) - counts, counts))
-    cj = copy_of(me[er, 1], copy_label[ci])
+    cj = _copy_of(ckeys, n, me[er, 1], copy_label[ci])
     has = cj >= 0
-    ci, cj = ci[has], cj[has]
+    return ci[has], cj[has]
+
+
+def _solve_offsets(faces, ckeys, n: int, copy_vertex, copy_label, f1, f2, ca, cb, cfg: LevelingConfig):
+    """The offsets ``g`` ((K, 3) float64) minimizing the energy of the module docstring, from
+    its normal equations (sparse LU; lsqr without a ridge). ``SolverError`` if the solve fails
+    or is not finite."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    K = len(ckeys)
+    R = len(ca)
+    A = sp.csr_matrix((np.r_[np.ones(R), -np.ones(R)], (np.r_[np.arange(R), np.arange(R)], np.r_[ca, cb])), shape=(R, K))
+    b = f2 - f1  # the authors' order: row (+1 a, -1 b) = color_b - color_a
+    # Smoothness: mesh edges (i, j) with a copy of the same label at both ends.
+    ci, cj = _smoothness_rows(faces, ckeys, n, copy_vertex, copy_label)
     G = len(ci)
     Gm = sp.csr_matrix((np.r_[np.ones(G), -np.ones(G)], (np.r_[np.arange(G), np.arange(G)], np.r_[ci, cj])), shape=(G, K))
     lam2 = cfg.regularization ** 2
@@ -240,12 +304,4 @@ def seam_leveling(mesh: Mesh, labels: np.ndarray, cameras: list[Camera], views: 
         raise SolverError(f"seam leveling: sparse solve of {K} unknowns failed: {exc}") from None
     if not np.isfinite(g).all():
         raise SolverError(f"seam leveling: the solve of {K} unknowns returned non-finite offsets")
-    if cfg.subtract_mean:
-        g = g - g.mean(axis=0, keepdims=True)
-    jump0 = f1 - f2
-    jump1 = jump0 + (g[ca] - g[cb]) if R else jump0
-    before = float(np.abs(jump0).mean()) if R else 0.0
-    after = float(np.abs(jump1).mean()) if R else 0.0
-    ci_face = copy_of(faces[on], lab[on, None])
-    corner[on] = g[ci_face].astype(np.float32)
-    return LevelingResult(corner, g.astype(np.float32), copy_vertex, copy_label, before, after, R, time.perf_counter() - t0)
+    return g
