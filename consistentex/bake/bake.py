@@ -205,22 +205,53 @@ def bake_texture(
     t0 = time.perf_counter()
     k, tp, normals, sampler, gutter = _setup(mesh, atlas, cameras, views, gbuffers, size, gutter, color_fn, warp_fn,
                                              depth_tol)
+    labels = _check_labels(labels, atlas.n_faces, k)
+    N = tp.n
+    lab = labels[tp.face].astype(np.int64)
+    colors, done, source = _sample_labelled(sampler, tp, normals, lab)
+    # texels their labelled view does not see: the view that sees them best
+    n_fallback = _sample_fallback(sampler, cameras, tp, normals, k, colors, done, source)
+    if corner_offsets is not None:
+        _add_corner_offsets(corner_offsets, atlas.n_faces, tp, source, lab, colors)
+    if blend_sigma is not None:
+        _blend_own(sampler, cameras, tp, normals, k, source, lab, colors, blend_sigma, blend_views)
+    counts = np.bincount(source[source >= 0], minlength=k).astype(np.int64)
+    texture, n_unseen = _finish(tp, colors, done, normals, gutter)
+    return BakeResult(texture, tp.mask(), n_unseen, N, counts, n_fallback, time.perf_counter() - t0)
+
+
+def _check_labels(labels, n_faces: int, k: int) -> np.ndarray:
+    """``labels`` as an ``(F,)`` integer array with entries in [-1, k); ``InputError`` else."""
     labels = np.asarray(labels)
-    if labels.shape != (atlas.n_faces,) or labels.dtype.kind not in "iu":
-        raise InputError(f"labels must be an integer array of shape ({atlas.n_faces},), got {labels.dtype} {labels.shape}")
+    if labels.shape != (n_faces,) or labels.dtype.kind not in "iu":
+        raise InputError(f"labels must be an integer array of shape ({n_faces},), got {labels.dtype} {labels.shape}")
     if labels.size and (labels.min() < -1 or labels.max() >= k):
         raise InputError(f"labels must be in [-1, {k - 1}] (view indices or -1), got range [{labels.min()}, {labels.max()}]")
+    return labels
+
+
+def _sample_labelled(sampler: "_ViewSampler", tp: TexelPoints, normals: np.ndarray, lab: np.ndarray):
+    """Each texel sampled from its face's labelled view ``lab`` ((N,) int64, -1 none) where that
+    view sees it: ``colors`` (N, 3) float32 sRGB in [0, 1], ``done`` (N,) bool and ``source``
+    (N,) int64 (the view sampled, -1 none)."""
     N = tp.n
     colors = np.zeros((N, 3), dtype=np.float32)
     done = np.zeros(N, dtype=bool)
     source = np.full(N, -1, dtype=np.int64)
-    lab = labels[tp.face].astype(np.int64)
     for v in np.unique(lab[lab >= 0]):
         idx = np.flatnonzero(lab == v)
         vis, rgb = sampler.sample(int(v), tp.points[idx], normals[idx])
         colors[idx[vis]] = rgb
         done[idx[vis]] = True
         source[idx[vis]] = v
+    return colors, done, source
+
+
+def _sample_fallback(sampler: "_ViewSampler", cameras, tp: TexelPoints, normals: np.ndarray, k: int,
+                     colors: np.ndarray, done: np.ndarray, source: np.ndarray) -> int:
+    """Sample each texel not yet ``done`` from the view that sees it with the largest cosine
+    between the face normal and the direction to the camera; updates ``colors`` (N, 3)
+    float32, ``done`` (N,) bool and ``source`` (N,) int64 in place and returns how many."""
     rest = np.flatnonzero(~done)
     n_fallback = 0
     if len(rest):
@@ -239,24 +270,33 @@ def bake_texture(
             done[sel] = True
             source[sel] = v
         n_fallback = int((best_view >= 0).sum())
-    if corner_offsets is not None:
-        off = np.asarray(corner_offsets, dtype=np.float32)
-        if off.shape != (atlas.n_faces, 3, 3):
-            raise InputError(f"corner_offsets must have shape ({atlas.n_faces}, 3, 3), got {off.shape}")
-        own = np.flatnonzero(source == lab)
-        colors[own] = np.clip(colors[own] + np.einsum("nk,nkc->nc", tp.bary[own], off[tp.face[own]]), 0.0, 1.0)
-    if blend_sigma is not None:
-        if not np.isfinite(blend_sigma) or blend_sigma <= 0:
-            raise InputError(f"blend_sigma must be a number > 0 or None, got {blend_sigma!r}")
-        use = np.arange(k) if blend_views is None else np.asarray(blend_views, dtype=np.int64).reshape(-1)
-        if use.size and (use.min() < 0 or use.max() >= k):
-            raise InputError(f"blend_views must index the {k} views, got {use.tolist()}")
-        own = np.flatnonzero(source == lab)
-        colors[own] = anchored_blend(sampler, cameras, tp.points[own], normals[own], lab[own], colors[own], use,
-                                     float(blend_sigma))
-    counts = np.bincount(source[source >= 0], minlength=k).astype(np.int64)
-    texture, n_unseen = _finish(tp, colors, done, normals, gutter)
-    return BakeResult(texture, tp.mask(), n_unseen, N, counts, n_fallback, time.perf_counter() - t0)
+    return n_fallback
+
+
+def _add_corner_offsets(corner_offsets, n_faces: int, tp: TexelPoints, source: np.ndarray, lab: np.ndarray,
+                        colors: np.ndarray) -> None:
+    """Add the barycentric interpolation of ``corner_offsets`` ((F, 3, 3) float32) to the texels
+    sampled from their own labelled view, clipped to [0, 1] (``colors`` (N, 3) float32, in
+    place)."""
+    off = np.asarray(corner_offsets, dtype=np.float32)
+    if off.shape != (n_faces, 3, 3):
+        raise InputError(f"corner_offsets must have shape ({n_faces}, 3, 3), got {off.shape}")
+    own = np.flatnonzero(source == lab)
+    colors[own] = np.clip(colors[own] + np.einsum("nk,nkc->nc", tp.bary[own], off[tp.face[own]]), 0.0, 1.0)
+
+
+def _blend_own(sampler: "_ViewSampler", cameras, tp: TexelPoints, normals: np.ndarray, k: int, source: np.ndarray,
+               lab: np.ndarray, colors: np.ndarray, blend_sigma, blend_views) -> None:
+    """Replace the texels sampled from their own labelled view by :func:`anchored_blend` over
+    ``blend_views`` ((m,) int or None: all k views); ``colors`` (N, 3) float32, in place."""
+    if not np.isfinite(blend_sigma) or blend_sigma <= 0:
+        raise InputError(f"blend_sigma must be a number > 0 or None, got {blend_sigma!r}")
+    use = np.arange(k) if blend_views is None else np.asarray(blend_views, dtype=np.int64).reshape(-1)
+    if use.size and (use.min() < 0 or use.max() >= k):
+        raise InputError(f"blend_views must index the {k} views, got {use.tolist()}")
+    own = np.flatnonzero(source == lab)
+    colors[own] = anchored_blend(sampler, cameras, tp.points[own], normals[own], lab[own], colors[own], use,
+                                 float(blend_sigma))
 
 
 def anchored_blend(sampler, cameras, points, normals, label, anchor, views_idx, sigma: float,
