@@ -813,9 +813,6 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
     -------
     WarpResult
     """
-    from consistentex.align.pairs import overlapping_pairs, pair_flow
-    from consistentex.correspond import correspondence
-
     config = _config(config)
     t_all = time.perf_counter()
     images, masks = _check_inputs(gb, cameras, images, masks, flows, focus)
@@ -823,19 +820,70 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
     H, W = gb.mask.shape[1:]
     focus = focus or {}
     if flows is None:
-        flows = {}
-        for i, j in overlapping_pairs(mesh, gb, cameras, min_fraction=config.min_overlap):
-            flows[(i, j)] = pair_flow(mesh, gb, cameras, images, i, j, focus_i=focus.get((i, j)), focus_j=focus.get((j, i)))
+        flows = _default_flows(mesh, gb, cameras, images, focus, config)
     lattice = Lattice(config.L, H, W)
     if prior is not None:
-        prior = np.asarray(prior, dtype=np.float64)
-        if prior.shape != (n, 2, config.L, config.L) or not np.isfinite(prior).all():
-            raise InputError(f"prior controls must be finite ({n}, 2, {config.L}, {config.L}) (views, x|y, L, L), "
-                             f"got {prior.shape}")
+        prior = _check_prior(prior, n, config.L)
     stride = config.stride or auto_stride(lattice)
+    # the data term summed over every pixel of a reference-size view (module doc, "Scale")
     scale = stride * stride * config.reference_pixels / float(H * W)
 
     t0 = time.perf_counter()
+    view_terms = _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride)
+    t_prep = time.perf_counter() - t0
+
+    if view_terms:
+        controls, info = solve_controls(view_terms, n, lattice, config, map_fn=map_fn, prior=prior)
+    else:
+        controls, info = _unsolved(lattice, n, config.L, prior)
+
+    rb, rwb, ra, rwa = _residual_stats(view_terms, controls, lattice, config.L)
+
+    t1 = time.perf_counter()
+    out_images, out_masks, disp = apply_deformation(images, masks, controls, config)
+    t_apply = time.perf_counter() - t1
+    pairs = [(t.i, t.j) for ts in view_terms for t in ts]
+    return WarpResult(
+        images=out_images, masks=out_masks, displacement=disp, controls=controls,
+        residual_before=rb, residual_after=ra, residual_weighted_before=rwb, residual_weighted_after=rwa,
+        objective=[float(o) for o in info["objective"]], iterations=int(info["iterations"]),
+        seconds={"prepare": t_prep, "assembly": info["assembly_seconds"], "solve": info["solve_seconds"],
+                 "assembly_cpu": info["assembly_cpu_seconds"], "solve_cpu": info["solve_cpu_seconds"],
+                 "apply": t_apply, "total": time.perf_counter() - t_all},
+        pairs=pairs, n_terms=int(sum(t.n for ts in view_terms for t in ts)), stride=int(stride),
+        solver=dict(info["solver"]))
+
+
+def _default_flows(mesh, gb, cameras, images, focus: dict, config: WarpConfig) -> dict:
+    """``(i, j), i < j -> PairFlow`` by ``pair_flow`` (serially) for every overlapping pair."""
+    from consistentex.align.pairs import overlapping_pairs, pair_flow
+
+    flows = {}
+    for i, j in overlapping_pairs(mesh, gb, cameras, min_fraction=config.min_overlap):
+        flows[(i, j)] = pair_flow(mesh, gb, cameras, images, i, j, focus_i=focus.get((i, j)), focus_j=focus.get((j, i)))
+    return flows
+
+
+def _check_prior(prior, n: int, L: int) -> np.ndarray:
+    """``prior`` as finite ``(n, 2, L, L) float64`` controls; ``InputError`` else."""
+    prior = np.asarray(prior, dtype=np.float64)
+    if prior.shape != (n, 2, L, L) or not np.isfinite(prior).all():
+        raise InputError(f"prior controls must be finite ({n}, 2, {L}, {L}) (views, x|y, L, L), "
+                         f"got {prior.shape}")
+    return prior
+
+
+def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, lattice: Lattice,
+                   config: WarpConfig, scale: float, stride: int) -> list[list[PairTerms]]:
+    """The data terms of both ordered pairs (i, j), (j, i) of every flow, grouped by their first
+    view (ascending; views without terms left out).
+
+    ``images`` (n, H, W, 3) uint8, ``masks`` (n, H, W) bool; each ordered pair's samples are
+    its flow mask, times the view's mask and the focus. The correspondences are computed once
+    per ordered pair.
+    """
+    from consistentex.correspond import correspondence
+
     corr: dict = {}
 
     def cor(a, b):
@@ -872,38 +920,29 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
             if t.n:
                 terms_by_view.setdefault(a, []).append(t)
     view_ids = sorted(terms_by_view)
-    view_terms = [terms_by_view[v] for v in view_ids]
-    t_prep = time.perf_counter() - t0
+    return [terms_by_view[v] for v in view_ids]
 
-    if view_terms:
-        controls, info = solve_controls(view_terms, n, lattice, config, map_fn=map_fn, prior=prior)
-    else:
-        controls = (np.broadcast_to(identity_controls(lattice), (n, 2, config.L, config.L)).copy()
-                    if prior is None else prior.copy())
-        info = {"objective": [0.0], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
-                "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0, "solver": {}}
 
+def _unsolved(lattice: Lattice, n: int, L: int, prior):
+    """Controls and solve statistics when no pair has terms: the identity, or the prior."""
+    controls = (np.broadcast_to(identity_controls(lattice), (n, 2, L, L)).copy()
+                if prior is None else prior.copy())
+    info = {"objective": [0.0], "iterations": 0, "assembly_seconds": 0.0, "solve_seconds": 0.0,
+            "assembly_cpu_seconds": 0.0, "solve_cpu_seconds": 0.0, "solver": {}}
+    return controls, info
+
+
+def _residual_stats(view_terms: list[list[PairTerms]], controls: np.ndarray, lattice: Lattice, L: int):
+    """Mean and confidence-weighted mean ``|r|`` (px) at the identity and at ``controls``
+    ((n, 2, L, L) float64), over the samples valid at both: ``(rb, rwb, ra, rwa)``."""
     c0 = np.broadcast_to(identity_controls(lattice), controls.shape).copy()
     # the residual statistics on the solve's own samples (the stride grid of the masks): the
     # mean of a smooth field over a regular subgrid, at 1/stride^2 of the cost of every pixel
     all_terms = [t for ts in view_terms for t in ts]
-    before = warp_residual(all_terms, np.zeros_like(c0), config.L)
-    after = warp_residual(all_terms, controls - c0, config.L, [ok for _, ok in before])
+    before = warp_residual(all_terms, np.zeros_like(c0), L)
+    after = warp_residual(all_terms, controls - c0, L, [ok for _, ok in before])
     before = [(r, ok_a) for (r, _), (_, ok_a) in zip(before, after)]
     ws = [t.w for t in all_terms]
     rb, rwb = _mean_stats(before, ws)
     ra, rwa = _mean_stats(after, ws)
-
-    t1 = time.perf_counter()
-    out_images, out_masks, disp = apply_deformation(images, masks, controls, config)
-    t_apply = time.perf_counter() - t1
-    pairs = [(t.i, t.j) for ts in view_terms for t in ts]
-    return WarpResult(
-        images=out_images, masks=out_masks, displacement=disp, controls=controls,
-        residual_before=rb, residual_after=ra, residual_weighted_before=rwb, residual_weighted_after=rwa,
-        objective=[float(o) for o in info["objective"]], iterations=int(info["iterations"]),
-        seconds={"prepare": t_prep, "assembly": info["assembly_seconds"], "solve": info["solve_seconds"],
-                 "assembly_cpu": info["assembly_cpu_seconds"], "solve_cpu": info["solve_cpu_seconds"],
-                 "apply": t_apply, "total": time.perf_counter() - t_all},
-        pairs=pairs, n_terms=int(sum(t.n for ts in view_terms for t in ts)), stride=int(stride),
-        solver=dict(info["solver"]))
+    return rb, rwb, ra, rwa
