@@ -171,13 +171,15 @@ def test_a_kept_server_stopped_under_a_run(tmp_path):
     r = subprocess.run([*cli, "server", "start"], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = tmp_path / "run"
-    p = subprocess.Popen(_texture(out, "--quiet"), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    # larger views and two alternations: the server is stopped well before the run's end
+    longer = ["--set", "rig.width=96", "--set", "rig.height=96", "--set", "alternation.iterations=2"]
+    p = subprocess.Popen(_texture(out, "--quiet", *longer), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
     lines: list[tuple[float, str]] = []
     reader = threading.Thread(target=lambda: [lines.append((time.perf_counter(), ln)) for ln in p.stderr], daemon=True)
     reader.start()
     try:
-        _wait_for(lambda: _complete(out, "views") or p.poll() is not None, 600, "the views stage")
+        _wait_for(lambda: _complete(out, "select") or p.poll() is not None, 600, "the selection stage")
         assert p.poll() is None
         assert not _servers_of([p.pid])  # it uses the kept server, none of its own
         # refused while the run uses it, in one line that names the run
