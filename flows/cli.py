@@ -120,13 +120,14 @@ def _hold_prefect_home(home: Path, prune) -> None:
     fcntl.flock(fd, fcntl.LOCK_SH)  # downgrade (or wait out another process's prune)
 
 
-def _prefect_env() -> None:
+def _prefect_env(use_kept: bool = True) -> None:
     """Environment for an in-process Prefect run: files under :func:`prefect_home`, no result
     persistence, analytics off, errors left to the CLI's one line, one BLAS thread; the kept
     server of ``consistentex server start`` when it answers and no PREFECT_API_URL is set."""
     from consistentex.flows.server import use_kept_server
 
-    use_kept_server()
+    if use_kept:
+        use_kept_server()
     own = not os.environ.get("PREFECT_HOME")
     home = prefect_home()
     try:
@@ -224,8 +225,9 @@ def engine_session(folder: str | Path):
     from consistentex.flows import server as kept
 
     # Prefect reads its settings when imported: nothing of it may be imported before this point
-    # (the flows below are imported inside the session), or the kept server's URL comes too late.
-    _prefect_env()
+    # (the flows below are imported inside the session), or the kept server's URL comes too late;
+    # should that ever happen, a temporary server of this command's own is the safe choice.
+    _prefect_env(use_kept="prefect" not in sys.modules)
     kept_url = os.environ.get("PREFECT_API_URL") if kept._USER_FD else None
     import prefect.flow_engine
 
@@ -566,7 +568,7 @@ def sweep(
         from consistentex.manifest import load_manifest, parse_methods
 
         _check_out(out)
-        from consistentex.flows.sweep import FANOUTS
+        from consistentex.flows.sweep_plan import FANOUTS  # (not flows.sweep: Prefect waits for engine_session)
 
         if fanout not in FANOUTS:
             _fail(f"--fanout {fanout!r} is not one of {', '.join(FANOUTS)}")

@@ -52,6 +52,7 @@ from consistentex.sweep_summary import case_row, table_records
 from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has always offered them)
     CASE_FILE,
     DEFAULT_METHODS,
+    FANOUTS,
     Unit,
     _one_line,
     _write_marker,
@@ -62,8 +63,6 @@ from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has a
     write_summaries,
 )
 
-#: texture_sweep's ways of spreading a sweep over the cluster (module doc).
-FANOUTS = ("cases", "pairs")
 #: Retries of a case after a transient failure (a lost worker, a killed process, an OS error);
 #: the delays grow 2 s, 4 s, ... Bad input is never retried (:func:`transient`).
 CASE_RETRIES = 2

@@ -20,6 +20,8 @@ from consistentex.sweep_summary import case_row, method_table, write_summary_csv
 CASE_FILE = "case.json"
 #: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
 DEFAULT_METHODS = ("full",)
+#: texture_sweep's ways of spreading a sweep over the cluster (:mod:`consistentex.flows.sweep`).
+FANOUTS = ("cases", "pairs")
 
 
 @dataclass(frozen=True)

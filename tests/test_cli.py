@@ -431,3 +431,25 @@ def test_a_mesh_with_non_finite_vertices_is_refused_before_the_mesh_libraries_lo
     assert r.stdout.split("\n")[0] == "2 []", (r.stdout, r.stderr)
     assert r.stderr.strip() == f"consistentex: error: {bad}: 2 vertices are not finite (first at index 2)"
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command", ["texture", "sweep"])
+def test_prefect_is_not_imported_before_the_engine_session(tmp_path, command):
+    """Prefect reads its settings (the kept server's URL among them) when it is imported: every
+    command must reach its engine session with Prefect not yet imported."""
+    import subprocess
+    import sys
+
+    spot = mesh_path("spot", "spot_triangulated.obj")
+    if command == "texture":
+        args = ["texture", str(spot), "--synthetic", "--out", str(tmp_path / "o")]
+    else:
+        (tmp_path / "m.csv").write_text(f"id,mesh,synthetic\na,{spot},true\n")
+        args = ["sweep", str(tmp_path / "m.csv"), "--out", str(tmp_path / "o"), "--method", "average"]
+    code = ("import sys\nfrom contextlib import contextmanager\nimport consistentex.flows.cli as cli\n"
+            "@contextmanager\ndef probe(folder):\n    print('prefect imported:', 'prefect' in sys.modules, flush=True)\n"
+            "    sys.exit(0)\n    yield\n"
+            "cli.engine_session = probe\n"
+            f"sys.argv = ['consistentex', *{args!r}]\ncli.main()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "prefect imported: False" in r.stdout, (r.stdout, r.stderr[-2000:])
