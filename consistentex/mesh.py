@@ -300,12 +300,14 @@ def check_obj_vertices(path: str | os.PathLike) -> None:
     if p.suffix.lower() != ".obj" or p.stat().st_size > 512 * 2**20:
         return
     data = p.read_bytes()
-    if not re.search(rb"(?i)nan|inf", data):
+    vertex = rb"(?m)^[ \t]*v[ \t]+"
+    bad_vertex = re.compile(vertex + rb"[^\r\n#]*\b[-+]?(?i:nan|inf)")
+    first = bad_vertex.search(data)
+    if first is None:
         return
-    verts = re.findall(rb"(?m)^[ \t]*v[ \t]+([^\r\n]*)", data)
-    bad = [k for k, line in enumerate(verts) if re.search(rb"(?i)\b[-+]?(nan|inf)", line.split(b"#")[0])]
-    if bad:
-        raise MeshError(f"{p}: {len(bad)} vertices are not finite (first at index {bad[0]})")
+    n_bad = sum(1 for _ in bad_vertex.finditer(data))
+    index = sum(1 for _ in re.finditer(vertex, data[: first.start()]))
+    raise MeshError(f"{p}: {n_bad} vertices are not finite (first at index {index})")
 
 
 def _obj_statement(line: str, key: str) -> str | None:

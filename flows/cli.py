@@ -12,7 +12,7 @@ import os
 import shutil
 import signal
 import sys
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from pathlib import Path
 from typing import List, Optional
 
@@ -247,7 +247,12 @@ def engine_session(folder: str | Path):
         os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (os.environ.get("PYTHONWARNINGS"), quiet)))
     watch = kept.ServerWatch(kept_url, _lost_kept_server).start() if kept_url else None
     try:
-        with ensure_prefect_server():
+        with ExitStack() as stack:
+            try:
+                stack.enter_context(ensure_prefect_server())
+            except RuntimeError as exc:  # the temporary server did not start: one line, its log named
+                raise ConsistentexError(f"{str(exc).splitlines()[0]} (PREFECT_HOME={os.environ.get('PREFECT_HOME')}; "
+                                        "try again, or point PREFECT_API_URL at a running server)") from None
             yield
     finally:
         if watch is not None:

@@ -185,14 +185,18 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
         # In a session of its own (a Ctrl-C reaches the run, which then stops it in order), under
         # a watchdog that ends it when this process dies without doing so (SIGKILL, an unhandled
         # SIGTERM): no server outlives its run.
-        proc = subprocess.Popen([sys.executable, str(WATCHDOG), str(os.getpid()), "--", *server],
+        rm = ["--rm", str(home_dir)] if own_home else []  # removed by the watchdog too: a killed run leaves none
+        proc = subprocess.Popen([sys.executable, str(WATCHDOG), str(os.getpid()), *rm, "--", *server],
                                 env=env, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     saved = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_API_SSL_CERT_FILE")}
     try:
         while not _healthy(url):
             if proc.poll() is not None or time.perf_counter() - t0 > timeout:
-                tail = log_path.read_text(errors="replace")[-2000:]
+                try:
+                    tail = log_path.read_text(errors="replace")[-2000:]
+                except OSError:  # the watchdog removed the home once the server had ended
+                    tail = "(its log went with its temporary home)"
                 why = f"exited with {proc.returncode}" if proc.poll() is not None else f"did not answer in {timeout:.0f} s"
                 raise RuntimeError(f"Prefect server on {url} {why}; log {log_path}:\n{tail}")
             time.sleep(0.25)

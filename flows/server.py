@@ -113,6 +113,22 @@ def healthy(url: str, timeout: float = HEALTH_TIMEOUT_S) -> bool:
         return False
 
 
+def gone(url: str, timeout: float = 5.0) -> bool:
+    """Whether the server at ``url`` is gone: its port refuses connections (a server that is only
+    slow to answer, on a loaded machine, is not gone)."""
+    try:
+        with urllib.request.urlopen(f"{url.rstrip('/')}/health", timeout=timeout):
+            return False
+    except urllib.error.HTTPError:
+        return False  # it answered
+    except urllib.error.URLError as exc:
+        return isinstance(exc.reason, ConnectionRefusedError)
+    except ConnectionRefusedError:
+        return True
+    except OSError:  # a timeout or a reset: slow or busy, not gone
+        return False
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -238,8 +254,15 @@ def _register_user(wait_s: float = 2.0) -> bool:
                 if time.perf_counter() - t0 > wait_s:
                     return False
                 time.sleep(0.05)
-        fd = os.open(d / f"{os.getpid()}", os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        st = read_state()  # a stop may have ended the server between the caller's health check and the lock
+        if st is None or not _alive(st.pid):
+            return False
+        fd = os.open(d / _user_file_name(), os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # never wait while holding the state lock
+            os.close(fd)
+            return False
         what = " ".join(sys.argv[1:3]) or "python"
         os.write(fd, f"pid {os.getpid()} (consistentex {what}), since {time.strftime('%H:%M:%S')}".encode())
         _USER_FD["fd"] = fd
@@ -248,11 +271,19 @@ def _register_user(wait_s: float = 2.0) -> bool:
         os.close(lock)
 
 
+def _user_file_name() -> str:
+    """This process's file in :func:`users_dir`: host and pid (processes of other hosts or pid
+    namespaces may share the folder)."""
+    import socket
+
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
 def release_user() -> None:
     """Stop counting this process as a user of the kept server (it no longer talks to it)."""
     fd = _USER_FD.pop("fd", None)
     if fd is not None:
-        (users_dir() / f"{os.getpid()}").unlink(missing_ok=True)
+        (users_dir() / _user_file_name()).unlink(missing_ok=True)
         os.close(fd)
 
 
@@ -262,7 +293,7 @@ def server_users() -> list[str]:
     d = users_dir()
     out = []
     for f in sorted(d.glob("*")) if d.is_dir() else []:
-        if f.name == str(os.getpid()) and "fd" in _USER_FD:
+        if f.name == _user_file_name() and "fd" in _USER_FD:
             continue
         try:
             fd = os.open(f, os.O_RDWR)
@@ -280,9 +311,9 @@ def server_users() -> list[str]:
 
 
 class ServerWatch:
-    """Probe the kept server's health from a daemon thread while a run uses it; after
-    ``misses`` failed probes in a row (``every`` s apart), call ``on_lost(url)`` once, from that
-    thread. A run uses it to go on without the server (:func:`consistentex.flows.cli`)."""
+    """Probe the kept server from a daemon thread while a run uses it; after ``misses`` probes
+    in a row (``every`` s apart) that find it gone (:func:`gone`), call ``on_lost(url)`` once,
+    from that thread. A run uses it to go on without the server (:func:`consistentex.flows.cli`)."""
 
     def __init__(self, url: str, on_lost, every: float = 2.0, misses: int = 3):
         import threading
@@ -301,7 +332,7 @@ class ServerWatch:
     def _run(self) -> None:
         missed = 0
         while not self._stop.wait(self.every):
-            missed = 0 if healthy(self.url) else missed + 1
+            missed = missed + 1 if gone(self.url) else 0
             if missed >= self.misses and not self._stop.is_set():
                 self.on_lost(self.url)
                 return

@@ -108,7 +108,7 @@ def texture_mesh(mesh: str, out: str, views: str | None = None, texture: str | N
     ctx.forget_finished()
     atomic_write(out_dir / "config.yaml", cfg.to_yaml())
     store = str(ctx.store.path)
-    stage = _StageBar(8 if views else 7, progress)
+    stage = _StageBar(9 if views else 8, progress)
     if views:
         stage("import-views", imported_task, store)
     fp = stage("cameras", cameras_task, store)

@@ -55,6 +55,7 @@ def route_engine_logs(path: str | os.PathLike, level: int = logging.INFO) -> log
                 lg.removeHandler(h)
             elif isinstance(h, logging.FileHandler) and getattr(h, "_consistentex_engine", False):
                 lg.removeHandler(h)  # an earlier call's file
+                h.close()
     handler._consistentex_engine = True
     for name in roots:
         lg = logging.getLogger(name)

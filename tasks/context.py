@@ -99,8 +99,11 @@ def run_identity(mesh_fingerprint: str, config: RunConfig, paths: dict) -> str:
     return config_hash({"mesh": mesh_fingerprint, "config": cfg, "paths": paths, "version": __version__})
 
 
-#: The files a finished run has written outside its store.
-FINISHED_OUTPUTS = ("textured.glb", "report.html", "metrics.json")
+#: The files a finished run has written outside its store: every stage spec's ``outputs``
+#: (bake: the exports; views: the candidates' transforms.json; metrics; report), relative to the
+#: run folder (tests/tasks check it against the registry).
+FINISHED_OUTPUTS = ("textured.glb", "textured.obj", "textured.mtl", "textured.png", "candidates/transforms.json",
+                    "metrics.json", "report.html")
 
 
 def finished_run(out: str | Path, mesh_fingerprint: str, config: RunConfig, paths: dict) -> dict | None:

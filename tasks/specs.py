@@ -54,8 +54,10 @@ def _every_result_section(cfg) -> tuple:
 
 #: Views made elsewhere (``--views`` only): images, masks, cameras.
 IMPORTED = StageSpec(IMPORTED_GROUP, (), lambda t: [], compute_imported, salt=input_sources)
-#: The candidate cameras: the rig, or the imported views' (then ``imported`` is upstream).
-CAMERAS = StageSpec(CAMERAS_GROUP, ("rig",), lambda t: [IMPORTED_GROUP], compute_cameras, salt=cameras_salt)
+#: The candidate cameras: the rig, or the imported views' (read from ``imported``, whose key is
+#: the views' path, which this stage's salt holds too: no upstream, so the stores of earlier
+#: versions keep their cameras and everything after them).
+CAMERAS = StageSpec(CAMERAS_GROUP, ("rig",), lambda t: [], compute_cameras, salt=cameras_salt)
 RENDER = StageSpec(RENDER_GROUP, ("rig",), lambda t: [CAMERAS_GROUP], compute_render)
 #: Stage I: the candidate views (imported, synthetic or by diffusion).
 VIEWS = StageSpec(VIEWS_GROUP, ("perturb", "seed", "generate"), lambda t: [CAMERAS_GROUP, RENDER_GROUP], compute_views,

@@ -141,7 +141,9 @@ def test_terminal_shows_no_engine_line_and_a_rerun_with_nothing_to_do_starts_not
                          ids=["sigterm", "sigkill-group", "ctrl-c"])
 def test_a_stopped_run_leaves_no_process_behind(tmp_path, sig, group):
     out = tmp_path / "run"
-    p = subprocess.Popen(_texture(out, "--quiet"), env=_env(tmp_path), stdout=subprocess.PIPE,
+    tmp = tmp_path / "tmp"  # where the temporary server's home goes
+    tmp.mkdir()
+    p = subprocess.Popen(_texture(out, "--quiet"), env=_env(tmp_path, TMPDIR=str(tmp)), stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         # mid-run: the views are selected, the alternation (and its Dask cluster) starts
@@ -154,6 +156,7 @@ def test_a_stopped_run_leaves_no_process_behind(tmp_path, sig, group):
         (os.killpg if group else os.kill)(p.pid, sig)
         _, err = p.communicate(timeout=60)
         _wait_for(lambda: not _alive(tree + servers), 30, f"processes to end: {_alive(tree + servers)}")
+        _wait_for(lambda: not list(tmp.glob("consistentex-prefect-*")), 10, "the server's temporary home to go")
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)

@@ -190,3 +190,16 @@ def test_run_lock_refuses_a_file_and_an_unwritable_folder(tmp_path):
                     pass
     finally:
         ro.chmod(0o700)
+
+
+def test_the_finished_run_check_covers_every_file_a_stage_writes(tmp_path):
+    """``finished_run`` answers "nothing to do" only when every output file a stage spec names is
+    there: its list is the union of the registry's ``outputs``."""
+    from types import SimpleNamespace
+
+    from consistentex.tasks.context import FINISHED_OUTPUTS
+    from consistentex.tasks.specs import STAGES
+
+    ctx = SimpleNamespace(out_dir=tmp_path)
+    named = {str(p.relative_to(tmp_path)) for spec in STAGES if spec.outputs for p in spec.outputs(ctx)}
+    assert named == set(FINISHED_OUTPUTS)
