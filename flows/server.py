@@ -255,7 +255,7 @@ def _register_user(wait_s: float = 2.0) -> bool:
                     return False
                 time.sleep(0.05)
         st = read_state()  # a stop may have ended the server between the caller's health check and the lock
-        if st is None or not _alive(st.pid):
+        if st is None or not _alive(st.pid) or _stopping():
             return False
         fd = os.open(d / _user_file_name(), os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
         try:
@@ -437,6 +437,20 @@ def _kill_group(pid: int, grace: float = 15.0) -> bool:
     return True
 
 
+def _stopping_path() -> Path:
+    return state_path().with_name(state_path().name + ".stopping")
+
+
+def _stopping() -> bool:
+    """Whether a ``server stop --wait`` is waiting for the server's runs (new runs then take a
+    temporary server, so that the wait ends); a mark left by a stop that died does not count."""
+    try:
+        pid = int(_stopping_path().read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return False
+    return _alive(pid)
+
+
 class ServerInUse(ServerError):
     """``stop`` was asked while runs use the kept server (the message names them)."""
 
@@ -452,21 +466,27 @@ def stop_server(grace: float = 15.0, force: bool = False, wait: bool = False, on
     ``force`` (stop it now: those runs notice within seconds and go on with a temporary server).
     """
     said = False
-    while True:
-        with _state_lock():
-            st = read_state()
-            users = server_users() if st is not None and _alive(st.pid) and not force else []
-            if not users:
-                return _stop_locked(st, grace)
-        msg = (f"the kept Prefect server at {st.url} is in use by {len(users)} run{'s' * (len(users) > 1)} "
-               f"({'; '.join(users)})")
-        if not wait:
-            raise ServerInUse(f"{msg}; `consistentex server stop --wait` stops it when they end, `--force` stops "
-                              "it now (they go on with a temporary server)")
-        if on_wait is not None and not said:
-            on_wait(f"{msg}; waiting for them to end")
+    try:
+        while True:
+            with _state_lock():
+                st = read_state()
+                users = server_users() if st is not None and _alive(st.pid) and not force else []
+                if not users:
+                    return _stop_locked(st, grace)
+                if wait and not said:  # runs that start from now on take a temporary server
+                    _stopping_path().write_text(f"{os.getpid()}\n")
+            msg = (f"the kept Prefect server at {st.url} is in use by {len(users)} run{'s' * (len(users) > 1)} "
+                   f"({'; '.join(users)})")
+            if not wait:
+                raise ServerInUse(f"{msg}; `consistentex server stop --wait` stops it when they end, `--force` "
+                                  "stops it now (they go on with a temporary server)")
+            if on_wait is not None and not said:
+                on_wait(f"{msg}; waiting for them to end (new runs take a temporary server meanwhile)")
             said = True
-        time.sleep(poll)
+            time.sleep(poll)
+    finally:
+        if said:
+            _stopping_path().unlink(missing_ok=True)
 
 
 def _stop_locked(st: ServerState | None, grace: float) -> ServerState | None:

@@ -147,10 +147,17 @@ def test_stop_wait_stops_once_the_runs_have_ended(private_cache):
         user = _user(private_cache, 1.5)
         said = []
         t0 = time.perf_counter()
-        server.stop_server(wait=True, on_wait=said.append, poll=0.1)
+
+        def on_wait(msg):
+            said.append(msg)
+            # while it waits, a new run does not register (it would keep the wait going)
+            assert not server._register_user() and "fd" not in server._USER_FD
+
+        server.stop_server(wait=True, on_wait=on_wait, poll=0.1)
         waited = time.perf_counter() - t0
         assert user.wait(5) == 0 and waited > 0.5  # it waited for the user to end
         assert len(said) == 1 and "waiting for them to end" in said[0] and server.read_state() is None
+        assert not server._stopping()  # the mark is gone with the stop
     finally:
         keeper.kill()
 
