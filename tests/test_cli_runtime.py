@@ -198,6 +198,8 @@ def test_a_kept_server_stopped_under_a_run(tmp_path):
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
+        # a failure above must not leave the kept server running (it outlives its command by design)
+        subprocess.run([*cli, "server", "stop", "--force"], env=env, capture_output=True, timeout=60)
     said = [(t, ln) for t, ln in lines if "stopped answering" in ln]
     assert len(said) == 1 and said[0][0] - stopped < 30, lines
     assert "going on with a temporary server" in said[0][1]
