@@ -130,11 +130,8 @@ def _prefect_env(use_kept: bool = True) -> None:
         use_kept_server()
     own = not os.environ.get("PREFECT_HOME")
     home = prefect_home()
-    try:
-        home.mkdir(parents=True, exist_ok=True)  # Prefect itself would make only its last folder (and warn)
-    except OSError:
-        pass  # Prefect says what is wrong with it
-    if own:
+    if own:  # a PREFECT_HOME given is made by the CLI's callback (_root)
+        home.mkdir(parents=True, exist_ok=True)
         os.environ["PREFECT_HOME"] = str(home)
         if not os.environ.get("PREFECT_API_URL"):
             _hold_prefect_home(home, _prune_prefect_home)

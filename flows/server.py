@@ -170,14 +170,29 @@ def _write_state(state: ServerState) -> None:
 
 
 @contextmanager
-def _state_lock() -> Iterator[None]:
-    """Serialize start/stop of the kept server (two ``server start`` at once start one)."""
+def _state_lock(timeout: float | None = None) -> Iterator[bool]:
+    """Serialize start, stop and run registrations of the kept server (two ``server start`` at
+    once start one). Blocks until held; with ``timeout`` (seconds) it gives up instead and the
+    block gets False (held: True)."""
     path = state_path()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
+        if timeout is None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield True
+            return
+        t0 = time.perf_counter()
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                if time.perf_counter() - t0 > timeout:
+                    yield False
+                    return
+                time.sleep(0.05)
+        yield True
     finally:
         os.close(fd)
 
@@ -243,17 +258,9 @@ def _register_user(wait_s: float = 2.0) -> bool:
         return True
     d = users_dir()
     d.mkdir(parents=True, exist_ok=True)
-    lock = os.open(state_path().with_name(state_path().name + ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        t0 = time.perf_counter()
-        while True:
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except OSError:
-                if time.perf_counter() - t0 > wait_s:
-                    return False
-                time.sleep(0.05)
+    with _state_lock(timeout=wait_s) as held:
+        if not held:
+            return False
         st = read_state()  # a stop may have ended the server between the caller's health check and the lock
         if st is None or not _alive(st.pid) or _stopping():
             return False
@@ -267,8 +274,6 @@ def _register_user(wait_s: float = 2.0) -> bool:
         os.write(fd, f"pid {os.getpid()} (consistentex {what}), since {time.strftime('%H:%M:%S')}".encode())
         _USER_FD["fd"] = fd
         return True
-    finally:
-        os.close(lock)
 
 
 def _user_file_name() -> str:
