@@ -58,6 +58,7 @@ from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has a
     _write_marker,
     plan,
     read_marker,
+    sort_units,
     sweep_record,
     unit_key,
     write_summaries,
@@ -301,17 +302,9 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     units = plan(cases, out_dir, methods, sets)
     with run_lock(out_dir):
         atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
-        rows: dict[str, dict] = {}
-        todo = []
-        for u in units:
-            marker = read_marker(u)
-            if marker is not None:
-                rows[u.name] = marker["row"]
-            elif u.error is not None:
-                rows[u.name] = case_row(u.case.id, u.method, "failed", error=u.error)
-                _write_marker(u, rows[u.name])
-            else:
-                todo.append(u)
+        rows, failed, todo = sort_units(units)
+        for u in failed:
+            _write_marker(u, rows[u.name])
         if todo:
             turn, side = [], []
             for u in todo:

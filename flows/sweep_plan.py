@@ -105,6 +105,23 @@ def _write_marker(unit: Unit, row: dict) -> None:
     atomic_write(unit.out / CASE_FILE, json.dumps({"status": row["status"], "key": unit.key, "row": row}, indent=2))
 
 
+def sort_units(units: list[Unit]) -> tuple[dict, list[Unit], list[Unit]]:
+    """``(rows, failed, todo)``: the summary rows already known (``{unit.name: row}``: finished
+    units from their markers, and units whose config does not validate as failed rows), those
+    failed units (their markers are not written yet), and the units still to run."""
+    rows, failed, todo = {}, [], []
+    for u in units:
+        marker = read_marker(u)
+        if marker is not None:
+            rows[u.name] = marker["row"]
+        elif u.error is not None:
+            rows[u.name] = case_row(u.case.id, u.method, "failed", error=u.error)
+            failed.append(u)
+        else:
+            todo.append(u)
+    return rows, failed, todo
+
+
 def sweep_record(manifest: str, methods, sets, units: list[Unit]) -> str:
     """``sweep.json``: what was asked (manifest, methods, overrides, version) and the plan."""
     return json.dumps({
@@ -130,15 +147,10 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
     sweep folder's lock."""
     out_dir = Path(out)
     units = plan(cases if cases is not None else load_manifest(manifest), out_dir, methods, sets)
-    rows = []
-    for u in units:
-        marker = read_marker(u)
-        if marker is not None:
-            rows.append(marker["row"])
-        elif u.error is not None:
-            rows.append(case_row(u.case.id, u.method, "failed", error=u.error))
-        else:
-            return None
+    known, _, todo = sort_units(units)
+    if todo:
+        return None
+    rows = [known[u.name] for u in units]
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
     table = write_summaries(out_dir, manifest, rows, ran=0)
