@@ -152,7 +152,7 @@ def _proc_ready(_: int) -> int:
 
 
 def _stage_figures(store_path: str, t: int) -> dict:
-    from consistentex.tasks.flows_pairs import flow_stage
+    from consistentex.tasks.sift_pairs import flow_stage
     from consistentex.tasks.store import RunStore
 
     s = RunStore.open_existing(store_path)
@@ -180,9 +180,9 @@ def main() -> None:
 
     from consistentex.align.pairs import pair_flow
     from consistentex.align.sift_flow import warm_up
-    from consistentex.flows.align import pairwise_flows
+    from consistentex.flows.sift_pairs import pairwise_flows
     from consistentex.tasks.context import RunContext
-    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
+    from consistentex.tasks.sift_pairs import finish_pairs_task, pair_flow_task, prepare_pairs_task
     from consistentex.flows.runtime import ensure_prefect_server, warm_worker, worker_env
     from consistentex.tasks.stages import load_gbuffers
 

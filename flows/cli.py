@@ -529,12 +529,12 @@ def flows(
                 _check_scheduler(address)
             try:
                 with _stoppable(run_dir), engine_session(run_dir):
-                    from consistentex.flows.align import run_pairwise_flows  # Prefect: after its environment
+                    from consistentex.flows.sift_pairs import run_pairwise_flows  # Prefect: after its environment
 
                     run_pairwise_flows(str(store), iteration, address, workers, progress=not quiet, picture=True)
             except OSError as exc:  # the cluster went away, or a store / output write failed
                 _fail(f"flows of {store} failed: {exc}")
-            from consistentex.tasks.flows_pairs import flow_stage
+            from consistentex.tasks.sift_pairs import flow_stage
 
             st = flow_stage(iteration)
             secs = ctx.store.read(st, "seconds")

@@ -22,7 +22,7 @@ from consistentex.tasks.alternate import (
 from consistentex.tasks.finish import bake_task, evaluate_task, report_task
 from consistentex.tasks.stages import cameras_task, imported_task, label_task, render_task, select_task, views_task
 
-from .align import needs_server, pair_task_runner, pairs_on_runner
+from .sift_pairs import needs_server, pair_task_runner, pairs_on_runner
 
 
 class _StageBar:

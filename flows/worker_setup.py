@@ -119,7 +119,7 @@ def warm_worker(store_path: str | None = None) -> dict:
     run's mesh into this process's cache (``RunContext.mesh``). Returns seconds per step."""
     done = {}
     t0 = time.perf_counter()
-    import consistentex.tasks.flows_pairs  # noqa: F401  (what unpickling the first task imports)
+    import consistentex.tasks.sift_pairs  # noqa: F401  (what unpickling the first task imports)
 
     done["imports_s"] = round(time.perf_counter() - t0, 3)
     from consistentex.align.sift_flow import warm_up

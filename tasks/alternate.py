@@ -6,7 +6,7 @@ Iteration ``t`` works on the k selected views (``select/indices``, candidate ind
 * ``iter/0/color``   Stage III a, once: colour adjustment of the selected views over their whole
   overlaps (colour is not what the cuts focus; later iterations reuse it);
 * ``iter/<t>/flow``  Stage III b: pairwise SIFT flows of the adjusted views
-  (:mod:`consistentex.tasks.flows_pairs`, one task per batch of `runtime.pairs_per_task` pairs): at t = 0 over the whole overlaps;
+  (:mod:`consistentex.tasks.sift_pairs`, one task per batch of `runtime.pairs_per_task` pairs): at t = 0 over the whole overlaps;
   for t >= 1 only with ``alternation.reflow``, restricted to ``iter/<t>/focus``. By default the
   warp of t >= 1 reuses ``iter/0/flow`` (the images it aligns do not change between iterations)
   and restricts it to the focus itself;
@@ -28,7 +28,7 @@ from consistentex.align.pairs import PairFlow
 
 from .blocks import view_blocks
 from .context import RunContext, as_index
-from .flows_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
+from .sift_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
 from .runner import StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 

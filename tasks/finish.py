@@ -244,7 +244,7 @@ def _alignment_pictures(ctx: RunContext, n_views: int = 6, n_pairs: int = 3) -> 
     from consistentex.report import checker_composite
 
     from .alternate import COLOR, warp_stage
-    from .flows_pairs import flow_stage
+    from .sift_pairs import flow_stage
 
     s = ctx.store
     out: dict = {}

@@ -17,11 +17,11 @@ plans the items and creates their arrays (one item per chunk) plus ``done``, ``s
 marker. A stage killed half-way keeps its finished items: while the group's ``pending``
 attribute matches the stage key, prepare keeps the arrays and hands out only the items not yet
 done. :func:`run_stage` runs the three steps in this process; a flow fans the middle step out
-over its task runner (:func:`consistentex.flows.align.pairs_on_runner`).
+over its task runner (:func:`consistentex.flows.sift_pairs.pairs_on_runner`).
 
 Every stage of a run is a spec of the one ordered registry :mod:`consistentex.tasks.specs`; the
 compute functions live in :mod:`consistentex.tasks.stages` (before the loop),
-:mod:`consistentex.tasks.alternate` (the loop), :mod:`consistentex.tasks.flows_pairs` (the
+:mod:`consistentex.tasks.alternate` (the loop), :mod:`consistentex.tasks.sift_pairs` (the
 pairwise flows, the one fan-out stage) and :mod:`consistentex.tasks.finish` (after the loop).
 """
 

@@ -1,6 +1,6 @@
 """Every stage of a run, in order: one :class:`~consistentex.tasks.runner.StageSpec` each, with
 its store group, the config sections and upstream groups its result depends on, and the one
-compute function (in :mod:`.stages`, :mod:`.alternate`, :mod:`.flows_pairs`, :mod:`.finish`).
+compute function (in :mod:`.stages`, :mod:`.alternate`, :mod:`.sift_pairs`, :mod:`.finish`).
 
 :func:`~consistentex.tasks.runner.run_stage` is the one way a stage is run: it hashes, skips,
 times, writes and marks each alike, so every group of a run store has its completion marker
@@ -24,7 +24,7 @@ from .alternate import (
     warp_stage,
 )
 from .finish import OUTPUT_FILES, compute_bake, compute_metrics, compute_report
-from .flows_pairs import compute_flows, flow_stage, focus_stage, plan_flows
+from .sift_pairs import compute_flows, flow_stage, focus_stage, plan_flows
 from .runner import FanOut, StageSpec
 from .stages import (
     baseline_labels_sections,

@@ -57,7 +57,7 @@ def serial(store):
 
 @pytest.fixture(scope="module")
 def dask_run(store):
-    from consistentex.flows.align import pairwise_flows
+    from consistentex.flows.sift_pairs import pairwise_flows
 
     return pairwise_flows(store, 0, n_workers=2)
 
@@ -156,7 +156,7 @@ def test_stored_flows_bring_view_j_closer_to_view_i(store, dask_run):
 
 def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
     from consistentex.errors import StoreError
-    from consistentex.tasks.flows_pairs import finish_pairs_task, pair_flow_task, pair_flows_task, prepare_pairs_task
+    from consistentex.tasks.sift_pairs import finish_pairs_task, pair_flow_task, pair_flows_task, prepare_pairs_task
     from consistentex.tasks.store import RunStore
 
     assert prepare_pairs_task.fn(store, 0)["complete"] is True
@@ -186,7 +186,7 @@ def test_rerun_skips_and_resumes_half_done_stage(store, dask_run):
 
 
 def test_complete_stage_returns_without_a_cluster(store, dask_run, monkeypatch):
-    import consistentex.flows.align as fa
+    import consistentex.flows.sift_pairs as fa
 
     def no_cluster(*a, **k):
         raise AssertionError("a complete stage must not start a cluster")
@@ -207,7 +207,7 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     assert np.corrcoef(area, masks)[0, 1] > 0.8
     # what prepare hands to the fan-out (the order pairs_on_runner submits them in), for a fresh
     # stage and for a half-done one, against a plain sort of the stored estimates
-    from consistentex.tasks.flows_pairs import prepare_pairs_task
+    from consistentex.tasks.sift_pairs import prepare_pairs_task
 
     t = 7  # an alternation index no other test uses
     prep = prepare_pairs_task.fn(store, t)
@@ -223,7 +223,7 @@ def test_pairs_are_submitted_largest_overlap_first(store, dask_run):
     assert [tuple(p) for p in again["todo"]] == reference[1:]
     assert [tuple(p) for p in again["pairs"]] == pairs
     # the fan-out's batches (runtime.pairs_per_task) keep that order
-    from consistentex.tasks.flows_pairs import batches
+    from consistentex.tasks.sift_pairs import batches
 
     assert batches(reference, 3) == [reference[:3], reference[3:]]
     assert sum(batches(list(range(10)), 4), []) == list(range(10)) and batches([], 4) == []
