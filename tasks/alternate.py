@@ -94,19 +94,23 @@ def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
     flows, focus = {}, {}
     g = flow_source(ctx, t)
     pairs = as_index(s.read(g, "pairs")).reshape(-1, 2)
+    # each array read whole, once (one zarr call per pair and array cost 2.4 s of a 512-px warp)
+    arrays = {k: s.read(g, k) for k in ("f_ij", "f_ji", "mask_i", "mask_j")}
+    seconds = np.asarray(s.read(g, "seconds"), dtype=np.float64).reshape(-1)
     for p, (i, j) in enumerate(pairs):
         a, b = pos[int(i)], pos[int(j)]
-        f_ij, f_ji, m_i, m_j = (np.asarray(s.read(g, k, p)) for k in ("f_ij", "f_ji", "mask_i", "mask_j"))
-        secs = float(s.read(g, "seconds", p))
+        f_ij, f_ji, m_i, m_j = (arrays[k][p] for k in ("f_ij", "f_ji", "mask_i", "mask_j"))
+        secs = float(seconds[p])
         # keys are (a, b) with a < b in selection order: swap the two directions when needed
         flows[(a, b) if a < b else (b, a)] = (PairFlow(f_ij, f_ji, m_i, m_j, secs) if a < b
                                               else PairFlow(f_ji, f_ij, m_j, m_i, secs))
     fg = focus_stage(t)
     if s.has(fg, "pairs"):
+        fi, fj = (np.asarray(s.read(fg, k), dtype=bool) for k in ("focus_i", "focus_j"))
         for p, (i, j) in enumerate(as_index(s.read(fg, "pairs")).reshape(-1, 2)):
             a, b = pos[int(i)], pos[int(j)]
-            focus[(a, b)] = np.asarray(s.read(fg, "focus_i", p), dtype=bool)
-            focus[(b, a)] = np.asarray(s.read(fg, "focus_j", p), dtype=bool)
+            focus[(a, b)] = fi[p]
+            focus[(b, a)] = fj[p]
     return flows, focus
 
 

@@ -9,9 +9,9 @@ assembly: ``benchmarks/bench_warp.py``), the control displacements once per iter
 
 :func:`view_blocks` picks it for a run: with ``runtime.warp_blocks = "dask"``, on the run's cluster
 (``runtime.dask_address``, or the local cluster of the ``alternate`` subflow's Dask runner), else
-the builtin ``map``.
-The default is ``"serial"``: on 2 cores the assembly does not get faster on 2 workers (figures in
-``benchmarks/results/warp.json``, ``timing_10x512``).
+a thread per core (``"threads"``, the default), or the builtin ``map`` (``"serial"``). On 2 cores
+the assembly does not get faster on 2 Dask workers (figures in ``benchmarks/results/warp.json``,
+``timing_10x512``): shipping the terms costs what the second core saves; threads share them.
 """
 
 from __future__ import annotations
@@ -65,14 +65,33 @@ def _cluster_address(runtime) -> str | None:
     return runtime.dask_address or flow_scheduler_address()
 
 
+def _cores() -> int:
+    """The cores this process may run on."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 @contextmanager
 def view_blocks(runtime) -> Iterator[Callable]:
     """The ``map_fn`` of the warp's per-view blocks for a run's ``runtime`` config: a
     :class:`DaskViewBlocks` on a client of the run's cluster with ``runtime.warp_blocks = "dask"``
-    (when there is a cluster), else the builtin ``map``."""
+    (when there is a cluster); with ``"threads"`` a thread pool's ``map`` of one thread per core;
+    else the builtin ``map``."""
     address = _cluster_address(runtime) if runtime.warp_blocks == "dask" else None
     if address is None:
-        yield map
+        n = _cores() if runtime.warp_blocks == "threads" else 1
+        if n <= 1:
+            yield map
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        # the assembly's kernels release the GIL (numba nogil, numpy), so threads share the cores
+        with ThreadPoolExecutor(max_workers=n, thread_name_prefix="warp-blocks") as pool:
+            yield pool.map
         return
     from distributed import Client
 

@@ -214,9 +214,10 @@ class RuntimeConfig(BaseModel):
         4, ge=1, le=64, description="Pairwise flows computed by one Prefect task (Stage III b); each pair still "
         "completes, and is redone after a kill, on its own.")
 
-    warp_blocks: Literal["serial", "dask"] = Field(
-        "serial", description="Where the joint warp (Stage III c) assembles its per-view normal-equation blocks: 'serial' "
-        "in the stage's process, 'dask' one task per view and Gauss-Newton iteration on the run's cluster.")
+    warp_blocks: Literal["threads", "serial", "dask"] = Field(
+        "threads", description="Where the joint warp (Stage III c) assembles its per-view normal-equation blocks: 'threads' "
+        "on a thread per core of the stage's process, 'serial' in one thread, 'dask' one task per view and "
+        "Gauss-Newton iteration on the run's cluster. The same result in each.")
 
     @field_validator("dask_address")
     @classmethod

@@ -126,39 +126,43 @@ def _bands_kernel(dx, dy, bcos, bsin):
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath=True)
 def _assemble(cells, cell_size, truncation, norm_eps):
+    """The 4 x 4 cells around each pixel, normalized by ``|v| + eps``, clamped at
+    ``truncation``, rescaled to the pre-truncation norm, as uint8 (float32 arithmetic). The
+    norm is the sum of the 16 cells' energies, computed once per pixel."""
     H, W, B = cells.shape
+    energy = np.empty((H, W), dtype=np.float32)
+    for y in prange(H):
+        for x in range(W):
+            s = np.float32(0.0)
+            for b in range(B):
+                s += cells[y, x, b] * cells[y, x, b]
+            energy[y, x] = s
     out = np.empty((H, W, 16 * B), dtype=np.uint8)
     for y in prange(H):
         v = np.empty(16 * B, dtype=np.float32)
         for x in range(W):
+            ss = np.float32(0.0)
             n = 0
-            for ii in range(-1, 3):
-                yy = min(max(y + ii * cell_size, 0), H - 1)
-                for jj in range(-1, 3):
-                    xx = min(max(x + jj * cell_size, 0), W - 1)
+            for ii in range(4):
+                yy = min(max(y + (ii - 1) * cell_size, 0), H - 1)
+                for jj in range(4):
+                    xx = min(max(x + (jj - 1) * cell_size, 0), W - 1)
+                    ss += energy[yy, xx]
                     for b in range(B):
-                        v[n] = cells[yy, xx, b]
-                        n += 1
-            ss = 0.0
-            for k in range(n):
-                ss += v[k] * v[k]
-            scale = 1.0 / (np.sqrt(ss) + norm_eps[y, x])
-            ss1 = 0.0
-            ss2 = 0.0
-            for k in range(n):
-                a = v[k] * scale
-                ss1 += a * a
-                if a > truncation:
-                    a = truncation
-                ss2 += a * a
+                        v[n + b] = cells[yy, xx, b]
+                    n += B
+            scale = np.float32(1.0) / (np.sqrt(ss) + norm_eps[y, x])
+            ss2 = np.float32(0.0)
+            for k in range(16 * B):
+                a = min(v[k] * scale, truncation)
                 v[k] = a
+                ss2 += a * a
             # rescale to the pre-truncation norm (<= 1; ~0 on flat regions)
-            re = np.sqrt(ss1 / ss2) if ss2 > 0 else 0.0
-            for k in range(n):
-                a = v[k] * re * 255.0 + 0.5
-                out[y, x, k] = np.uint8(a if a < 255.0 else 255.0)
+            re = np.sqrt(ss * scale * scale / ss2) * np.float32(255.0) if ss2 > 0 else np.float32(0.0)
+            for k in range(16 * B):
+                out[y, x, k] = np.uint8(min(v[k] * re + np.float32(0.5), np.float32(255.0)))
     return out
 
 

@@ -153,20 +153,30 @@ def _regularizer(L: int, mu1: float, mu2: float) -> sparse.csr_matrix:
     return sparse.block_diag([one, one], format="csr")
 
 
-def _solve(Hm: sparse.csr_matrix, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stats: dict,
+def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stats: dict,
            cache: dict) -> np.ndarray:
+    """Solve the normal equations given as ``grid[a][b]``, the ``(m, m)`` CSR blocks of views a, b
+    (None where zero; every diagonal block present)."""
     if config.solver == "splu":
+        Hm = _global_matrix(grid, n, m)
+        stats["matrix_nnz"] = int(Hm.nnz)
         lu = splinalg.splu(Hm.tocsc(), permc_spec="MMD_AT_PLUS_A")
         stats.setdefault("factor_nnz", []).append(int(lu.L.nnz + lu.U.nnz))
         return lu.solve(rhs)
     # block-Jacobi: each view's diagonal block, factorized at the first Gauss-Newton iteration and
     # kept (the blocks change little; a stale preconditioner only costs CG iterations)
     if "lus" not in cache:
-        cache["lus"] = [splinalg.splu(Hm[v * m:(v + 1) * m, v * m:(v + 1) * m].tocsc(), permc_spec="MMD_AT_PLUS_A")
-                        for v in range(n)]
+        cache["lus"] = [splinalg.splu(grid[v][v].tocsc(), permc_spec="MMD_AT_PLUS_A") for v in range(n)]
         stats["precond_nnz"] = int(sum(lu.L.nnz + lu.U.nnz for lu in cache["lus"]))
-        stats["diag_blocks_nnz"] = int(sum(Hm[v * m:(v + 1) * m, v * m:(v + 1) * m].nnz for v in range(n)))
+        stats["diag_blocks_nnz"] = int(sum(grid[v][v].nnz for v in range(n)))
     lus = cache["lus"]
+    stats["matrix_nnz"] = int(sum(b.nnz for row in grid for b in row if b is not None))
+    rows = [[(b, blk) for b, blk in enumerate(row) if blk is not None] for row in grid]
+
+    def matvec(x):
+        # block by block: the global matrix is never assembled (it would double the memory)
+        x = np.asarray(x).reshape(n, m)
+        return np.concatenate([sum(blk @ x[b] for b, blk in row) for row in rows])
 
     def prec(x):
         x = np.asarray(x).reshape(-1)
@@ -177,8 +187,9 @@ def _solve(Hm: sparse.csr_matrix, rhs: np.ndarray, n: int, m: int, config: WarpC
     def cb(_):
         its[0] += 1
 
-    Mop = splinalg.LinearOperator(Hm.shape, matvec=prec, dtype=np.float64)
-    x, info = splinalg.cg(Hm, rhs, rtol=config.cg_rtol, maxiter=config.cg_maxiter, M=Mop, callback=cb)
+    A = splinalg.LinearOperator((n * m, n * m), matvec=matvec, dtype=np.float64)
+    Mop = splinalg.LinearOperator((n * m, n * m), matvec=prec, dtype=np.float64)
+    x, info = splinalg.cg(A, rhs, rtol=config.cg_rtol, maxiter=config.cg_maxiter, M=Mop, callback=cb)
     stats.setdefault("cg_iterations", []).append(its[0])
     if info != 0:
         stats["cg_not_converged"] = stats.get("cg_not_converged", 0) + 1
@@ -243,11 +254,11 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
     for it in range(config.gn_iterations):
         t0 = clock()
         k = len(view_terms)
-        vbs = list(map_fn(assemble_view_block, view_terms, [delta] * k, [L] * k))
         grid = [[None] * n for _ in range(n)]
         stencils: dict = {}
         g = np.zeros(n * m)
-        for b, vb in enumerate(vbs):
+        # each view's block folded in as it arrives and then dropped (they are most of the memory)
+        for b, vb in enumerate(map_fn(assemble_view_block, view_terms, [delta] * k, [L] * k)):
             info["block_seconds"][b] += vb.seconds
             for (a, c), blk in vb.blocks.items():
                 grid[a][c] = blk if grid[a][c] is None else grid[a][c] + blk
@@ -255,17 +266,17 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
                 g[a * m:(a + 1) * m] += gv
             for a, st in vb.stencils.items():
                 stencils[a] = stencils[a] + st if a in stencils else st
+            del vb
         for a in range(n):
             grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
-        Hm = _global_matrix(grid, n, m)
         g += Rg @ (delta - delta0).reshape(-1)
         spent("assembly", t0)
         info["iterations"] = it + 1
         if not g.any():  # nothing pulls: the identity (or the current controls) is the optimum
             break
         t1 = clock()
-        step = _solve(Hm, -g, n, m, config, stats, pcache).reshape(delta.shape)
-        stats["matrix_nnz"] = int(Hm.nnz)
+        step = _solve(grid, -g, n, m, config, stats, pcache).reshape(delta.shape)
+        del grid
         spent("solve", t1)
         t2 = clock()
         # backtracking: the lookup validity and the non-linear g_ij can make a full step worse

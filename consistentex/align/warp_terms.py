@@ -12,7 +12,7 @@ every public name defined here.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field as dataclass_field
 from functools import lru_cache
 from typing import Callable
 
@@ -38,12 +38,25 @@ __all__ = ["PairTerms", "ViewBlock", "BlockPattern", "prepare_pair_terms", "asse
 def _cell_ok(coords: np.ndarray, overlap: np.ndarray, max_jump: float) -> np.ndarray:
     """``(H-1, W-1) bool``: the four corners of the cell are in the overlap and within
     ``max_jump`` pixels of one another in both coordinates."""
-    c = [coords[:-1, :-1], coords[:-1, 1:], coords[1:, :-1], coords[1:, 1:]]
-    ok = overlap[:-1, :-1] & overlap[:-1, 1:] & overlap[1:, :-1] & overlap[1:, 1:]
-    hi = np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
-    lo = np.minimum(np.minimum(c[0], c[1]), np.minimum(c[2], c[3]))
-    spread = hi - lo
-    return ok & (spread[..., 0] <= max_jump) & (spread[..., 1] <= max_jump)
+    return _cell_ok_kernel(np.ascontiguousarray(coords, dtype=np.float32), np.ascontiguousarray(overlap, dtype=np.bool_),
+                           np.float32(max_jump))
+
+
+@njit(cache=True, nogil=True)
+def _cell_ok_kernel(coords, overlap, max_jump):  # pragma: no cover (numba)
+    H, W = overlap.shape
+    out = np.zeros((max(H - 1, 0), max(W - 1, 0)), dtype=np.bool_)
+    for y in range(H - 1):
+        for x in range(W - 1):
+            if not (overlap[y, x] and overlap[y, x + 1] and overlap[y + 1, x] and overlap[y + 1, x + 1]):
+                continue
+            ok = True
+            for c in range(2):
+                a, b, d, e = coords[y, x, c], coords[y, x + 1, c], coords[y + 1, x, c], coords[y + 1, x + 1, c]
+                if max(max(a, b), max(d, e)) - min(min(a, b), min(d, e)) > max_jump:
+                    ok = False
+            out[y, x] = ok
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,7 +123,7 @@ def flow_confidence(p: np.ndarray, f_ab: np.ndarray, f_ba: np.ndarray, mask_b: n
 class BlockPattern:
     """Fixed sparsity of the (i, j) block an ordered pair's terms fill (p, g_ji(p) never move).
 
-    grp : (N,) int64, each term's (base_p, base_q) group; pos : (U, 256) int64, the pattern entry
+    grp : (N,) int64, each term's (base_p, base_q) group; pos : (U, 256) int32, the pattern entry
     of each of a group's 16 x 16 support products; nnz : entries of one coordinate block;
     indptr, indices, perm : CSR structure of the ``(2 L^2, 2 L^2)`` block ``[[xx, xy], [yx, yy]]``
     and, for each of its entries, the index into the coordinate-block-major value vector
@@ -138,8 +151,9 @@ class PairTerms:
     p : (N, 2) float64, sample pixels of view i; base_p (N,) int64, A (N, 16) float64: b(p).
     q : (N, 2) float64, ``g_ji(p)`` in view j; base_q, B: b(q).
     f : (N, 2) float64, ``f_ij(p)``; w : (N,) float64, weight (confidence times the scale s).
-    field : (H, W, 2) float32, ``correspondence(..., j, i)`` (the paper's g_ij), looked up
-        bilinearly; cell_ok : (H-1, W-1) bool, its usable cells.
+    field : (h, w, 2) float32, ``correspondence(..., j, i)`` (the paper's g_ij) on the window of
+        view j that holds its usable cells, looked up bilinearly; cell_ok : (h-1, w-1) bool, those
+        cells; origin : (2,) float64, ``(x, y)`` of the window's first pixel in view j.
     gq : (N, 2) float64, ``g_ij(q)`` (within 1 px of p).
     pattern : BlockPattern or None (terms that are only evaluated, never assembled).
     """
@@ -158,10 +172,21 @@ class PairTerms:
     cell_ok: np.ndarray
     gq: np.ndarray
     pattern: BlockPattern | None = None
+    origin: np.ndarray = dataclass_field(default_factory=lambda: np.zeros(2))
+    _orders: tuple | None = dataclass_field(default=None, repr=False)
 
     @property
     def n(self) -> int:
         return int(len(self.p))
+
+    @property
+    def orders(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The samples sorted by ``base_p``, by ``base_q`` and by pattern group (what the
+        assembly kernels walk), computed once."""
+        if self._orders is None:
+            grp = self.pattern.grp if self.pattern is not None else np.zeros(self.n, np.int64)
+            object.__setattr__(self, "_orders", tuple(np.argsort(k, kind="stable") for k in (self.base_p, self.base_q, grp)))
+        return self._orders
 
 
 def auto_stride(lattice: Lattice) -> int:
@@ -201,12 +226,48 @@ def prepare_pair_terms(i: int, j: int, lattice: Lattice, sample_mask: np.ndarray
     return _terms(i, j, lattice, p[keep], q[keep], f[keep], w[keep], back[keep], corr_ji, with_pattern)
 
 
-def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern) -> PairTerms:
+def _lookup_window(coords: np.ndarray, cell_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(field, cell_ok, origin)``: ``coords (H, W, 2)`` and ``cell_ok (H-1, W-1)`` cut to the
+    bounding box of the usable cells (a lookup anywhere else is invalid either way), copied, so
+    that the terms keep a fraction of the view instead of all of it."""
+    rows, cols = np.flatnonzero(cell_ok.any(1)), np.flatnonzero(cell_ok.any(0))
+    if not len(rows):
+        return np.zeros((2, 2, 2), np.float32), np.zeros((1, 1), bool), np.zeros(2)
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    win = np.ascontiguousarray(coords[y0:y1 + 1, x0:x1 + 1], dtype=np.float32).copy()
+    return win, np.ascontiguousarray(cell_ok[y0:y1, x0:x1]).copy(), np.array([x0, y0], dtype=np.float64)
+
+
+def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern, origin=None) -> PairTerms:
+    """The terms from their samples; ``corr_ji = (coords, overlap, cell_ok)`` of the whole view j,
+    or, with ``origin``, a lookup window already cut (``PairTerms.field, _, cell_ok``)."""
     base_p, A = basis(lattice, p)
     base_q, B = basis(lattice, q)
     pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern and len(p) else None
-    return PairTerms(int(i), int(j), p, base_p, A, q, base_q, B, f, w,
-                     np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2], gq, pattern)
+    if origin is None:
+        fld, cells, origin = _lookup_window(corr_ji[0], corr_ji[2])
+    else:
+        fld, cells = np.ascontiguousarray(corr_ji[0], dtype=np.float32), corr_ji[2]
+    return PairTerms(int(i), int(j), p, base_p, A, q, base_q, B, f, w, fld, cells, gq, pattern,
+                     np.asarray(origin, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _displacement(base, A, c, off):  # pragma: no cover (numba)
+    """``u (N, 2)``: ``u[n, d] = sum_a A[n, a] c[d, base[n] + off[a]]``, the FFD displacement
+    of controls ``c (2, L^2)`` at samples of basis weights ``A (N, 16)``."""
+    N = len(base)
+    u = np.zeros((N, 2))
+    for n in range(N):
+        sx = 0.0
+        sy = 0.0
+        for a in range(16):
+            k = base[n] + off[a]
+            sx += A[n, a] * c[0, k]
+            sy += A[n, a] * c[1, k]
+        u[n, 0] = sx
+        u[n, 1] = sy
+    return u
 
 
 def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
@@ -221,13 +282,9 @@ def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
     x-derivative), ``ok (N,) bool`` (valid lookup), all float64 but ok.
     """
     off = local_offsets(L)
-    ci = deltas[terms.i].reshape(2, -1)
-    cj = deltas[terms.j].reshape(2, -1)
-    ip = terms.base_p[:, None] + off[None]
-    iq = terms.base_q[:, None] + off[None]
-    ui = np.stack([(terms.A * ci[0][ip]).sum(1), (terms.A * ci[1][ip]).sum(1)], -1)
-    uj = np.stack([(terms.B * cj[0][iq]).sum(1), (terms.B * cj[1][iq]).sum(1)], -1)
-    g, gx, gy, ok = bilinear_with_gradient(terms.field, terms.q + uj, terms.cell_ok)
+    ui = _displacement(terms.base_p, terms.A, np.ascontiguousarray(deltas[terms.i].reshape(2, -1), dtype=np.float64), off)
+    uj = _displacement(terms.base_q, terms.B, np.ascontiguousarray(deltas[terms.j].reshape(2, -1), dtype=np.float64), off)
+    g, gx, gy, ok = bilinear_with_gradient(terms.field, terms.q + uj - terms.origin, terms.cell_ok)
     M = np.stack([gx, gy], -1)
     return ui + terms.f - (g - terms.gq), M, ok
 
@@ -242,8 +299,11 @@ def composed_residual(terms: PairTerms, deltas: np.ndarray, L: int):
 # prepare_pair_terms. The numba kernels sum 256 products per term into them: no J, no triplets.
 
 
-@njit(cache=True)
-def _stencil_kernel(base, X, Y, wts, L, out):  # pragma: no cover (numba)
+@njit(cache=True, nogil=True, fastmath=True)
+def _stencil_kernel(base, order, X, wts, L, out):  # pragma: no cover (numba)
+    """``out[(base + o_a) * 49 + s_ab, k] += sum_n w_nk X_na X_nb``: the samples taken cell by
+    cell (``order`` sorts them by ``base``), each cell's symmetric 16 x 16 x K sums formed in a
+    small local array and added to the stencils once."""
     N, K = wts.shape
     offa = np.empty(16, np.int64)
     sab = np.empty((16, 16), np.int64)
@@ -251,29 +311,59 @@ def _stencil_kernel(base, X, Y, wts, L, out):  # pragma: no cover (numba)
         offa[a] = (a // 4) * L + (a % 4)
         for b in range(16):
             sab[a, b] = (b // 4 - a // 4 + 3) * 7 + (b % 4 - a % 4 + 3)
-    for n in range(N):
-        b0 = base[n]
+    loc = np.zeros((16, 16, K))
+    s = 0
+    while s < N:
+        b0 = base[order[s]]
+        e = s
+        while e < N and base[order[e]] == b0:
+            n = order[e]
+            for a in range(16):
+                xa = X[n, a]
+                for b in range(a, 16):
+                    xy = xa * X[n, b]
+                    for k in range(K):
+                        loc[a, b, k] += xy * wts[n, k]
+            e += 1
         for a in range(16):
-            row = (b0 + offa[a]) * 49
-            xa = X[n, a]
-            for b in range(16):
-                e = row + sab[a, b]
-                xy = xa * Y[n, b]
+            row_a = (b0 + offa[a]) * 49
+            for b in range(a, 16):
+                row_b = (b0 + offa[b]) * 49
                 for k in range(K):
-                    out[e, k] += xy * wts[n, k]
+                    v = loc[a, b, k]
+                    out[row_a + sab[a, b], k] += v
+                    if b != a:
+                        out[row_b + sab[b, a], k] += v
+                    loc[a, b, k] = 0.0
+        s = e
 
 
-@njit(cache=True)
-def _pattern_kernel(grp, pos, X, Y, wts, out):  # pragma: no cover (numba)
+@njit(cache=True, nogil=True, fastmath=True)
+def _pattern_kernel(grp, order, pos, X, Y, wts, out):  # pragma: no cover (numba)
+    """``out[pos[g, a * 16 + b], k] += sum_n w_nk X_na Y_nb`` over the samples of each group
+    ``g`` (``order`` sorts them by ``grp``), summed locally first."""
     N, K = wts.shape
-    for n in range(N):
-        g = grp[n]
+    loc = np.zeros((16, 16, K))
+    s = 0
+    while s < N:
+        g = grp[order[s]]
+        e = s
+        while e < N and grp[order[e]] == g:
+            n = order[e]
+            for a in range(16):
+                xa = X[n, a]
+                for b in range(16):
+                    xy = xa * Y[n, b]
+                    for k in range(K):
+                        loc[a, b, k] += xy * wts[n, k]
+            e += 1
         for a in range(16):
             for b in range(16):
-                e = pos[g, a * 16 + b]
-                xy = X[n, a] * Y[n, b]
+                q = pos[g, a * 16 + b]
                 for k in range(K):
-                    out[e, k] += xy * wts[n, k]
+                    out[q, k] += loc[a, b, k]
+                    loc[a, b, k] = 0.0
+        s = e
 
 
 @lru_cache(maxsize=8)
@@ -302,14 +392,50 @@ def _stencils_to_block(st: np.ndarray, L: int) -> sparse.csr_matrix:
     return sparse.csr_matrix((data[keep], c2[keep], indptr), shape=(2 * L2, 2 * L2))
 
 
+@njit(cache=True, nogil=True)
+def _support_entries(bp, bq, off, L2):  # pragma: no cover (numba)
+    """The sorted distinct keys ``row * L2 + col`` of the 16 x 16 supports of the groups
+    ``(bp, bq)`` (rows ``bp + off``, columns ``bq + off``) and each group's 256 positions among
+    them: ``np.unique(keys, return_inverse=True)``, by marking a table of the rows and columns
+    the groups span instead of sorting."""
+    U, K = len(bp), len(off)
+    if U == 0:
+        return np.empty(0, dtype=np.int64), np.empty((0, K * K), dtype=np.int64)
+    r0, r1, c0, c1 = bp.min(), bp.max() + off.max(), bq.min(), bq.max() + off.max()
+    nc = c1 - c0 + 1
+    rank = np.zeros((r1 - r0 + 1) * nc, dtype=np.int32)
+    for g in range(U):
+        for a in range(K):
+            r = (bp[g] + off[a] - r0) * nc - c0
+            for b in range(K):
+                rank[r + bq[g] + off[b]] = 1
+    nnz = 0
+    for e in range(rank.size):
+        if rank[e]:
+            rank[e] = nnz
+            nnz += 1
+        else:
+            rank[e] = -1
+    ent = np.empty(nnz, dtype=np.int64)
+    for e in range(rank.size):
+        if rank[e] >= 0:
+            ent[rank[e]] = (e // nc + r0) * L2 + e % nc + c0
+    inv = np.empty((U, K * K), dtype=np.int64)
+    for g in range(U):
+        for a in range(K):
+            r = (bp[g] + off[a] - r0) * nc - c0
+            for b in range(K):
+                inv[g, a * K + b] = rank[r + bq[g] + off[b]]
+    return ent, inv
+
+
 def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int) -> BlockPattern:
     """The fixed sparsity pattern of the (i, j) block of an ordered pair's terms."""
     L2 = L * L
     off = local_offsets(L)
     key, grp = np.unique(base_p * L2 + base_q, return_inverse=True)
     bp, bq = np.divmod(key, L2)
-    full = ((bp[:, None, None] + off[None, :, None]) * L2 + (bq[:, None, None] + off[None, None, :])).reshape(len(key), 256)
-    ent, inv = np.unique(full, return_inverse=True)
+    ent, inv = _support_entries(bp, bq, off, L2)  # np.unique of every group's 256 (row, column) keys
     rows, cols = np.divmod(ent, L2)
     nnz = len(ent)
     # the 2 x 2 coordinate block as index-valued CSR: its data says where each entry comes from
@@ -319,9 +445,10 @@ def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int) -> BlockPatter
     blk.sort_indices()
     bt = blk.T.tocsr()
     bt.sort_indices()
-    return BlockPattern(grp.reshape(-1).astype(np.int64), inv.reshape(len(key), 256).astype(np.int64), nnz,
-                        blk.indptr, blk.indices, blk.data.astype(np.int64) - 1,
-                        bt.indptr, bt.indices, bt.data.astype(np.int64) - 1)
+    # int32 positions: a pattern holds 256 per group and 4 per entry (half the memory of int64)
+    return BlockPattern(grp.reshape(-1).astype(np.int64), inv.reshape(len(key), 256).astype(np.int32), nnz,
+                        blk.indptr, blk.indices, (blk.data - 1).astype(np.int32),
+                        bt.indptr, bt.indices, (bt.data - 1).astype(np.int32))
 
 
 @dataclass(frozen=True, eq=False)
@@ -377,15 +504,15 @@ def assemble_view_block(terms: list[PairTerms] | tuple, deltas: np.ndarray, L: i
             if v not in stencils:
                 stencils[v] = np.zeros((L2 * 49, 3))
         own = np.zeros((L2 * 49, 1))
-        _stencil_kernel(t.base_p, t.A, t.A, w[:, None], L, own)
+        _stencil_kernel(t.base_p, t.orders[0], t.A, w[:, None], L, own)
         stencils[i][:, 0] += own[:, 0]
         stencils[i][:, 2] += own[:, 0]
         mtm = np.einsum("nkc,nkd->ncd", M, M)
-        _stencil_kernel(t.base_q, t.B, t.B, np.stack([w * mtm[:, 0, 0], w * mtm[:, 0, 1], w * mtm[:, 1, 1]], -1),
+        _stencil_kernel(t.base_q, t.orders[1], t.B, np.stack([w * mtm[:, 0, 0], w * mtm[:, 0, 1], w * mtm[:, 1, 1]], -1),
                         L, stencils[j])
         pt = t.pattern
         vals = np.zeros((pt.nnz, 4))
-        _pattern_kernel(pt.grp, pt.pos, t.A, t.B, np.ascontiguousarray(-w[:, None] * M.reshape(-1, 4)), vals)
+        _pattern_kernel(pt.grp, t.orders[2], pt.pos, t.A, t.B, np.ascontiguousarray(-w[:, None] * M.reshape(-1, 4)), vals)
         flat = vals.T.ravel()
         for key, d, ind, ptr in (((i, j), flat[pt.perm], pt.indices, pt.indptr),
                                  ((j, i), flat[pt.perm_t], pt.indices_t, pt.indptr_t)):

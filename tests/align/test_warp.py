@@ -148,7 +148,8 @@ def test_jacobian_matches_central_differences(triple):
     keep = ok
     from consistentex.align.warp import _terms
 
-    t2 = _terms(0, 1, lat, t.p[keep], t.q[keep], t.f[keep], t.w[keep], t.gq[keep], (t.field, None, t.cell_ok), True)
+    t2 = _terms(0, 1, lat, t.p[keep], t.q[keep], t.f[keep], t.w[keep], t.gq[keep], (t.field, None, t.cell_ok), True,
+               origin=t.origin)
     vb = assemble_view_block([t2], ctrl, L)
     m = 2 * L * L
     from consistentex.align.warp import _stencils_to_block
@@ -363,8 +364,8 @@ def test_dask_view_blocks_equal_the_serial_assembly_and_send_each_views_terms_on
     mesh, g, cs, images, drift, flows, solid = triple
     cfg = WarpConfig(confidence="none", gn_iterations=3)
     ref = align_views(mesh, g, cs, solid, flows=flows, config=cfg)
-    with view_blocks(RuntimeConfig()) as m:
-        assert m is map                                      # the default: serial
+    with view_blocks(RuntimeConfig(warp_blocks="serial")) as m:
+        assert m is map
     with view_blocks(RuntimeConfig(warp_blocks="dask")) as m:
         assert m is map                                      # no cluster to run on: serial
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
@@ -375,3 +376,44 @@ def test_dask_view_blocks_equal_the_serial_assembly_and_send_each_views_terms_on
     np.testing.assert_array_equal(got.displacement, ref.displacement)
     np.testing.assert_array_equal(got.images, ref.images)
     assert blocks.scattered == len(cs)
+
+
+def test_support_entries_and_cell_ok_equal_their_numpy_definitions():
+    """The pattern's entries (a marked table) are np.unique of the keys; the usable cells are
+    the four-corner test written with numpy."""
+    from consistentex.align.ffd import local_offsets
+    from consistentex.align.warp_terms import _support_entries
+
+    rng = np.random.default_rng(3)
+    L = 12
+    L2, off = L * L, local_offsets(L)
+    bp = rng.integers(0, (L - 3) * L, 40)
+    bq = rng.integers(0, (L - 3) * L, 40)
+    keys = ((bp[:, None, None] + off[None, :, None]) * L2 + (bq[:, None, None] + off[None, None, :])).reshape(40, 256)
+    ent, inv = np.unique(keys, return_inverse=True)
+    got_ent, got_inv = _support_entries(bp, bq, off, L2)
+    assert np.array_equal(got_ent, ent) and np.array_equal(got_inv, inv.reshape(40, 256))
+
+    coords = rng.normal(0, 0.8, (30, 40, 2)).astype(np.float32) + np.stack(np.meshgrid(np.arange(40), np.arange(30)), -1)
+    overlap = rng.random((30, 40)) > 0.2
+    c = [coords[:-1, :-1], coords[:-1, 1:], coords[1:, :-1], coords[1:, 1:]]
+    spread = np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3])) - np.minimum(np.minimum(c[0], c[1]), np.minimum(c[2], c[3]))
+    want = (overlap[:-1, :-1] & overlap[:-1, 1:] & overlap[1:, :-1] & overlap[1:, 1:]
+            & (spread[..., 0] <= 4.0) & (spread[..., 1] <= 4.0))
+    assert 0.1 < want.mean() < 0.9 and np.array_equal(_cell_ok(coords, overlap, 4.0), want)
+
+
+def test_thread_view_blocks_equal_the_serial_assembly(triple, monkeypatch):
+    """runtime.warp_blocks='threads' (the default) maps the blocks on a thread pool and solves to
+    the same controls as 'serial' (builtin map)."""
+    from consistentex.align.config import RuntimeConfig
+    from consistentex.tasks import blocks
+
+    mesh, g, cs, images, _, flows, _ = triple
+    monkeypatch.setattr(blocks, "_cores", lambda: 2)
+    outs = []
+    for mode in ("serial", "threads"):
+        with blocks.view_blocks(RuntimeConfig(warp_blocks=mode)) as m:
+            assert (m is map) == (mode == "serial")
+            outs.append(align_views(mesh, g, cs, images, flows=flows, config=WarpConfig(gn_iterations=2), map_fn=m).controls)
+    assert np.array_equal(outs[0], outs[1])
