@@ -517,7 +517,7 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
 
     ``images`` (n, H, W, 3) uint8, ``masks`` (n, H, W) bool; each ordered pair's samples are
     its flow mask, times the view's mask and the focus. The correspondences are computed once
-    per ordered pair.
+    per ordered pair and dropped after its pair (the terms keep the windows they look up).
     """
     from consistentex.correspond import correspondence
 
@@ -556,6 +556,8 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
                                    config.max_cell_jump_px)
             if t.n:
                 terms_by_view.setdefault(a, []).append(t)
+        corr.pop((i, j), None)
+        corr.pop((j, i), None)
     view_ids = sorted(terms_by_view)
     return [terms_by_view[v] for v in view_ids]
 
