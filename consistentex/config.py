@@ -80,7 +80,7 @@ class RunConfig(BaseModel):
 
     method: Literal["full", "average", "best-view", "mvs"] = Field(
         "full", description="How faces get their colour: 'full' (the paper: selection, then alignment alternating with TRW-S stitching) or a baseline: 'average', 'best-view', 'mvs' (MVS-Texturing).")
-    select: bool = Field(False, description="Run Stage II (sequential-SDP view selection) and texture from the selected views only. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
+    select: bool = Field(False, description="Whether Stage II (sequential-SDP view selection) runs; its parameters are the 'selection' section. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
     seed: int = Field(0, ge=0, description="Seed of everything random (synthetic perturbations, procedural texture).")
     max_faces: int = Field(2_000_000, ge=1, description="Refuse meshes with more faces than this.")
     allow_missing_texture: bool = Field(False, description="A texture image named in an OBJ's MTL but missing: give those faces the material's base colour (with a warning) instead of refusing the mesh.")
@@ -91,7 +91,7 @@ class RunConfig(BaseModel):
     mvs: MvsConfig = Field(default_factory=MvsConfig, description="MVS-Texturing labeling (method 'mvs' and 'best-view' data term).")
     alternation: AlternationConfig = Field(default_factory=AlternationConfig, description="The bounded alternation of Stage III and Stage IV (method 'full').")
     color: ColorConfig = Field(default_factory=ColorConfig, description="Stage III a colour adjustment (method 'full').")
-    align: AlignConfig = Field(default_factory=AlignConfig, description="Stage III b pairwise SIFT Flow.")
+    align: AlignConfig = Field(default_factory=AlignConfig, description="Stage III b only: the pairwise SIFT flows (Stage III a is 'color', III c 'warp'; whether Stage III runs: alternation.align).")
     warp: WarpConfig = Field(default_factory=WarpConfig, description="Stage III c joint FFD warp (method 'full').")
     stitch: StitchConfig = Field(default_factory=StitchConfig, description="Stage IV per-face MRF (TRW-S) and focused overlaps (method 'full').")
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig, description="Where distributed work runs (Dask workers or scheduler address); part of no stage's hash.")

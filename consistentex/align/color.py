@@ -278,6 +278,9 @@ class ColorProblem:
     weight : (N,) float64, the samples' weights in the data term (see ColorConfig.edge_gradient)
     active : (n, L, L) bool
     stride : int
+    side : (N, 3) int8 or None, which residuals ``r = Î_i - Î_j`` count (``ColorConfig.saturated``):
+        0 both signs; 1 only r > 0 (view i clipped: its true colour is at least Î_i); -1 only
+        r < 0 (view j clipped); 2 none (both clipped). None: all 0.
     """
 
     shape: tuple
@@ -292,6 +295,7 @@ class ColorProblem:
     weight: np.ndarray
     active: np.ndarray
     stride: int
+    side: np.ndarray | None = None
 
     @property
     def n_samples(self) -> int:
@@ -418,7 +422,25 @@ def color_problem(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
             g2_i[mi] = g2[p[mi, 1].astype(np.int64), p[mi, 0].astype(np.int64), 0]
             g2_j[mj] = bilinear(g2, q[mj, 0], q[mj, 1], border="replicate")[:, 0]
         weight = 1.0 / (1.0 + (g2_i + g2_j) / config.edge_gradient ** 2)
-    return ColorProblem((n, H, W), config.L, used, vi, vj, p, q, t_i, t_j, weight, active_controls(fg, config.L), s)
+    side = None if config.saturated is None else _censoring(images, vi, vj, p, q, config.saturated)
+    return ColorProblem((n, H, W), config.L, used, vi, vj, p, q, t_i, t_j, weight, active_controls(fg, config.L), s, side)
+
+
+def _censoring(images: np.ndarray, vi, vj, p, q, level: int) -> np.ndarray:
+    """``ColorProblem.side`` (N, 3) int8: a sample's channel is clipped in view i when its pixel
+    is at least ``level``, in view j when the bilinear lookup at q mixes in at least half of
+    such pixels."""
+    clip_i = images[vi, p[:, 1].astype(np.int64), p[:, 0].astype(np.int64)] >= level
+    clip_j = np.zeros_like(clip_i)
+    for j in np.unique(vj):
+        m = vj == j
+        frac = bilinear((images[j] >= level).astype(np.float64), q[m, 0], q[m, 1], border="replicate")
+        clip_j[m] = frac >= 0.5
+    side = np.zeros(clip_i.shape, np.int8)
+    side[clip_i & ~clip_j] = 1
+    side[clip_j & ~clip_i] = -1
+    side[clip_i & clip_j] = 2
+    return side
 
 
 def _config(config) -> ColorConfig:
@@ -452,6 +474,8 @@ class _Operator:
         self._idx = (np.ascontiguousarray(idx_i, dtype=np.int64), np.ascontiguousarray(idx_j, dtype=np.int64))
         self._wts = (np.ascontiguousarray(w_i, dtype=np.float64), np.ascontiguousarray(w_j, dtype=np.float64))
         self._w2 = np.ascontiguousarray(2.0 * self.w[:, 0])
+        self.side = (np.zeros((N, 3), np.int8) if prob.side is None
+                     else np.ascontiguousarray(prob.side, dtype=np.int8).reshape(N, 3))
         act = prob.active.reshape(-1)
         self.active = act
         self.n_a = max(int(act.sum()), 1)
@@ -474,6 +498,13 @@ class _Operator:
         r = U[:N, 3:] - self.t_i * (U[:N, 3:] + U[:N, :3]) - U[N:, 3:] + self.t_j * (U[N:, 3:] + U[N:, :3])
         return r + self.a if with_constant else r
 
+    def censored_residual(self, X: np.ndarray) -> np.ndarray:
+        """(N, 3): the residuals as the data term counts them: 0 where a clipped colour may be
+        higher than what the other view asks (``side``)."""
+        r = self.residual(X)
+        s = self.side
+        return np.where((s == 0) | ((s == 1) & (r > 0)) | ((s == -1) & (r < 0)), r, 0.0)
+
     def _gradient(self, X: np.ndarray, with_constant: bool) -> np.ndarray:
         """``2 S^T (w * dR/dU) r(X)`` plus the regularizers' gradients, in one pass over the
         samples (:func:`_data_gradient`; ``tests/align/test_color.py`` checks it against the
@@ -481,7 +512,7 @@ class _Operator:
         X = np.ascontiguousarray(X, dtype=np.float64)
         g = np.zeros_like(X)
         _data_gradient(self._idx[0], self._wts[0], self._idx[1], self._wts[1], self.t_i, self.t_j, self.a,
-                       bool(with_constant), self._w2, X, g)
+                       bool(with_constant), self._w2, X, g, self.side)
         g += 2 * self.w_lap * (self.lap @ X) + 2 * self.w_fid * X
         g[~self.active] = 0.0
         return g
@@ -490,11 +521,13 @@ class _Operator:
         return self._gradient(X, True)
 
     def hessian_vec(self, X: np.ndarray) -> np.ndarray:
+        """The product with the Hessian of the uncensored quadratic (an upper bound of the
+        censored one's: what the step size needs)."""
         return self._gradient(X, False)
 
     def objective(self, X: np.ndarray) -> np.ndarray:
         """(3,) per channel."""
-        r = self.residual(X)
+        r = self.censored_residual(X)
         data = (self.w * r ** 2).sum(axis=0)
         lap = (X * (self.lap @ X)).sum(axis=0)
         fid = (X ** 2).sum(axis=0)
@@ -503,10 +536,11 @@ class _Operator:
 
 
 @njit(cache=True)
-def _data_gradient(idx_i, w_i, idx_j, w_j, t_i, t_j, a, with_constant, w2, X, g):  # pragma: no cover (numba)
+def _data_gradient(idx_i, w_i, idx_j, w_j, t_i, t_j, a, with_constant, w2, X, g, side):  # pragma: no cover (numba)
     """Per sample n: the lattice lookups U = S X of its two views, the residual of
-    :meth:`_Operator.residual` (with ``a`` when ``with_constant``), and its gradient scattered back
-    through the same 16 + 16 weights (S^T), added into ``g``."""
+    :meth:`_Operator.residual` (with ``a`` when ``with_constant``, then censored by ``side`` as
+    in :meth:`_Operator.censored_residual`), and its gradient scattered back through the same
+    16 + 16 weights (S^T), added into ``g``."""
     N, K = idx_i.shape
     ui = np.empty(6)
     uj = np.empty(6)
@@ -527,6 +561,9 @@ def _data_gradient(idx_i, w_i, idx_j, w_j, t_i, t_j, a, with_constant, w2, X, g)
             r = ui[3 + c] - t_i[n, c] * (ui[3 + c] + ui[c]) - uj[3 + c] + t_j[n, c] * (uj[3 + c] + uj[c])
             if with_constant:
                 r += a[n, c]
+                sd = side[n, c]
+                if sd == 2 or (sd == 1 and r <= 0.0) or (sd == -1 and r >= 0.0):
+                    r = 0.0
             r *= w2[n]
             Ri[c] = -t_i[n, c] * r
             Ri[3 + c] = r - t_i[n, c] * r
@@ -769,7 +806,7 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     for _ in range(rounds):
         # IRLS: Cauchy weights of the residuals at the current solution (see robust_scale)
         X = _controls_matrix(c0, c1)
-        e = np.linalg.norm(_Operator(prob, config).residual(X), axis=1)
+        e = np.linalg.norm(_Operator(prob, config).censored_residual(X), axis=1)
         prob = replace(prob, weight=base / (1.0 + (e / config.robust_scale) ** 2))
         c0, c1, more = solve_color_problem(prob, config, x0=X)
         info = {**more, "iterations": info["iterations"] + more["iterations"]}

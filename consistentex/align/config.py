@@ -137,6 +137,10 @@ class ColorConfig(BaseModel):
     robust_rounds: int = Field(2, ge=0, le=10, description="Reweighted solves after the first (robust_scale).")
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
     tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
+    saturated: int | None = Field(
+        254, ge=1, le=255,
+        description="A channel at or above this uint8 value is clipped: its true colour is a lower bound, so such a sample "
+                    "may pull the other view's colour up, never down (a censored residual). None: every sample two-sided.")
 
     def __init__(self, **data):
         try:

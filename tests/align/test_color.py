@@ -116,7 +116,7 @@ def test_fused_gradient_equals_the_sparse_matrix_products(ring, relit):
     X = np.random.default_rng(1).uniform(0, 0.3, (3 * cfg.L * cfg.L, 6))
     N = op.N
     for const in (True, False):
-        r = (2.0 * op.w) * op.residual(X, with_constant=const)
+        r = (2.0 * op.w) * (op.censored_residual(X) if const else op.residual(X, with_constant=False))
         Ri = np.hstack([-op.t_i * r, r - op.t_i * r])
         Rj = np.hstack([op.t_j * r, op.t_j * r - r])
         ref = op.S.T @ np.vstack([Ri, Rj]) + 2 * op.w_lap * (op.lap @ X) + 2 * op.w_fid * X
@@ -126,17 +126,24 @@ def test_fused_gradient_equals_the_sparse_matrix_products(ring, relit):
         np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-13)
 
 
-@pytest.mark.parametrize("expand", [0.0, 0.5])
-def test_solver_matches_cvxpy_clarabel(ring, relit, expand):
+@pytest.mark.parametrize("expand,bright", [(0.0, False), (0.5, False), (0.5, True)])
+def test_solver_matches_cvxpy_clarabel(ring, relit, expand, bright):
     """The documented objective, rebuilt here from the samples with scipy's B-splines and solved by
     Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA, with the
-    paper's bounds c >= 0 and with the expanded ones c >= -expand."""
+    paper's bounds c >= 0 and with the expanded ones c >= -expand; ``bright``: the views lit up
+    until many samples clip, whose residuals count on one side only (censored)."""
     cp = pytest.importorskip("cvxpy")
     mesh, cams, gb, _ = ring
     views = [0, 1, 2]
     cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000, expand=expand)
     gbs = subset_gbuffers(gb, views)
-    prob = color_problem(mesh, gbs, [cams[v] for v in views], relit[views], config=cfg)
+    images = relit[views]
+    if bright:  # one view brighter than the others, clipped at 255
+        images = images.copy()
+        images[1] = np.clip(images[1].astype(np.float64) * 1.8, 0, 255).astype(np.uint8)
+    prob = color_problem(mesh, gbs, [cams[v] for v in views], images, config=cfg)
+    side = prob.side if prob.side is not None else np.zeros((prob.n_samples, 3), np.int8)
+    assert (side != 0).mean() > 0.05 if bright else True
     c0, c1, info = solve_color_problem(prob, cfg)
     assert info["converged"]
 
@@ -175,13 +182,16 @@ def test_solver_matches_cvxpy_clarabel(ring, relit, expand):
         v0, v1 = cp.Variable(nc), cp.Variable(nc)
         # Î_i(p) - Î_j(q) with Î = t + (1 - t) B c1 - t B c0
         res = (ti - tj) + sp.diags(1 - ti) @ Bi @ v1 - sp.diags(ti) @ Bi @ v0 - sp.diags(1 - tj) @ Bj @ v1 + sp.diags(tj) @ Bj @ v0
-        obj = (cp.sum(cp.multiply(wn, cp.square(res)))
+        sd = side[:, x]  # 0: both signs count; 1: only res > 0; -1: only res < 0; 2: none
+        data = (cp.sum(cp.multiply(wn * (sd == 0), cp.square(res))) + cp.sum(cp.multiply(wn * (sd == 1), cp.square(cp.pos(res))))
+                + cp.sum(cp.multiply(wn * (sd == -1), cp.square(cp.neg(res)))))
+        obj = (data
                + cfg.mu / n_a * (cp.sum_squares(D @ v0) + cp.sum_squares(D @ v1))
                + cfg.mu1 / n_a * (cp.sum_squares(v0) + cp.sum_squares(v1)))
         cons = [v0 >= -expand, v1 >= -expand, v0 + v1 <= 1, v0[~act] == 0, v1[~act] == 0]
         P = cp.Problem(cp.Minimize(obj), cons)
         P.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-        assert P.status == "optimal"
+        assert P.status == "optimal" or (bright and P.status == "optimal_inaccurate")  # the hinges: 1e-12 is hard
         total_ref += P.value
         ref_c[0, :, x] = v0.value.reshape(n, L, L)
         ref_c[1, :, x] = v1.value.reshape(n, L, L)
