@@ -86,17 +86,18 @@ def compute_color(ctx: RunContext, t: int) -> StageOutput:
 
 # --- Stage III c ------------------------------------------------------------------------------
 
-def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
+def stored_flows(ctx: RunContext, t: int, sel: np.ndarray, focus_only: bool = False) -> tuple[dict, dict]:
     """The flows alternation ``t`` aligns with (:func:`flow_source`) and the focus of
-    ``iter/<t>/focus``, keyed by pairs of positions in ``sel`` (what :func:`align_views` takes)."""
+    ``iter/<t>/focus``, keyed by pairs of positions in ``sel`` (what :func:`align_views` takes);
+    ``focus_only``: no flows read (an empty dict)."""
     s = ctx.store
     pos = {int(v): k for k, v in enumerate(sel)}
     flows, focus = {}, {}
     g = flow_source(ctx, t)
-    pairs = as_index(s.read(g, "pairs")).reshape(-1, 2)
+    pairs = np.zeros((0, 2), np.int64) if focus_only else as_index(s.read(g, "pairs")).reshape(-1, 2)
     # each array read whole, once (one zarr call per pair and array cost 2.4 s of a 512-px warp)
-    arrays = {k: s.read(g, k) for k in ("f_ij", "f_ji", "mask_i", "mask_j")}
-    seconds = np.asarray(s.read(g, "seconds"), dtype=np.float64).reshape(-1)
+    arrays = {} if focus_only else {k: s.read(g, k) for k in ("f_ij", "f_ji", "mask_i", "mask_j")}
+    seconds = None if focus_only else np.asarray(s.read(g, "seconds"), dtype=np.float64).reshape(-1)
     for p, (i, j) in enumerate(pairs):
         a, b = pos[int(i)], pos[int(j)]
         f_ij, f_ji, m_i, m_j = (arrays[k][p] for k in ("f_ij", "f_ji", "mask_i", "mask_j"))
@@ -114,12 +115,53 @@ def stored_flows(ctx: RunContext, t: int, sel: np.ndarray) -> tuple[dict, dict]:
     return flows, focus
 
 
+#: Iteration 0's warp terms, kept in this process for the iterations after it (one run at a
+#: time): ``(key, terms)``, the key naming everything they depend on.
+_TERMS: dict = {}
+
+
+def _terms_key(ctx: RunContext, sel: np.ndarray) -> tuple:
+    s = ctx.store
+    return (str(s.path), s.fingerprint(flow_stage(0)), s.fingerprint(COLOR), ctx.config.stage_hash("warp"),
+            tuple(int(v) for v in sel))
+
+
+def _warp_terms(ctx: RunContext, t: int, sel, gb, cams, flows, focus):
+    """The terms of alternation ``t``'s warp. Without ``alternation.reflow`` every iteration
+    aligns with iteration 0's flows, so its terms are iteration 0's restricted to its focus
+    (:func:`~consistentex.align.warp.restrict_terms`: the same terms, no correspondence
+    recomputed); iteration 0's are kept in this process for that. ``flows`` None: read them here
+    when needed."""
+    from consistentex.align.warp import restrict_terms, warp_terms
+
+    if ctx.config.alternation.reflow:
+        return None
+    key = _terms_key(ctx, sel)
+    if _TERMS.get("key") != key:
+        _TERMS.clear()
+        if flows is None:
+            flows, _ = stored_flows(ctx, 0, sel)
+        base = warp_terms(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
+                          config=ctx.config.warp)
+        _TERMS.update(key=key, terms=base)
+    return _TERMS["terms"] if t == 0 else restrict_terms(_TERMS["terms"], focus)
+
+
+def forget_warp_terms() -> None:
+    """Drop the kept terms (after the last warp of a run)."""
+    _TERMS.clear()
+
+
 def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.warp import align_views
 
     sel, gb, cams = _selected(ctx)
-    flows, focus = stored_flows(ctx, t, sel)
-    if not flows:  # no overlapping pair: nothing to align
+    reuse = not ctx.config.alternation.reflow and t > 0 and _TERMS.get("key") == _terms_key(ctx, sel)
+    if reuse:  # the flows are in the kept terms already; only the focus is read
+        flows, focus = {}, stored_flows(ctx, t, sel, focus_only=True)[1]
+    else:
+        flows, focus = stored_flows(ctx, t, sel)
+    if not flows and not reuse:  # no overlapping pair: nothing to align
         images, masks = source_images(ctx, sel), _masks(ctx, sel)
         return StageOutput({"images": images, "masks": masks,
                             "displacement": np.zeros(masks.shape + (2,), np.float32)},
@@ -128,11 +170,13 @@ def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     prior = None
     if t > 0 and ctx.config.warp.warm_start and ctx.store.has(warp_stage(t - 1), "controls"):
         prior = np.asarray(ctx.store.read(warp_stage(t - 1), "controls"))
+    terms = _warp_terms(ctx, t, sel, gb, cams, flows or None, focus)
     with view_blocks(ctx.config.runtime) as map_fn:
-        res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
-                          focus=focus or None, config=ctx.config.warp, prior=prior, map_fn=map_fn)
+        res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows or None,
+                          focus=focus or None, config=ctx.config.warp, prior=prior, map_fn=map_fn, terms=terms)
     attrs = {"residual_before": res.residual_before, "residual_after": res.residual_after,
-             "blocks_on": "serial" if map_fn is map else "dask"}
+             "blocks_on": "serial" if map_fn is map else ctx.config.runtime.warp_blocks,
+             "terms_kept_from_t0": reuse}
     for k in ("objective", "iterations", "seconds"):
         if hasattr(res, k):
             attrs[k] = getattr(res, k)
@@ -252,6 +296,7 @@ def bake_sources(ctx: RunContext):
 def compute_final_labels(ctx: RunContext, t: int) -> StageOutput:
     """The labels of the last alternation ``t`` -> ``labels/``, with the per-iteration record
     and where the images they label are."""
+    forget_warp_terms()  # the loop is over
     s = ctx.store
     per_iter = []
     for k in range(t + 1):

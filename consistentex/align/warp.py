@@ -73,6 +73,8 @@ driver, the resampling and the stage.
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Literal
@@ -95,7 +97,7 @@ from consistentex.align.warp_terms import (  # noqa: F401
     assemble_view_block, auto_stride, composed_residual, flow_confidence, prepare_pair_terms,
     texture_strength)
 
-__all__ = ["WarpConfig", "WarpResult", "PairTerms", "ViewBlock", "align_views", "apply_deformation",
+__all__ = ["WarpConfig", "WarpResult", "PairTerms", "ViewBlock", "align_views", "warp_terms", "restrict_terms", "apply_deformation",
            "prepare_pair_terms", "assemble_view_block", "composed_residual", "solve_controls",
            "flow_confidence", "texture_strength", "warp_residual", "auto_stride", "BlockPattern"]
 
@@ -430,8 +432,53 @@ def _mean_stats(res_list, weights):
     return (num / den if den else 0.0), (wnum / wden if wden else 0.0)
 
 
+def warp_terms(mesh, gb, cameras, images, masks=None, flows=None, focus=None, config=None) -> list[list[PairTerms]]:
+    """The data terms :func:`align_views` solves with (same parameters), grouped by their first
+    view: computed once, restricted to a focus by :func:`restrict_terms`, passed back as
+    ``align_views(..., terms=...)``."""
+    config = _config(config)
+    images, masks = _check_inputs(gb, cameras, images, masks, flows, focus)
+    focus = focus or {}
+    if flows is None:
+        flows = _default_flows(mesh, gb, cameras, images, focus, config)
+    lattice, stride, scale = _sampling(gb, config)
+    return _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride)
+
+
+def restrict_terms(view_terms: list[list[PairTerms]], focus: dict) -> list[list[PairTerms]]:
+    """The terms of ordered pair (a, b) at the samples inside ``focus[(a, b)] (H, W) bool`` (pairs
+    not in ``focus`` keep all of theirs): exactly the terms :func:`warp_terms` makes with that
+    focus (every term is computed per sample), without recomputing a correspondence. Each pair
+    keeps its block pattern (a superset of what its samples fill: the extra entries stay 0)."""
+    out: dict[int, list] = {}
+    for ts in view_terms:
+        for t in ts:
+            fm = focus.get((t.i, t.j))
+            if fm is not None:
+                t = _subset(t, fm[t.p[:, 1].astype(np.int64), t.p[:, 0].astype(np.int64)])
+            if t.n:
+                out.setdefault(t.i, []).append(t)
+    return [out[v] for v in sorted(out)]
+
+
+def _subset(t: PairTerms, keep: np.ndarray) -> PairTerms:
+    pt = t.pattern
+    if pt is not None:
+        pt = dataclasses.replace(pt, grp=pt.grp[keep])
+    return PairTerms(t.i, t.j, t.p[keep], t.base_p[keep], t.A[keep], t.q[keep], t.base_q[keep], t.B[keep],
+                     t.f[keep], t.w[keep], t.field, t.cell_ok, t.gq[keep], pt, t.origin)
+
+
+def _sampling(gb, config: WarpConfig) -> tuple[Lattice, int, float]:
+    H, W = gb.mask.shape[1:]
+    lattice = Lattice(config.L, H, W)
+    stride = config.stride or auto_stride(lattice)
+    # the data term summed over every pixel of a reference-size view (module doc, "Scale")
+    return lattice, stride, stride * stride * config.reference_pixels / float(H * W)
+
+
 def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, config=None,
-                map_fn: Callable = map, prior=None) -> WarpResult:
+                map_fn: Callable = map, prior=None, terms: list | None = None) -> WarpResult:
     """Joint FFD warp of ``n`` views so that their pairwise flows are satisfied (module doc).
 
     Parameters
@@ -445,6 +492,8 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
     config : WarpConfig or None; map_fn : see :func:`solve_controls`.
     prior : (n, 2, L, L) controls (``WarpResult.controls`` of an earlier solve) or None: the
         deformations start there and are regularized towards them (``WarpConfig.warm_start``).
+    terms : the data terms, from :func:`warp_terms` (and :func:`restrict_terms`) with these
+        views, flows and config, or None: computed here from ``flows`` and ``focus``.
 
     Returns
     -------
@@ -454,19 +503,16 @@ def align_views(mesh, gb, cameras, images, masks=None, flows=None, focus=None, c
     t_all = time.perf_counter()
     images, masks = _check_inputs(gb, cameras, images, masks, flows, focus)
     n = gb.n_views
-    H, W = gb.mask.shape[1:]
     focus = focus or {}
-    if flows is None:
+    if flows is None and terms is None:
         flows = _default_flows(mesh, gb, cameras, images, focus, config)
-    lattice = Lattice(config.L, H, W)
+    lattice, stride, scale = _sampling(gb, config)
     if prior is not None:
         prior = _check_prior(prior, n, config.L)
-    stride = config.stride or auto_stride(lattice)
-    # the data term summed over every pixel of a reference-size view (module doc, "Scale")
-    scale = stride * stride * config.reference_pixels / float(H * W)
 
     t0 = time.perf_counter()
-    view_terms = _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride)
+    view_terms = (terms if terms is not None else
+                  _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride))
     t_prep = time.perf_counter() - t0
 
     if view_terms:

@@ -417,3 +417,31 @@ def test_thread_view_blocks_equal_the_serial_assembly(triple, monkeypatch):
             assert (m is map) == (mode == "serial")
             outs.append(align_views(mesh, g, cs, images, flows=flows, config=WarpConfig(gn_iterations=2), map_fn=m).controls)
     assert np.array_equal(outs[0], outs[1])
+
+
+def test_restricted_terms_are_the_terms_of_the_focus(triple):
+    """restrict_terms(warp_terms(no focus), focus) are warp_terms(focus) sample for sample, and
+    align_views solves to the same controls from either (what the alternation's warps at
+    t >= 1 rely on when they reuse iteration 0's terms)."""
+    from consistentex.align.warp import restrict_terms, warp_terms
+
+    mesh, g, cs, images, _, flows, _ = triple
+    rng = np.random.default_rng(7)
+    H, W = g.mask.shape[1:]
+    yy, xx = np.mgrid[0:H, 0:W]
+    focus = {}
+    for (i, j) in flows:  # a band across each overlap, different in the two directions
+        focus[(i, j)] = np.abs(xx - rng.uniform(30, 60)) < 12
+        focus[(j, i)] = np.abs(yy - rng.uniform(30, 60)) < 12
+    cfg = WarpConfig(gn_iterations=2)
+    direct = warp_terms(mesh, g, cs, images, flows=flows, focus=focus, config=cfg)
+    restricted = restrict_terms(warp_terms(mesh, g, cs, images, flows=flows, config=cfg), focus)
+    assert [len(ts) for ts in direct] == [len(ts) for ts in restricted] and sum(t.n for ts in direct for t in ts) > 50
+    for ts_a, ts_b in zip(direct, restricted):
+        for a, b in zip(ts_a, ts_b):
+            assert (a.i, a.j) == (b.i, b.j)
+            for k in ("p", "base_p", "A", "q", "base_q", "B", "f", "w", "gq", "field", "cell_ok", "origin"):
+                assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    ref = align_views(mesh, g, cs, images, flows=flows, focus=focus, config=cfg)
+    got = align_views(mesh, g, cs, images, focus=focus, config=cfg, terms=restricted)
+    assert np.array_equal(ref.controls, got.controls) and np.array_equal(ref.images, got.images)
