@@ -4,7 +4,8 @@ This machine's speed drifts by a third within an hour, so a speed-up is measured
 code it replaces in the same session: ``--ref`` is checked out into a temporary ``git worktree``
 (as in ``bench_same_output.py``) and each case runs alternately in the ref tree and in this
 tree, ``--repeat`` times, each run in its own process through the CLI (``/usr/bin/time`` for the
-process's peak RSS; the pair tasks' Dask workers are other processes). Per run: wall seconds,
+largest process's peak RSS, the pair tasks' Dask workers included, and for the CPU seconds of
+the run with every process it waited for: the cost a busy machine's wall time hides). Per run: wall seconds,
 the stages' seconds from ``metrics.json`` (Stages II-IV summed as ``stages_ii_iv_seconds``:
 selection, colour, flows, warps, labels, focus), the stages' CPU seconds where the side writes
 them (``cpu_s``), peak RSS, held-out PSNR. A 64-px run on each side first fills its numba cache
@@ -45,7 +46,7 @@ SIZES = {"spot512": 512, "spot1024": 1024, "warm": 64}
 def command(case: str, out: Path) -> list[str]:
     size = SIZES[case]
     spot = MESHES / "spot"
-    return ["/usr/bin/time", "-f", "%M", sys.executable, "-m", "consistentex.flows.cli", "texture",
+    return ["/usr/bin/time", "-f", "%M %U %S", sys.executable, "-m", "consistentex.flows.cli", "texture",
             str(spot / "spot_triangulated.obj"), "--synthetic", "--texture", str(spot / "spot_texture.png"),
             "--method", "full", "--set", "rig.top=false", "--set", "rig.bottom=false",
             "--set", f"rig.width={size}", "--set", f"rig.height={size}", "--out", str(out), "--quiet"]
@@ -63,10 +64,12 @@ def run_side(tree: Path, case: str, out: Path) -> dict:
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         return {"error": (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-2:], "wall_seconds": round(wall, 1)}
-    peak_kb = int(r.stderr.strip().splitlines()[-1])
+    peak_kb, user, system = r.stderr.strip().splitlines()[-1].split()
+    peak_kb = int(peak_kb)
     m = json.loads((out / "metrics.json").read_text())
     st = m["timings_s"]
-    row = {"wall_seconds": round(wall, 1), "peak_rss_mb": round(peak_kb / 1024), "stage_seconds": st,
+    row = {"wall_seconds": round(wall, 1), "cpu_seconds": round(float(user) + float(system), 1),
+           "peak_rss_mb": round(peak_kb / 1024), "stage_seconds": st,
            "stages_ii_iv_seconds": round(sum(v for k, v in st.items() if in_stages_ii_iv(k)), 1),
            "outside_stages_seconds": round(wall - sum(st.values()), 1),
            "psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "selected": len(m.get("selected_views", [])),
@@ -104,7 +107,7 @@ def main() -> None:
                     row = run_side(tree, case, out)
                     shutil.rmtree(out, ignore_errors=True)
                     runs[name].append(row)
-                    print(f"  {case:<9s} {name:<4s} wall {row.get('wall_seconds')} s  II-IV {row.get('stages_ii_iv_seconds')} s"
+                    print(f"  {case:<9s} {name:<4s} wall {row.get('wall_seconds')} s  CPU {row.get('cpu_seconds')} s  II-IV {row.get('stages_ii_iv_seconds')} s"
                           f"  peak {row.get('peak_rss_mb')} MB  PSNR {row.get('psnr')}  {row.get('error', '')}", flush=True)
             cases[case] = runs
         write_results(a.name, {"ref": ref_sha, "head": git("rev-parse", "HEAD"),
