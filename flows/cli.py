@@ -555,7 +555,7 @@ Rerunning the same command skips finished cases and finishes the rest."""
 @app.command(epilog=SWEEP_EXAMPLES)
 def sweep(
     manifest: str = typer.Argument(..., metavar="MANIFEST", help="CSV or YAML list of cases: id, mesh, views | synthetic, and optional texture, seed, method, flags (paths absolute or relative to the manifest's folder)."),
-    out: str = typer.Option(..., "--out", metavar="DIR", help="Sweep folder: DIR/<id>/<method>/ per case, DIR/summary.csv, DIR/summary.html."),
+    out: str = typer.Option(..., "--out", metavar="DIR", help="Sweep folder: DIR/<id>/<method>/ per case, DIR/summary.csv, DIR/paired.csv, DIR/summary.html."),
     workers: int = typer.Option(2, "--workers", metavar="N", min=1, show_default=True, help="Cases in parallel on a local Dask cluster of N one-thread workers (1: in this process)."),
     dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),
     method: List[str] = typer.Option([], "--method", metavar="M", show_default="full", help="Method for rows without a method cell, repeatable: average, best-view, mvs, full, full-no-select, full-no-align, full-1-iter, or all."),
@@ -605,7 +605,7 @@ def sweep(
         _fail(str(exc))
     c = result["counts"]
     typer.echo(f"{c['done']} done, {c['failed']} failed ({result['ran']} run now); "
-               f"wrote {Path(out) / 'summary.csv'}, {Path(out) / 'summary.html'}")
+               f"wrote {Path(out) / 'summary.csv'}, {Path(out) / 'paired.csv'}, {Path(out) / 'summary.html'}")
     for r in result["rows"]:
         if r["status"] == "failed":
             _say(f"failed: {r['case']}/{r['method']}: {r['error']}")

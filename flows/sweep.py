@@ -9,6 +9,8 @@ Layout of a sweep folder ``DIR``::
                                     metrics.json, config.yaml, run.zarr, ...) and
     DIR/<id>/<method>/case.json     its sweep marker: status done|failed, key, summary row
     DIR/summary.csv, summary.html   one row per case and method; the per-method table
+    DIR/paired.csv                  the paper's table: 95 % intervals, paired differences to full,
+                                    per kind and severity (consistentex.sweep_summary.paired_table)
 
 Resume: a case whose ``case.json`` says done for the same key (resolved config, input files,
 package version) and whose ``metrics.json`` and ``report.html`` are there is not run again; any
@@ -56,6 +58,7 @@ from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has a
     Unit,
     _one_line,
     _write_marker,
+    label_rows,
     plan,
     read_marker,
     sort_units,
@@ -318,7 +321,7 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
                 rows.update(sub(turn, progress, done_before + len(side), len(units)))
         else:
             _progress_artifact(len(units), len(units))
-        ordered = [rows[u.name] for u in units]
+        ordered = label_rows(units, [rows[u.name] for u in units])
         table = write_summaries(out_dir, manifest, ordered, ran=len(todo))
         try:
             from prefect.artifacts import create_table_artifact

@@ -15,7 +15,7 @@ from consistentex import __version__
 from consistentex.errors import ConsistentexError
 from consistentex.fileio import atomic_write
 from consistentex.manifest import Case, case_overrides, load_manifest, parse_methods
-from consistentex.sweep_summary import case_row, method_table, write_summary_csv, write_summary_html
+from consistentex.sweep_summary import case_row, method_table, write_paired_csv, write_summary_csv, write_summary_html
 
 CASE_FILE = "case.json"
 #: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
@@ -131,10 +131,31 @@ def sweep_record(manifest: str, methods, sets, units: list[Unit]) -> str:
         indent=2)
 
 
+def inconsistency(unit: Unit) -> dict:
+    """The ``kind`` and ``severity`` columns of the unit's row, from its resolved config
+    (:func:`consistentex.evalset.inconsistency_of`; ``imported`` for views made elsewhere, empty
+    when the config does not validate)."""
+    from consistentex.evalset import inconsistency_of
+
+    if unit.case.views is not None:
+        return {"kind": "imported", "severity": ""}
+    if unit.config is None:
+        return {"kind": "", "severity": ""}
+    kind, severity = inconsistency_of(unit.config.get("perturb", {}))
+    return {"kind": kind, "severity": severity}
+
+
+def label_rows(units: list[Unit], rows: list[dict]) -> list[dict]:
+    """``rows`` (one per unit, in the same order) with their units' :func:`inconsistency`: known at
+    summary time, so markers written before these columns existed need no rerun."""
+    return [{**r, **inconsistency(u)} for u, r in zip(units, rows)]
+
+
 def write_summaries(out_dir: Path, manifest: str, rows: list[dict], ran: int) -> dict:
-    """``summary.csv`` and ``summary.html`` of the sweep's rows (in plan order); returns the
-    per-method table."""
+    """``summary.csv``, ``paired.csv`` and ``summary.html`` of the sweep's rows (in plan order);
+    returns the per-method table."""
     write_summary_csv(out_dir / "summary.csv", rows)
+    write_paired_csv(out_dir / "paired.csv", rows)
     write_summary_html(out_dir / "summary.html", rows, title=f"consistentex sweep: {Path(manifest).name}",
                        note=f"{ran} run now, {len(rows) - ran} finished before.")
     return method_table(rows)
@@ -150,7 +171,7 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
     known, _, todo = sort_units(units)
     if todo:
         return None
-    rows = [known[u.name] for u in units]
+    rows = label_rows(units, [known[u.name] for u in units])
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
     table = write_summaries(out_dir, manifest, rows, ran=0)

@@ -81,12 +81,39 @@ def test_sweep_summary_matches_every_case(swept):
         assert r["consensus_psnr"] == m.get("consensus_psnr")
         assert r["consensus_psnr"] is not None  # synthetic cases at the default perturbations: recorded
         assert (out / r["report"]).is_file() and r["seconds"] > 0 and r["peak_rss_mb"] > 50 and r["attempts"] == 1
+    assert all((r["kind"], r["severity"]) == ("all", "0.9/0.25/3") for r in rows)  # the default perturbation
+    with open(out / "paired.csv", newline="") as f:
+        paired = list(csv.DictReader(f))
+    assert {(r["kind"], r["method"]) for r in paired} == {("*", "average"), ("all", "average")}
     html = (out / "summary.html").read_text()
     assert "Average (baseline)" in html and "<svg" in html and 'href="c1/average/report.html"' in html
+    assert "no full runs in this sweep" in html
     (entry,) = res["table"]
     psnr = [r["psnr"] for r in rows]
     assert entry["done"] == 3 and abs(entry["psnr"]["mean"] - sum(psnr) / 3) < 1e-12
     assert entry["psnr"]["min"] == min(psnr) and entry["psnr"]["max"] == max(psnr)
+
+
+def test_summary_rows_name_each_cases_kind(tmp_path):
+    """kind and severity from each unit's resolved config (the row's flags over the sweep's --set),
+    filled in at summary time; imported views and a config that does not validate say so."""
+    from consistentex.flows.sweep_plan import label_rows, plan
+    from consistentex.manifest import load_manifest
+    from consistentex.sweep_summary import case_row
+
+    p = tmp_path / "m.csv"
+    p.write_text("id,mesh,views,synthetic,flags\n"
+                 "a,x.obj,,true,perturb.content_severity=0.6 perturb.illumination_severity=0 perturb.drift_px=0\n"
+                 "b,x.obj,,true,\n"
+                 "c,x.obj,t/transforms.json,,\n"
+                 "d,x.obj,,true,perturb.drift_px=-1\n")
+    units = plan(load_manifest(p), tmp_path / "out", ["full", "average"], ["perturb.drift_px=5"])
+    rows = label_rows(units, [case_row(u.case.id, u.method, "failed") for u in units])
+    assert [(r["case"], r["method"], r["kind"], r["severity"]) for r in rows] == [
+        ("a", "full", "content", "0.6"), ("a", "average", "content", "0.6"),
+        ("b", "full", "all", "0.9/0.25/5"), ("b", "average", "all", "0.9/0.25/5"),
+        ("c", "full", "imported", ""), ("c", "average", "imported", ""),
+        ("d", "full", "", ""), ("d", "average", "", "")]
 
 
 def test_rerun_skips_finished_cases(swept, cases):
