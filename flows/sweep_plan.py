@@ -15,7 +15,13 @@ from consistentex import __version__
 from consistentex.errors import ConsistentexError
 from consistentex.fileio import atomic_write
 from consistentex.manifest import Case, case_overrides, load_manifest, parse_methods
-from consistentex.sweep_summary import case_row, method_table, write_paired_csv, write_summary_csv, write_summary_html
+from consistentex.sweep_summary import (
+    case_row,
+    method_table,
+    write_paired_csv,
+    write_summary_csv,
+    write_summary_html,
+)
 
 CASE_FILE = "case.json"
 #: Methods of a sweep when neither ``--method`` nor the manifest's ``method`` column name any.
