@@ -1,8 +1,8 @@
 """Clipped colours as lower bounds in Stage III a (``color.saturated``), against the clean views.
 
 A gain above 1 clips bright colours at 255, so a plain least-squares colour adjustment is pulled
-dark there. With ``color.saturated`` (254, the default) a sample whose colour is clipped in one
-view may pull the other view's colour up, never down; ``None`` is the plain sum. Views: clean
+dark there. With ``color.saturated=254`` a sample whose colour is clipped in one
+view may pull the other view's colour up, never down; ``None`` (the default) is the plain sum. Views: clean
 renders of bright meshes (the duck, the bell pepper; spot, 74 % of whose red channel is at or
 above 250), relit by ``perturb.illumination_fields`` at three severities, 10 views
 (``bench_color.py``'s rig). Per case and setting: the mean signed error of the adjusted
@@ -57,7 +57,7 @@ def main() -> None:
         mesh, cams, gb = render(name, a.size)
         for sev in a.severities:
             images = relight(gb, sev, a.seed)
-            prob = color_problem(mesh, gb, cams, images, config=ColorConfig())
+            prob = color_problem(mesh, gb, cams, images, config=ColorConfig(saturated=254))
             m = gb.mask
             row = {"mesh": name, "severity": sev, "clipped_sample_share": round(float((prob.side != 0).any(1).mean()), 4),
                    "input_bias_rgb": [round(float(b), 2) for b in (images[m].astype(float) - gb.albedo[m].astype(float)).mean(0)],

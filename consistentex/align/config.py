@@ -138,9 +138,10 @@ class ColorConfig(BaseModel):
     max_iter: int = Field(2000, ge=1, le=100000, description="Most iterations of the accelerated projected gradient solver.")
     tol: float = Field(1e-5, gt=0.0, le=1.0, description="Stop when no control changes by more than this in one iteration (control units, [0, 1]).")
     saturated: int | None = Field(
-        254, ge=1, le=255,
-        description="A channel at or above this uint8 value is clipped: its true colour is a lower bound, so such a sample "
-                    "may pull the other view's colour up, never down (a censored residual). None: every sample two-sided.")
+        None, ge=1, le=255,
+        description="Treat a channel at or above this uint8 value as clipped: its true colour is a lower bound, so such a "
+                    "sample may pull the other view's colour up, never down (a censored residual). None: every sample "
+                    "two-sided (the default: censoring did not lower the error to the clean views, benchmarks/README.md).")
 
     def __init__(self, **data):
         try:

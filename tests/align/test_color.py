@@ -135,7 +135,8 @@ def test_solver_matches_cvxpy_clarabel(ring, relit, expand, bright):
     cp = pytest.importorskip("cvxpy")
     mesh, cams, gb, _ = ring
     views = [0, 1, 2]
-    cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000, expand=expand)
+    cfg = ColorConfig(L=6, stride=3, mu=2.0, mu1=0.05, tol=1e-10, max_iter=50000, expand=expand,
+                      saturated=254 if bright else None)
     gbs = subset_gbuffers(gb, views)
     images = relit[views]
     if bright:  # one view brighter than the others, clipped at 255
