@@ -14,7 +14,7 @@ from consistentex.mesh import validate_mesh
 
 from .alternate import bake_sources
 from .context import RunContext, as_index
-from .runner import StageOutput, registry, run_stage
+from .runner import CPU_SUFFIX, RSS_SUFFIX, StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
@@ -98,7 +98,7 @@ def compute_metrics(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.synthetic import ground_truth
 
     cfg = ctx.config
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = _result_mesh(ctx)
     mesh = ctx.mesh
     # The result lives in input coordinates with the input's own unit transform.
@@ -148,10 +148,15 @@ def compute_metrics(ctx: RunContext, t: int) -> StageOutput:
             seam = seam_error(gbr.face_id, labels, gbr.albedo)
         metrics["seam_error"] = seam.as_dict()
     recorded = dict(ctx.store.attrs("timings"))
-    timings = {k: v for k, v in recorded.items() if not k.endswith("_peak_rss_mb") and k != "metrics"}
+    timings = {k: v for k, v in recorded.items() if not k.endswith((RSS_SUFFIX, CPU_SUFFIX)) and k != "metrics"}
     timings["evaluate"] = round(time.perf_counter() - t0, 4)  # this stage (the runner records it as 'metrics')
     metrics["timings_s"] = timings
-    metrics["peak_rss_mb"] = {k[: -len("_peak_rss_mb")]: v for k, v in recorded.items() if k.endswith("_peak_rss_mb")}
+    metrics["peak_rss_mb"] = {k[: -len(RSS_SUFFIX)]: v for k, v in recorded.items() if k.endswith(RSS_SUFFIX)}
+    # CPU seconds per stage (tasks.runner.CPU_SUFFIX): beside the wall seconds, what a busy
+    # machine does not inflate; the pair flows' are their workers'
+    cpu = {k[: -len(CPU_SUFFIX)]: v for k, v in recorded.items() if k.endswith(CPU_SUFFIX)}
+    cpu["evaluate"] = round(time.process_time() - c0, 4)
+    metrics["cpu_s"] = {k: cpu[k] for k in timings if k in cpu}
     _write_json(ctx.out_dir / "metrics.json", metrics)
     return StageOutput(arrays, {"metrics": json.loads(json.dumps(metrics, default=float))}, per_view=tuple(arrays))
 
@@ -190,7 +195,9 @@ def compute_report(ctx: RunContext, t: int) -> StageOutput:
 
     s = ctx.store
     metrics = dict(s.attrs("metrics").get("metrics", {}))
-    timings = {k: {"seconds": v} for k, v in metrics.get("timings_s", {}).items()}
+    cpu = metrics.get("cpu_s") or {}
+    timings = {k: {"seconds": v, **({"CPU seconds": cpu[k]} if k in cpu else {})}
+               for k, v in metrics.get("timings_s", {}).items()}
     flow_timings = s.attrs(FLOW_TIMINGS) if s.has(FLOW_TIMINGS) else {}
     for k, v in flow_timings.items():
         timings[k] = {"seconds": v}

@@ -86,8 +86,16 @@ class FanOut:
     compute: Callable[[RunContext, int, list, list], Iterator[tuple[dict, str]]]
 
 
-#: the arrays the runner adds to every fan-out group, one entry per item
-FAN_ARRAYS = {"seconds": ((), np.float64), "task_span": ((2,), np.float64), "done": ((), np.bool_)}
+#: the arrays the runner adds to every fan-out group, one entry per item: its wall and CPU
+#: seconds in the process that computed it, its epoch start and end, and whether it is done
+FAN_ARRAYS = {"seconds": ((), np.float64), "cpu_seconds": ((), np.float64), "task_span": ((2,), np.float64),
+              "done": ((), np.bool_)}
+
+#: Keys of the store's ``timings`` attrs: ``<group>`` wall seconds of a stage, ``<group>_cpu_s``
+#: its CPU seconds (``time.process_time`` of the process that computed it; a fan-out stage's:
+#: its planning's plus the sum of its items', each measured where it was computed),
+#: ``<group>_peak_rss_mb`` the peak RSS of that process when it ended.
+CPU_SUFFIX, RSS_SUFFIX = "_cpu_s", "_peak_rss_mb"
 
 
 @dataclass(frozen=True)
@@ -165,15 +173,15 @@ def run_stage(store_path: str, spec: StageSpec, t: int = 0) -> str:
     h, inputs = stage_key(ctx, spec, t)
     if is_done(ctx, spec, t, (h, inputs)):
         return s.fingerprint(group)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     thread_limits()
     out = spec.compute(ctx, int(t))
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     attrs = {**out.attrs, "seconds": round(seconds, 4)}
     s.write_stage(group, out.arrays, h, inputs, _jsonable(attrs), per_view=out.per_view)
     g = s.root.require_group("timings")
-    g.attrs[group] = round(seconds, 4)
-    g.attrs[f"{group}_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    g.attrs.update({group: round(seconds, 4), f"{group}{CPU_SUFFIX}": round(cpu, 4),
+                    f"{group}{RSS_SUFFIX}": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)})
     return s.fingerprint(group)
 
 
@@ -217,7 +225,7 @@ def fan_prepare(store_path: str, spec: StageSpec, t: int = 0) -> dict:
         order = [int(k) for k in s.attrs(group).get("order", range(len(items)))]
         return {"stage": group, "complete": False, fan.key: _rows(items, range(len(items))),
                 "todo": _rows(items, [k for k in order if not done[k]])}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     thread_limits()
     plan = fan.plan(ctx, int(t))
     items = np.asarray(plan.items, dtype=np.int64)
@@ -233,7 +241,8 @@ def fan_prepare(store_path: str, spec: StageSpec, t: int = 0) -> dict:
         s.write_array(group, name, value, chunk_first=max(P, 1))
     s.root[group].attrs.update(_jsonable({**plan.attrs, "pending": {"config_hash": key[0], "inputs": key[1]},
                                           "order": order, "item_arrays": sorted(plan.arrays), "n_items": P,
-                                          "prepare_seconds": round(time.perf_counter() - t0, 4)}))
+                                          "prepare_seconds": round(time.perf_counter() - t0, 4),
+                                          "prepare_cpu_seconds": round(time.process_time() - c0, 4)}))
     return {"stage": group, "complete": False, fan.key: _rows(items, range(P)), "todo": _rows(items, order)}
 
 
@@ -241,8 +250,10 @@ def fan_items(store_path: str, spec: StageSpec, t: int, items: list) -> list[str
     """Compute the listed ``items`` of a prepared fan-out stage (those already done are left
     alone) and write each one's chunks, then its ``done`` flag (last: an item killed before it
     is computed again). Safe from several processes at once: each writes whole chunks of its own
-    items only. Returns one line per item."""
-    started = time.time()
+    items only. Each item's ``seconds`` and ``cpu_seconds`` are this process's, from the end of
+    the item before (the first: from the call, which opens the store and reads the batch's
+    inputs). Returns one line per item."""
+    started, cpu0 = time.time(), time.process_time()
     ctx = RunContext.load(store_path)
     s, fan, group = ctx.store, spec.fanout, spec.group(t)
     if not s.has(group, fan.key) or "pending" not in s.attrs(group):
@@ -273,12 +284,13 @@ def fan_items(store_path: str, spec: StageSpec, t: int, items: list) -> list[str
             raise StoreError(f"stage {group}: item {listed[p].tolist()} computed no {missing}")
         for name in names:
             g[name][p] = arrays[name]      # whole chunks (one item per chunk)
-        now = time.time()
+        now, cpu = time.time(), time.process_time()
         g["seconds"][p] = now - started
+        g["cpu_seconds"][p] = cpu - cpu0
         g["task_span"][p] = [started, now]
         g["done"][p] = True                # last
         out[k] = f"{group}[{p}] {line}"
-        started = time.time()
+        started, cpu0 = time.time(), time.process_time()
     return out
 
 
@@ -298,6 +310,7 @@ def fan_finish(store_path: str, spec: StageSpec, t: int = 0) -> str:
         missing = _rows(_items(ctx, spec, t), np.flatnonzero(~done))
         raise StoreError(f"{s.path}/{group}: {len(missing)} of {len(done)} {spec.fanout.key} are not done yet: {missing}")
     secs = np.asarray(s.read(group, "seconds"), dtype=np.float64)
+    cpu = float(s.attrs(group).get("prepare_cpu_seconds", 0.0)) + float(np.sum(s.read(group, "cpu_seconds")))
     span = np.asarray(s.read(group, "task_span"), dtype=np.float64).reshape(-1, 2)
     wall = float(s.attrs(group).get("prepare_seconds", 0.0))
     end = -np.inf
@@ -307,9 +320,9 @@ def fan_finish(store_path: str, spec: StageSpec, t: int = 0) -> str:
             end = b
     s.root[group].attrs.update({"item_seconds_sum": round(float(secs.sum()), 4),
                                 "item_seconds_max": round(float(secs.max()) if secs.size else 0.0, 4),
-                                "wall_seconds": round(wall, 4)})
+                                "wall_seconds": round(wall, 4), "cpu_seconds": round(cpu, 4)})
     s.mark_complete(group, *key)
-    s.root.require_group("timings").attrs[group] = round(wall, 4)
+    s.root.require_group("timings").attrs.update({group: round(wall, 4), f"{group}{CPU_SUFFIX}": round(cpu, 4)})
     return s.fingerprint(group)
 
 

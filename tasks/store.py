@@ -23,12 +23,14 @@ place it is written down)::
                                    (consistentex.align.pairs); mask_i, mask_j (P,H,W) bool O_ij,
                                    O_ji; overlap_px (P,) estimated overlap (its cost); the
                                    fan-out arrays every fan-out stage has (tasks.runner):
-                                   seconds (P,) of each pair in its task, task_span (P,2) its
-                                   epoch start/end, done (P,) bool, set after its other arrays;
+                                   seconds (P,) and cpu_seconds (P,) of each pair in its task,
+                                   task_span (P,2) its epoch start/end, done (P,) bool, set after
+                                   its other arrays;
                                    attrs: pending (the config hash and inputs the arrays were
                                    prepared for), order (the pairs' computing order, largest
                                    first), item_arrays, n_items, prepare_seconds,
-                                   item_seconds_sum/max, wall_seconds, n_pairs, selected
+                                   prepare_cpu_seconds, item_seconds_sum/max, wall_seconds,
+                                   cpu_seconds, n_pairs, selected
       iter/<t>/warp/               Stage III c: images (k,H,W,3) u8, masks (k,H,W), displacement
                                    (k,H,W,2) f32, controls (k,2,L,L) f64 (start of iteration t+1's
                                    warp); attrs: residuals, Gauss-Newton objective, warm_start
@@ -43,7 +45,8 @@ place it is written down)::
       bake/                        texture (S,S,3) u8, vertices, faces, uv of the atlas
       metrics/                     held-out renders: result, truth, mask, face_id; attrs: metrics
       report/                      no arrays: the marker of report.html; attrs: path
-      timings/                     attrs only: seconds and peak RSS (MB) of every stage
+      timings/                     attrs only: wall seconds, CPU seconds (<group>_cpu_s) and
+                                   peak RSS (MB, <group>_peak_rss_mb) of every stage
       flow_timings/                attrs only: the flow's own timings (its total) for the report
 
 The stages that write these groups, in order: :mod:`consistentex.tasks.specs`.

@@ -76,6 +76,24 @@ def test_full_runs_the_alternation_and_records_it(full_run):
         assert title in html, title
 
 
+def test_cpu_seconds_per_stage_beside_the_wall_seconds(full_run):
+    """metrics.json's cpu_s: CPU seconds of every timed stage, positive where a stage computes;
+    the pair flows' are their planning's plus the sum of each pair's, measured where it ran."""
+    out, m = full_run
+    cpu, wall = m["cpu_s"], m["timings_s"]
+    assert set(cpu) == set(wall) and "peak_rss_mb" in m
+    for stage in ("render", "views", "select", "iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels", "bake",
+                  "evaluate"):
+        assert cpu[stage] > 0, stage
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    pairs = np.asarray(g["iter/0/flow/cpu_seconds"][:])
+    assert pairs.shape == g["iter/0/flow/seconds"].shape and (pairs > 0).all()
+    prepare = g["iter/0/flow"].attrs["prepare_cpu_seconds"]
+    assert cpu["iter/0/flow"] == pytest.approx(prepare + pairs.sum(), abs=1e-3)
+    assert pairs.sum() == pytest.approx(cpu["iter/0/flow"], rel=0.25)  # the pairs are most of it
+    assert "CPU seconds" in (out / "report.html").read_text()
+
+
 def test_reflow_recomputes_the_flows_of_later_iterations_on_the_focus(full_run, tmp_path):
     """alternation.reflow: iteration 1 computes its own flows, restricted to the focused
     overlaps; the stages of iteration 0 are reused (their config did not change)."""

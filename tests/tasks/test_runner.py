@@ -10,7 +10,8 @@ from consistentex.config import RunConfig
 from consistentex.errors import StoreError
 from consistentex.mesh import load_mesh
 from consistentex.tasks.context import RunContext
-from consistentex.tasks.runner import FanOut, FanPlan, StageSpec, fan_finish, fan_items, fan_prepare, is_done, run_stage
+from consistentex.tasks.runner import (FanOut, FanPlan, StageOutput, StageSpec, fan_finish, fan_items, fan_prepare,
+                                       is_done, run_stage)
 
 COMPUTED: list[int] = []   # the items the toy compute was asked for, in order
 FAIL_AT: list[int] = []    # an item whose compute raises (a killed task)
@@ -22,11 +23,21 @@ def _plan(ctx, t):
                    order=list(range(n))[::-1], extra={"weight": np.arange(n, dtype=np.float64)}, attrs={"toy": True})
 
 
+def _busy(seconds: float) -> None:
+    """Spend about ``seconds`` of this thread's CPU time."""
+    import time
+
+    t0 = time.thread_time()
+    while time.thread_time() - t0 < seconds:
+        sum(range(1000))
+
+
 def _compute(ctx, t, slots, items):
     for slot, (item,) in zip(slots, items):
         if item in FAIL_AT:
             raise RuntimeError(f"killed at {item}")
         COMPUTED.append(int(item))
+        _busy(0.002 * (1 + item / 10))
         yield {"sq": np.full(3, float(item) ** 2 + t)}, f"item {item}"
 
 
@@ -59,7 +70,7 @@ def test_run_stage_computes_every_item_in_plan_order_then_skips(store):
     assert s.read("iter/0/toy", "done").all() and s.root["iter/0/toy/sq"].chunks == (1, 3)
     a = s.attrs("iter/0/toy")
     assert a["marker"]["complete"] and a["toy"] is True and a["order"] == [5, 4, 3, 2, 1, 0]
-    assert set(a["marker"]["arrays"]) == {"items", "sq", "weight", "seconds", "task_span", "done"}
+    assert set(a["marker"]["arrays"]) == {"items", "sq", "weight", "seconds", "cpu_seconds", "task_span", "done"}
     assert s.root["timings"].attrs["iter/0/toy"] == pytest.approx(a["wall_seconds"]) and a["wall_seconds"] > 0
     assert is_done(ctx, TOY, 0) and fp == s.fingerprint("iter/0/toy")
     assert run_stage(store, TOY, 0) == fp and len(COMPUTED) == 6   # complete: nothing recomputed
@@ -120,3 +131,23 @@ def test_a_spec_needs_exactly_one_of_compute_and_fanout():
         StageSpec(name="x", sections=(), upstream=lambda t: [])
     with pytest.raises(ValueError, match="exactly one"):
         StageSpec(name="x", sections=(), upstream=lambda t: [], compute=lambda c, t: None, fanout=TOY.fanout)
+
+
+def test_cpu_seconds_of_a_stage_and_of_a_fan_out_are_recorded(store):
+    """A stage's CPU seconds beside its wall seconds (timings/<group>_cpu_s); a fan-out stage's
+    are its planning's plus the sum of its items', each measured where it was computed."""
+    def busy(ctx, t):
+        _busy(0.05)
+        return StageOutput({"x": np.zeros(2)})
+
+    run_stage(store, StageSpec(name="busy", sections=(), upstream=lambda t: [], compute=busy))
+    run_stage(store, TOY, 0)
+    s = RunContext.load(store).store
+    tm = s.root["timings"].attrs
+    assert 0.05 <= tm["busy_cpu_s"] < 5 and tm["busy"] >= 0.04
+    per_item = np.asarray(s.read("iter/0/toy", "cpu_seconds"))
+    assert per_item.shape == (6,) and (per_item >= 0.002).all()
+    a = s.attrs("iter/0/toy")
+    assert tm["iter/0/toy_cpu_s"] == pytest.approx(a["prepare_cpu_seconds"] + per_item.sum(), abs=1e-3)
+    assert tm["iter/0/toy_cpu_s"] == pytest.approx(a["cpu_seconds"])
+    assert per_item.sum() == pytest.approx(tm["iter/0/toy_cpu_s"], rel=0.5)  # the items' work is most of it
