@@ -213,12 +213,16 @@ def _lost_kept_server(url: str) -> None:
 
 
 @contextmanager
-def engine_session(folder: str | Path):
+def engine_session(folder: str | Path, early=None):
     """What every command that runs flows does around them, in this order: Prefect's environment
     (:func:`_prefect_env`; the kept server when it answers, this process then counted as its
-    user and the server watched); the engines' log lines to ``folder/engine.log`` instead of the
-    terminal; and, without a kept server or ``PREFECT_API_URL``, a temporary server of this
-    command's own, stopped with it (also when the command is killed: its watchdog)."""
+    user and the server watched); without a kept server or ``PREFECT_API_URL``, a temporary
+    server of this command's own started at once (stopped with it, also when the command is
+    killed: its watchdog); Prefect imported meanwhile, the engines' log lines sent to
+    ``folder/engine.log`` instead of the terminal; ``early(server)``, when given and a
+    temporary server is starting, is called while it starts (``server.answers()``: whether it
+    answers yet; :class:`~consistentex.flows.runtime.TemporaryServer`); then the block, once
+    the server answers."""
     from consistentex.flows import server as kept
 
     # Prefect reads its settings when imported: nothing of it may be imported before this point
@@ -226,51 +230,70 @@ def engine_session(folder: str | Path):
     # should that ever happen, a temporary server of this command's own is the safe choice.
     _prefect_env(use_kept="prefect" not in sys.modules)
     kept_url = os.environ.get("PREFECT_API_URL") if kept._USER_FD else None
-    import prefect.flow_engine
+    from consistentex.flows.runtime import TemporaryServer, ensure_prefect_server, route_engine_logs
 
-    from consistentex.flows.runtime import ensure_prefect_server, route_engine_logs
-
-    route_engine_logs(Path(folder) / ENGINE_LOG)
-    # The command owns SIGTERM (_stoppable ends it at once, in one line). Prefect's flow engine
-    # would swap in its own handler, whose exception can surface wrapped in another one (a
-    # traceback instead of the line); a deployment's runs, which Prefect cancels by SIGTERM,
-    # never come through here.
-    if hasattr(prefect.flow_engine, "capture_sigterm"):
-        prefect.flow_engine.capture_sigterm = nullcontext
-    # multiprocessing's resource tracker (a process of its own) would warn about the cluster's
-    # semaphores when a run is ended at once
-    quiet = "ignore:resource_tracker:UserWarning"
-    if quiet not in os.environ.get("PYTHONWARNINGS", ""):
-        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (os.environ.get("PYTHONWARNINGS"), quiet)))
-    watch = kept.ServerWatch(kept_url, _lost_kept_server).start() if kept_url else None
+    # started before Prefect is imported here (1.5-2.5 s), which it overlaps: it takes 5-9 s
+    temporary = None if os.environ.get("PREFECT_API_URL") else TemporaryServer.start()
+    watch = None
     try:
+        import prefect.flow_engine
+
+        route_engine_logs(Path(folder) / ENGINE_LOG)
+        # The command owns SIGTERM (_stoppable ends it at once, in one line). Prefect's flow engine
+        # would swap in its own handler, whose exception can surface wrapped in another one (a
+        # traceback instead of the line); a deployment's runs, which Prefect cancels by SIGTERM,
+        # never come through here.
+        if hasattr(prefect.flow_engine, "capture_sigterm"):
+            prefect.flow_engine.capture_sigterm = nullcontext
+        # multiprocessing's resource tracker (a process of its own) would warn about the cluster's
+        # semaphores when a run is ended at once
+        quiet = "ignore:resource_tracker:UserWarning"
+        if quiet not in os.environ.get("PYTHONWARNINGS", ""):
+            os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (os.environ.get("PYTHONWARNINGS"), quiet)))
+        watch = kept.ServerWatch(kept_url, _lost_kept_server).start() if kept_url else None
+        if temporary is not None and early is not None:
+            early(temporary)
         with ExitStack() as stack:
             try:
-                stack.enter_context(ensure_prefect_server())
+                stack.enter_context(ensure_prefect_server(server=temporary))
             except RuntimeError as exc:  # the temporary server did not start: one line, its log named
                 raise ConsistentexError(f"{str(exc).splitlines()[0]} (PREFECT_HOME={os.environ.get('PREFECT_HOME')}; "
                                         "try again, or point PREFECT_API_URL at a running server)") from None
             yield
     finally:
+        if temporary is not None:
+            temporary.stop()  # (ensure_prefect_server has, unless something failed before it)
         if watch is not None:
             watch.stop()
         kept.release_user()
 
 
 def run_texture(mesh: str, out: str, views: str | None, texture: str | None, config, progress: bool = True) -> dict:
-    """The texture flow in this process (after the checks; inside the run folder's lock)."""
+    """The texture flow in this process (after the checks; inside the run folder's lock). While
+    a temporary Prefect server starts, the run's first stages are computed already
+    (:func:`consistentex.flows.texture.stages_before_the_flow`); the flow finds them done."""
+    cfg = config.model_dump(mode="json")
+
+    def early(server):
+        from consistentex.flows.texture import stages_before_the_flow
+
+        stages_before_the_flow(mesh, out, views=views, texture=texture, config=cfg, until=server.answers,
+                               api_env=server.client_env())
+
     try:
-        with engine_session(out):
+        with engine_session(out, early=early):
             from consistentex.flows.texture import run_texture_mesh  # Prefect: after its environment is set
 
-            return run_texture_mesh(mesh, out, views=views, texture=texture, config=config.model_dump(mode="json"),
-                                    progress=progress)
+            return run_texture_mesh(mesh, out, views=views, texture=texture, config=cfg, progress=progress)
     except RuntimeError as exc:
         if "Prefect" not in str(exc):
             raise
         typer.echo(f"consistentex: error: {str(exc).splitlines()[0]} (PREFECT_HOME={os.environ.get('PREFECT_HOME')}; "
                    "try again, or point PREFECT_API_URL at a running server)", err=True)
         raise typer.Exit(code=1) from None
+    finally:
+        if "consistentex.flows.texture" in sys.modules:  # a cluster started ahead for a flow that did not run
+            sys.modules["consistentex.flows.texture"].close_clusters_ahead()
 
 
 # --- checks before Prefect starts -----------------------------------------------------------

@@ -92,3 +92,63 @@ class ConsistentexDaskTaskRunner(DaskTaskRunner):
             client.register_plugin(WorkerSetup(self.worker_env, self.warm, self.store_path))
             self._setup_done = True
         return client
+
+
+class BackgroundCluster:
+    """A ``distributed.LocalCluster`` started in a thread of its own (:meth:`start`), its workers
+    set up (:class:`WorkerSetup`, warm) as soon as they are up; :attr:`address` waits for it.
+    :meth:`close` stops it (``wait=False``: in the background too)."""
+
+    def __init__(self, cluster_kwargs: dict, env: dict[str, str], store_path: str | None = None):
+        self.cluster_kwargs, self.env, self.store_path = dict(cluster_kwargs), dict(env), store_path
+        self.cluster = None
+        self._error: BaseException | None = None
+        self._started = self._closed = None
+
+    def start(self) -> "BackgroundCluster":
+        import threading
+
+        self._started = threading.Thread(target=self._start, name="consistentex-cluster-start", daemon=True)
+        self._started.start()
+        return self
+
+    def _start(self) -> None:
+        try:
+            from distributed import Client, LocalCluster
+
+            # in the engine log, in the words of the runner that would have started it
+            logging.getLogger("prefect.task_runner.consistentexdask").info(
+                "Creating a new Dask cluster with `distributed.deploy.local.LocalCluster` (%s workers, in the "
+                "background)", self.cluster_kwargs.get("n_workers"))
+            self.cluster = LocalCluster(**self.cluster_kwargs)
+            with Client(self.cluster, set_as_default=False) as client:
+                client.register_plugin(WorkerSetup(self.env, warm=True, store_path=self.store_path))
+        except BaseException as exc:  # said by .address, in the thread that needs the cluster
+            self._error = exc
+
+    @property
+    def address(self) -> str:
+        """The scheduler's address, once the cluster is up (raises what its start raised)."""
+        self._started.join()
+        if self._error is not None:
+            raise self._error
+        return self.cluster.scheduler_address
+
+    def close(self, wait: bool = True) -> None:
+        """Stop the workers and the scheduler (once the start has ended); idempotent."""
+        import threading
+
+        if self._closed is None:
+            self._closed = threading.Thread(target=self._close, name="consistentex-cluster-close", daemon=True)
+            self._closed.start()
+        if wait:
+            self._closed.join()
+
+    def _close(self) -> None:
+        if self._started is not None:
+            self._started.join()
+        if self.cluster is not None:
+            try:
+                self.cluster.close()
+            except Exception as exc:  # the run's results are written; only its workers' end is late
+                logging.getLogger("consistentex").warning("closing the Dask cluster failed: %s", exc)

@@ -106,12 +106,37 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool 
     """
     from .dask_runner import ConsistentexDaskTaskRunner
 
-    engine_log = os.environ.get(ENGINE_LOG_ENV)
-    if engine_log:  # importing distributed added a terminal handler to its logger: back to the file
-        route_engine_logs(engine_log)  # (the cluster keeps its handlers at warnings and up)
+    _route_after_distributed()
     env = worker_env()
     if address:
         return ConsistentexDaskTaskRunner(address=address, worker_env=env, warm=warm, store_path=store_path)
+    return ConsistentexDaskTaskRunner(cluster_class="distributed.LocalCluster",
+                                      cluster_kwargs=_local_cluster_kwargs(n_workers, env), worker_env=env, warm=warm,
+                                      store_path=store_path)
+
+
+def start_local_cluster(n_workers: int = 2, store_path: str | None = None, env: dict[str, str] | None = None):
+    """A ``distributed.LocalCluster`` as :func:`dask_task_runner` would start it (same workers,
+    environment and setup, warmed up with the run's mesh), started in a thread of its own, so
+    that a run's stages go on while its workers start (3-8 s on two cores). Returns a
+    :class:`~consistentex.flows.dask_runner.BackgroundCluster`: give its ``address`` to
+    :func:`dask_task_runner` (which then waits for it) and close it when done. ``env``: more
+    for the workers' environment (e.g. the API of a server that does not answer yet)."""
+    from .dask_runner import BackgroundCluster
+
+    _route_after_distributed()
+    env = worker_env(env)
+    return BackgroundCluster(_local_cluster_kwargs(n_workers, env), env, store_path=store_path).start()
+
+
+def _route_after_distributed() -> None:
+    engine_log = os.environ.get(ENGINE_LOG_ENV)
+    if engine_log:  # importing distributed added a terminal handler to its logger: back to the file
+        route_engine_logs(engine_log)  # (the cluster keeps its handlers at warnings and up)
+
+
+def _local_cluster_kwargs(n_workers: int, env: dict) -> dict:
+    """``LocalCluster`` arguments of the runs' local clusters (and the dask config they need)."""
     # Two defaults of distributed slow these long numpy/numba tasks down (pair_flow on the mug at
     # 512x512, 16 pairs on 2 workers: 1.38 s per pair in a plain process, 1.95 s in a default
     # worker, 1.53 s with both changes; plain-Dask fan-out 16.4 s -> 13.5 s):
@@ -123,12 +148,8 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2, warm: bool 
 
     dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                      "distributed.worker.profile.enabled": False})
-    return ConsistentexDaskTaskRunner(
-        cluster_class="distributed.LocalCluster",
-        cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
-                        "dashboard_address": ":0"},  # a free port (8787 may be another cluster's)
-        worker_env=env, warm=warm, store_path=store_path,
-    )
+    return {"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True, "env": env,
+            "dashboard_address": ":0"}  # a free port (8787 may be another cluster's)
 
 
 def _free_port() -> int:
@@ -137,28 +158,112 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _healthy(url: str) -> bool:
+def _healthy(url: str, timeout: float = 2.0) -> bool:
     try:
-        with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+        with urllib.request.urlopen(f"{url}/health", timeout=timeout) as r:
             return r.status == 200
     except (urllib.error.URLError, OSError, ValueError):
         return False
 
 
+class TemporaryServer:
+    """A run's own Prefect API server on loopback, started by :meth:`start` (a few ms: the
+    process only) and used once it answers (:meth:`wait`), so that the run does other work
+    while it starts (5-9 s on two cores).
+
+    ``prefect server start --host 127.0.0.1 --port <port>`` runs with ``PREFECT_HOME`` = ``home``
+    (a temporary folder by default, removed with it), analytics and the services a run does not
+    need off (:data:`LOOPBACK_SERVER_ENV`), from a copy of a migrated database when there is one
+    (:func:`_template_db`), in a session of its own under the watchdog
+    (:mod:`consistentex.flows.watchdog`): a Ctrl-C reaches the run, which stops it in order, and
+    a run that dies without doing so (SIGKILL) takes it along. Nothing of Prefect is imported.
+    """
+
+    def __init__(self, home: str | os.PathLike | None = None, port: int | None = None):
+        self.port = int(port or _free_port())
+        self.url = f"http://127.0.0.1:{self.port}/api"
+        self.own_home = home is None
+        self.home = Path(home) if home else Path(tempfile.mkdtemp(prefix="consistentex-prefect-"))
+        self.home.mkdir(parents=True, exist_ok=True)
+        self.log_path = self.home / "server.log"
+        self.template = _template_db() if self.own_home and _default_database() else None
+        self.proc: subprocess.Popen | None = None
+        self.started = self.ready_seconds = None
+        self.ca_file = None if os.environ.get("PREFECT_API_SSL_CERT_FILE") else _small_ca_file(self.home)
+
+    @classmethod
+    def start(cls, home: str | os.PathLike | None = None, port: int | None = None) -> "TemporaryServer":
+        """Start the server process now; returns at once (see :meth:`wait`)."""
+        srv = cls(home, port)
+        env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+        env.update(PREFECT_HOME=str(srv.home), PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_UI_ENABLED="false",
+                   **LOOPBACK_SERVER_ENV)
+        if srv.template is not None and srv.template.is_file():
+            shutil.copyfile(srv.template, srv.home / "prefect.db")
+        server = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(srv.port),
+                  "--no-ui", "--analytics-off"]
+        rm = ["--rm", str(srv.home)] if srv.own_home else []  # removed by the watchdog too: a killed run leaves none
+        srv.started = time.perf_counter()
+        with open(srv.log_path, "wb") as log_file:
+            srv.proc = subprocess.Popen([sys.executable, str(WATCHDOG), str(os.getpid()), *rm, "--", *server],
+                                        env=env, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+        return srv
+
+    def client_env(self) -> dict[str, str]:
+        """The environment of a process that will use this server (a Dask worker started before
+        it answers): its API URL and small CA file."""
+        return {"PREFECT_API_URL": self.url, **({"PREFECT_API_SSL_CERT_FILE": self.ca_file} if self.ca_file else {})}
+
+    def answers(self) -> bool:
+        """Whether it answers ``/health`` now (one probe; True from then on)."""
+        if self.ready_seconds is None and _healthy(self.url, timeout=0.5):
+            self._ready()
+        return self.ready_seconds is not None
+
+    def wait(self, timeout: float = 120.0) -> float:
+        """Block until it answers; returns the seconds from its start to its first answer.
+        Raises ``RuntimeError`` (with its log's tail) when it exits or does not answer within
+        ``timeout`` s of its start."""
+        while not self.answers():
+            if self.proc.poll() is not None or time.perf_counter() - self.started > timeout:
+                try:
+                    tail = self.log_path.read_text(errors="replace")[-2000:]
+                except OSError:  # the watchdog removed the home once the server had ended
+                    tail = "(its log went with its temporary home)"
+                why = (f"exited with {self.proc.returncode}" if self.proc.poll() is not None
+                       else f"did not answer in {timeout:.0f} s")
+                raise RuntimeError(f"Prefect server on {self.url} {why}; log {self.log_path}:\n{tail}")
+            time.sleep(0.1)
+        return self.ready_seconds
+
+    def _ready(self) -> None:
+        self.ready_seconds = time.perf_counter() - self.started
+        log.info("Prefect server at %s up in %.1f s", self.url, self.ready_seconds)
+        if self.template is not None and not self.template.is_file():
+            _save_template(self.home / "prefect.db", self.template)
+
+    def stop(self) -> None:
+        """Stop it (if it runs) and remove its temporary home. Idempotent."""
+        if self.proc is not None:
+            _stop(self.proc)
+        if self.own_home:
+            shutil.rmtree(self.home, ignore_errors=True)
+
+
 @contextmanager
 def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | None = None,
-                          timeout: float = 120.0) -> Iterator[str]:
+                          timeout: float = 120.0, server: TemporaryServer | None = None) -> Iterator[str]:
     """A Prefect API for this process and its Dask workers; yields its URL.
 
     When ``PREFECT_API_URL`` is set (environment or temporary setting), that server is used and
-    nothing is started. Otherwise ``prefect server start --host 127.0.0.1 --port <port>`` runs as
-    a subprocess with ``PREFECT_HOME`` = ``home`` (a temporary folder by default, removed at
-    exit), analytics off; once ``/api/health`` answers, ``PREFECT_API_URL`` is set for this
-    process (environment, inherited by workers started later, and Prefect's settings) until
-    the block exits, when the server is stopped.
+    nothing is started. Otherwise a :class:`TemporaryServer` (``server``, started earlier by the
+    caller, or one started now with ``home`` and ``port``) is waited for; once ``/api/health``
+    answers, ``PREFECT_API_URL`` is set for this process (environment, inherited by workers
+    started later, and Prefect's settings) until the block exits, when the server is stopped.
 
-    Raises ``RuntimeError`` when the server exits or does not answer within ``timeout`` s (its log
-    tail is in the message).
+    Raises ``RuntimeError`` when the server exits or does not answer within ``timeout`` s of its
+    start (its log tail is in the message).
     """
     url = current_api_url()
     if url:
@@ -166,51 +271,16 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
         return
     from prefect.settings import PREFECT_API_SSL_CERT_FILE, PREFECT_API_URL, temporary_settings
 
-    port = port or _free_port()
-    own_home = home is None
-    home_dir = Path(home) if home else Path(tempfile.mkdtemp(prefix="consistentex-prefect-"))
-    home_dir.mkdir(parents=True, exist_ok=True)
-    url = f"http://127.0.0.1:{port}/api"
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(home_dir), PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_UI_ENABLED="false",
-               **LOOPBACK_SERVER_ENV)
-    template = _template_db() if own_home and _default_database() else None
-    if template is not None and template.is_file():
-        shutil.copyfile(template, home_dir / "prefect.db")
-    log_path = home_dir / "server.log"
-    t0 = time.perf_counter()
-    server = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port),
-              "--no-ui", "--analytics-off"]
-    with open(log_path, "wb") as log_file:
-        # In a session of its own (a Ctrl-C reaches the run, which then stops it in order), under
-        # a watchdog that ends it when this process dies without doing so (SIGKILL, an unhandled
-        # SIGTERM): no server outlives its run.
-        rm = ["--rm", str(home_dir)] if own_home else []  # removed by the watchdog too: a killed run leaves none
-        proc = subprocess.Popen([sys.executable, str(WATCHDOG), str(os.getpid()), *rm, "--", *server],
-                                env=env, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                start_new_session=True)
     saved = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_API_SSL_CERT_FILE")}
+    server = server or TemporaryServer.start(home, port)
     try:
-        while not _healthy(url):
-            if proc.poll() is not None or time.perf_counter() - t0 > timeout:
-                try:
-                    tail = log_path.read_text(errors="replace")[-2000:]
-                except OSError:  # the watchdog removed the home once the server had ended
-                    tail = "(its log went with its temporary home)"
-                why = f"exited with {proc.returncode}" if proc.poll() is not None else f"did not answer in {timeout:.0f} s"
-                raise RuntimeError(f"Prefect server on {url} {why}; log {log_path}:\n{tail}")
-            time.sleep(0.25)
-        ensure_prefect_server.last_start_seconds = time.perf_counter() - t0
-        log.info("Prefect server at %s up in %.1f s", url, ensure_prefect_server.last_start_seconds)
-        if template is not None and not template.is_file():
-            _save_template(home_dir / "prefect.db", template)
+        ensure_prefect_server.last_start_seconds = server.wait(timeout)
+        url = server.url
         updates = {PREFECT_API_URL: url}
         os.environ["PREFECT_API_URL"] = url
-        if not saved["PREFECT_API_SSL_CERT_FILE"]:
-            ca = _small_ca_file(home_dir)
-            if ca:
-                os.environ["PREFECT_API_SSL_CERT_FILE"] = ca
-                updates[PREFECT_API_SSL_CERT_FILE] = ca
+        if not saved["PREFECT_API_SSL_CERT_FILE"] and server.ca_file:
+            os.environ["PREFECT_API_SSL_CERT_FILE"] = server.ca_file
+            updates[PREFECT_API_SSL_CERT_FILE] = server.ca_file
         with temporary_settings(updates=updates):
             yield url
     finally:
@@ -220,9 +290,7 @@ def ensure_prefect_server(home: str | os.PathLike | None = None, port: int | Non
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-        _stop(proc)
-        if own_home:
-            shutil.rmtree(home_dir, ignore_errors=True)
+        server.stop()
 
 
 #: Services a private per-run API server does not need (no deployments, schedules, workers or
@@ -241,11 +309,12 @@ def _default_database() -> bool:
 
 def _template_db() -> Path:
     """Where a freshly migrated, empty Prefect database is kept, per Prefect version: a new server
-    starting from a copy skips the migrations (measured: 13.9 s -> 5.7 s to a healthy API)."""
-    import prefect
+    starting from a copy skips the migrations (measured: 13.9 s -> 5.7 s to a healthy API).
+    (The version from the package's metadata: importing Prefect here would cost 1.5 s.)"""
+    from importlib.metadata import version
 
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "consistentex"
-    return cache / f"prefect-{prefect.__version__}-empty.db"
+    return cache / f"prefect-{version('prefect')}-empty.db"
 
 
 def _save_template(db: Path, template: Path) -> None:

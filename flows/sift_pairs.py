@@ -51,18 +51,36 @@ def _on_dask(store_path: str, t: int, progress: bool, pairs_per_task: int | None
     return pairs_on_runner(store_path, t, progress, pairs_per_task)
 
 
-def pair_task_runner(ctx: RunContext, address: str | None = None, n_workers: int | None = None):
+def pair_task_runner(ctx: RunContext, address: str | None = None, n_workers: int | None = None, cluster=None):
     """The task runner of the pair tasks: a Dask cluster at ``address``, or a local one of
-    ``n_workers`` one-thread processes (both default to the run's ``runtime`` config); with one
-    worker and no address, a single thread of this process (no cluster to start)."""
+    ``n_workers`` one-thread processes (both default to the run's ``runtime`` config; ``cluster``:
+    that local cluster, started ahead by :func:`start_pair_cluster`); with one worker and no
+    address, a single thread of this process (no cluster to start)."""
     rt = ctx.config.runtime
     address = address if address is not None else rt.dask_address
     n_workers = int(n_workers if n_workers is not None else rt.workers)
+    if address is None and cluster is not None:  # set up and warmed already
+        return dask_task_runner(address=cluster.address)
     if address is None and n_workers <= 1:
         from prefect.task_runners import ThreadPoolTaskRunner
 
         return ThreadPoolTaskRunner(max_workers=1)
     return dask_task_runner(address=address, n_workers=n_workers, warm=True, store_path=str(ctx.store.path))
+
+
+def start_pair_cluster(ctx: RunContext, env: dict | None = None):
+    """The local Dask cluster of the run's pair tasks, started now in the background
+    (:func:`consistentex.flows.runtime.start_local_cluster`) so that its workers start and warm
+    up while the stages before the pair flows run; None when the run has no local cluster to
+    start (one worker, an existing cluster, or no alignment). Give it to :func:`pair_task_runner`
+    and close it. ``env``: more for the workers' environment."""
+    cfg = ctx.config
+    rt = cfg.runtime
+    if cfg.method != "full" or not cfg.alternation.align or rt.dask_address is not None or int(rt.workers) <= 1:
+        return None
+    from consistentex.flows.runtime import start_local_cluster
+
+    return start_local_cluster(int(rt.workers), store_path=str(ctx.store.path), env=env)
 
 
 def needs_server(ctx_config, address: str | None = None, n_workers: int | None = None) -> bool:

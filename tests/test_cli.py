@@ -447,7 +447,7 @@ def test_prefect_is_not_imported_before_the_engine_session(tmp_path, command):
         (tmp_path / "m.csv").write_text(f"id,mesh,synthetic\na,{spot},true\n")
         args = ["sweep", str(tmp_path / "m.csv"), "--out", str(tmp_path / "o"), "--method", "average"]
     code = ("import sys\nfrom contextlib import contextmanager\nimport consistentex.flows.cli as cli\n"
-            "@contextmanager\ndef probe(folder):\n    print('prefect imported:', 'prefect' in sys.modules, flush=True)\n"
+            "@contextmanager\ndef probe(folder, **kw):\n    print('prefect imported:', 'prefect' in sys.modules, flush=True)\n"
             "    sys.exit(0)\n    yield\n"
             "cli.engine_session = probe\n"
             f"sys.argv = ['consistentex', *{args!r}]\ncli.main()\n")

@@ -193,7 +193,8 @@ def test_a_kept_server_stopped_under_a_run(tmp_path):
         r = subprocess.run([*cli, "server", "stop", "--force"], env=env, capture_output=True, text=True, timeout=60)
         stopped = time.perf_counter()
         assert r.returncode == 0 and "stopped the Prefect server" in r.stdout, r.stderr
-        out_text, _ = p.communicate(timeout=900)
+        p.wait(timeout=900)  # (not communicate(): it would read stderr too, racing the reader for its lines)
+        out_text = p.stdout.read()
         reader.join(5)
     finally:
         if p.poll() is None:
