@@ -176,7 +176,7 @@ def png_data_uri(img: np.ndarray, max_px: int | None = 256, nearest: bool = Fals
         size = (max(1, round(im.width * s)), max(1, round(im.height * s)))
         im = im.resize(size, Image.NEAREST if nearest else Image.LANCZOS)
     buf = io.BytesIO()
-    im.save(buf, format="PNG", optimize=True)
+    im.save(buf, format="PNG")  # (optimize=True: 3.7x the time for 3 % smaller thumbnails)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii"), im.width, im.height
 
 

@@ -845,6 +845,15 @@ def main() -> None:
     except KeyboardInterrupt:  # before or after a run (during one, _stoppable answers)
         typer.echo("consistentex: interrupted", err=True)
         sys.exit(130)
+    finally:
+        # The interpreter's last garbage collections walk every object a run made (Prefect's,
+        # pydantic's, the arrays' owners): 1-2 s after the command's work is done. Nothing is
+        # left to collect that matters then (files are written and closed, atexit handlers
+        # still run), so they are skipped.
+        import gc
+
+        gc.disable()
+        gc.freeze()
 
 
 if __name__ == "__main__":

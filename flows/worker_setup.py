@@ -119,6 +119,7 @@ def warm_worker(store_path: str | None = None) -> dict:
     run's mesh into this process's cache (``RunContext.mesh``). Returns seconds per step."""
     done = {}
     t0 = time.perf_counter()
+    import consistentex.align.pairs  # noqa: F401  (what the first pair imports)
     import consistentex.tasks.sift_pairs  # noqa: F401  (what unpickling the first task imports)
 
     done["imports_s"] = round(time.perf_counter() - t0, 3)

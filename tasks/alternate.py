@@ -24,8 +24,6 @@ from __future__ import annotations
 import numpy as np
 from prefect import task
 
-from consistentex.align.pairs import PairFlow
-
 from .blocks import view_blocks
 from .context import RunContext, as_index
 from .sift_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
@@ -90,6 +88,8 @@ def stored_flows(ctx: RunContext, t: int, sel: np.ndarray, focus_only: bool = Fa
     """The flows alternation ``t`` aligns with (:func:`flow_source`) and the focus of
     ``iter/<t>/focus``, keyed by pairs of positions in ``sel`` (what :func:`align_views` takes);
     ``focus_only``: no flows read (an empty dict)."""
+    from consistentex.align.pairs import PairFlow  # (not at import: a baseline's run needs no alignment code)
+
     s = ctx.store
     pos = {int(v): k for k, v in enumerate(sel)}
     flows, focus = {}, {}

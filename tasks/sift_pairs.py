@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 from prefect import task
 
-from consistentex.align.pairs import flow_reduction, pair_flow, pair_overlaps, warped_into
 from consistentex.errors import StoreError
 from consistentex.fileio import atomic_write, png_bytes
 from consistentex.render import subset_gbuffers
@@ -77,6 +76,8 @@ def source_images(ctx: RunContext, views) -> np.ndarray:
 def plan_flows(ctx: RunContext, t: int) -> FanPlan:
     """The overlapping pairs of the selected views (each view with its ``align.max_neighbours``
     largest overlaps), largest estimated overlap first."""
+    from consistentex.align.pairs import pair_overlaps  # (here: a baseline's run imports this module too)
+
     s = ctx.store
     sel = as_index(s.read("select", "indices"))
     gb = load_gbuffers(ctx)
@@ -112,6 +113,8 @@ def _focus_masks(ctx: RunContext, t: int) -> dict:
 def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
     """The flows of ``pairs``, one pair at a time; the views' G-buffers, cameras and images are
     read once for the batch."""
+    from consistentex.align.pairs import flow_reduction, pair_flow
+
     s = ctx.store
     views = sorted({int(v) for p in pairs for v in p})
     at = {v: k for k, v in enumerate(views)}
@@ -193,6 +196,7 @@ def flows_picture_task(store_path: str, t: int = 0, max_pairs: int = 6) -> str:
     """``<out>/flows_iter<t>.png``: for the ``max_pairs`` pairs of largest overlap, view i, view
     j brought into view i by the geometry, f_ij colour-coded, and view j through geometry and
     f_ij, with the mean colour difference to view i before and after the flow. Returns its path."""
+    from consistentex.align.pairs import warped_into
     from consistentex.align.viz import contact_sheet, pair_row
 
     ctx = RunContext.load(store_path)
