@@ -2,8 +2,10 @@
 # Install everything consistentex needs on Debian/Ubuntu with Python 3.11:
 #   - Mesa's headless EGL/OpenGL libraries (as root; otherwise says what to install),
 #   - the Python package with its test extras (torch pinned to the CPU wheel 2.13.0),
-#   - the npm glTF validator used by the tests.
-# Idempotent: a second run installs nothing new.
+#   - the npm glTF validator used by the tests,
+#   - what a first run would otherwise compile: the package's Python bytecode and its numba
+#     kernels (python -m consistentex.flows.warmup; a failure there is one line, not a failed set-up).
+# Idempotent: a second run installs nothing new (and finds the kernels cached).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -33,4 +35,6 @@ PY=${PYTHON:-python3}
 if command -v npm >/dev/null 2>&1 && [ -f package.json ]; then
   [ -d node_modules/gltf-validator ] || npm ci --silent --no-audit --no-fund >/dev/null
 fi
+"$PY" -m compileall -q consistentex flows tasks >/dev/null || echo "consistentex: warning: could not byte-compile the package" >&2
+"$PY" -m consistentex.flows.warmup || true  # says in one line why not; the first run then compiles its kernels
 echo "consistentex set up: $("$PY" -c 'import consistentex; print(consistentex.__version__)')"
