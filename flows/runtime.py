@@ -188,7 +188,7 @@ class TemporaryServer:
         self.log_path = self.home / "server.log"
         self.template = _template_db() if self.own_home and _default_database() else None
         self.proc: subprocess.Popen | None = None
-        self.started = self.ready_seconds = None
+        self.started = self.ready_seconds = self._first = None
         self.ca_file = None if os.environ.get("PREFECT_API_SSL_CERT_FILE") else _small_ca_file(self.home)
 
     @classmethod
@@ -216,9 +216,18 @@ class TemporaryServer:
         return {"PREFECT_API_URL": self.url, **({"PREFECT_API_SSL_CERT_FILE": self.ca_file} if self.ca_file else {})}
 
     def answers(self) -> bool:
-        """Whether it answers ``/health`` now (one probe; True from then on)."""
-        if self.ready_seconds is None and _healthy(self.url, timeout=0.5):
-            self._ready()
+        """Whether it answers: ``/health`` (one probe), then its first API queries, sent from a
+        thread (:func:`_first_queries`: the first costs the server 0.5 s, which a run's first
+        flow would otherwise wait for); True from then on."""
+        if self.ready_seconds is None:
+            if self._first is None and _healthy(self.url, timeout=0.5):
+                import threading
+
+                self._first = threading.Thread(target=_first_queries, args=(self.url,), daemon=True,
+                                               name="consistentex-server-first-queries")
+                self._first.start()
+            if self._first is not None and not self._first.is_alive():
+                self._ready()
         return self.ready_seconds is not None
 
     def wait(self, timeout: float = 120.0) -> float:
@@ -249,6 +258,21 @@ class TemporaryServer:
             _stop(self.proc)
         if self.own_home:
             shutil.rmtree(self.home, ignore_errors=True)
+
+
+def _first_queries(url: str, timeout: float = 10.0) -> None:
+    """Read-only queries of what a flow run's start reads and writes (flow runs, task runs), so
+    that the server has loaded those paths before the run's first flow asks."""
+    import json
+
+    for path in ("flow_runs/filter", "task_runs/filter"):
+        req = urllib.request.Request(f"{url}/{path}", data=json.dumps({"limit": 1}).encode(), method="POST",
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                r.read()
+        except (urllib.error.URLError, OSError, ValueError):
+            return  # the flow will say what is wrong
 
 
 @contextmanager
