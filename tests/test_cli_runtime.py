@@ -108,6 +108,16 @@ def test_terminal_shows_no_engine_line_and_a_rerun_with_nothing_to_do_starts_not
     assert r.returncode == 0, r.stderr[-3000:]
     assert not [ln for ln in (r.stdout + r.stderr).splitlines() if ENGINE_LINE.search(ln)], r.stderr
     summary = r.stdout.splitlines()[0]
+    # a change after the pair flows (the evaluation): no Dask cluster is started for it
+    clusters = (out / "engine.log").read_text().count("Creating a new Dask cluster")
+    r = subprocess.run(_texture(out, "--quiet", "--set", "align.max_neighbours=3", "--set", "eval.held_out_views=2"),
+                       env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (out / "engine.log").read_text().count("Creating a new Dask cluster") == clusters
+    r = subprocess.run(_texture(out, "--quiet", "--set", "align.max_neighbours=3"), env=env, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = r.stdout.splitlines()[0]
     # Nothing to do: answered from the store alone. The API it is given is dead, so a run that
     # started Prefect, a server or a cluster would fail (or hang past the timeout).
     size = (out / "engine.log").stat().st_size

@@ -73,6 +73,29 @@ def test_loopback_server_starts_from_a_migrated_template(tmp_path, monkeypatch):
     assert seconds[1] < seconds[0]  # measured 14 s -> 6 s
 
 
+@pytest.mark.slow
+def test_a_temporary_server_starts_at_once_and_answers_later(tmp_path, monkeypatch):
+    """TemporaryServer.start returns before the server answers (a run works meanwhile); its
+    environment for workers started early names it; stop ends it and removes its home."""
+    import time
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE", raising=False)
+    t0 = time.perf_counter()
+    srv = runtime.TemporaryServer.start()
+    try:
+        assert time.perf_counter() - t0 < 1.0 and not srv.answers()
+        env = srv.client_env()
+        assert env["PREFECT_API_URL"] == srv.url and os.path.isfile(env["PREFECT_API_SSL_CERT_FILE"])
+        assert srv.wait(timeout=120) > 0 and srv.answers()
+        with urllib.request.urlopen(f"{srv.url}/health", timeout=5) as r:
+            assert r.status == 200
+    finally:
+        srv.stop()
+    assert srv.proc.poll() is not None and not srv.home.exists()
+    srv.stop()  # idempotent
+
+
 def _descendants_alive(pids) -> list[int]:
     return [p for p in pids if os.path.exists(f"/proc/{p}") and
             open(f"/proc/{p}/stat").read().split(")")[-1].split()[0] != "Z"]
