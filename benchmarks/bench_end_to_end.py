@@ -8,7 +8,11 @@ selected, the setting of issue 12's 40 s target); `spot_full` uses the default t
 
     python benchmarks/bench_end_to_end.py [--quick] [--only CASE ...]
 
-Each case runs in its own process (`consistentex texture ...`), so peak RSS is per run; the
+Per case also the stages' CPU seconds (metrics.json `cpu_s`, as `stage_cpu_seconds`; Stages
+II-IV summed as `stages_ii_iv_cpu_seconds`): a loaded machine inflates the wall seconds, not these.
+
+Each case runs in its own process (`python -m consistentex.flows.cli texture ...`: this
+checkout's code, as the `consistentex` command runs it), so peak RSS is per run; the
 spot case is the setting of MVS-Texturing's `texrecon` figures (24 perturbed 512x512 views:
 a quarter with changed content, smooth gain fields, drift of a few pixels; texrecon reached
 19.5 dB / 0.85 SSIM on held-out views there, and 30.7 dB from clean views).
@@ -34,9 +38,15 @@ RIG24 = ["--set", "rig.top=false", "--set", "rig.bottom=false"]
 CLEAN = ["--set", "perturb.content_severity=0", "--set", "perturb.illumination_severity=0", "--set", "perturb.drift_px=0"]
 
 
+def in_stages_ii_iv(stage: str) -> bool:
+    """Selection, the alternation's groups (colour, flows, warps, labels, focus) and the labels."""
+    return stage in ("select", "labels") or stage.startswith("iter/")
+
+
 def run(args: list[str], out: Path) -> dict:
     env = dict(os.environ, PREFECT_SERVER_ANALYTICS_ENABLED="false", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    cmd = ["/usr/bin/time", "-f", "%M", "consistentex", *args, "--out", str(out), "--quiet"]
+    cmd = ["/usr/bin/time", "-f", "%M", sys.executable, "-m", "consistentex.flows.cli", *args, "--out", str(out),
+           "--quiet"]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
@@ -48,8 +58,10 @@ def run(args: list[str], out: Path) -> dict:
            "outside_stages_seconds": round(wall - sum(m["timings_s"].values()), 2),  # imports, Prefect server, mesh load, report
            "psnr": m.get("psnr"), "ssim": m.get("ssim"), "seam_error": m.get("seam_error", {}).get("seam"),
            "coverage": m["coverage"],
-           "stages_ii_iv_seconds": round(sum(v for k, v in m["timings_s"].items()
-                                             if k in ("select", "labels") or k.startswith("iter/")), 2)}
+           "stages_ii_iv_seconds": round(sum(v for k, v in m["timings_s"].items() if in_stages_ii_iv(k)), 2)}
+    if isinstance(m.get("cpu_s"), dict):
+        row["stage_cpu_seconds"] = m["cpu_s"]
+        row["stages_ii_iv_cpu_seconds"] = round(sum(v for k, v in m["cpu_s"].items() if in_stages_ii_iv(k)), 2)
     print(f"  {out.name:<14s} wall {wall:6.1f} s  peak {row['peak_rss_mb']:7.0f} MB  "
           f"PSNR {row['psnr'] or float('nan'):6.2f}  SSIM {row['ssim'] or float('nan'):.3f}")
     return row
