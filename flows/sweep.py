@@ -31,6 +31,12 @@ subflows, its checks, connecting to the cluster and warming its workers) is paid
 at this size that costs more. Cases whose stages dominate (larger views) may favour ``"pairs"``;
 that is not measured.
 
+Stages shared by a case's methods: the other methods of a case start from the finished run store
+of its ``full`` run (:func:`~consistentex.flows.sweep_plan.donors`), so they compute only the
+stages whose config or inputs differ (``full --iterations 1`` only its final labels, bake and
+metrics; every method reuses the cameras, renders and views). The result is the same as from an
+empty store (``tests/flows/test_sweep.py``); each row's ``seconds`` is what the method cost on top.
+
 Composition only: the case logic is :func:`consistentex.flows.texture.texture_mesh`, the table
 :mod:`consistentex.sweep_summary`, the manifest :mod:`consistentex.manifest`.
 """
@@ -58,9 +64,11 @@ from .sweep_plan import (  # noqa: F401  (the plan's names, as this module has a
     Unit,
     _one_line,
     _write_marker,
+    donors,
     label_rows,
     plan,
     read_marker,
+    seed_run,
     sort_units,
     sweep_record,
     unit_key,
@@ -141,10 +149,11 @@ def preflight(case: Case, config: dict) -> None:
 @task(name="texture-case", cache_policy=NO_CACHE, retries=CASE_RETRIES,
       retry_delay_seconds=exponential_backoff(backoff_factor=RETRY_BACKOFF_S), retry_jitter_factor=0.2,
       retry_condition_fn=transient, task_run_name="{name}")
-def case_task(name: str, case: Case, method: str, out: str, config: dict, key: str) -> dict:
+def case_task(name: str, case: Case, method: str, out: str, config: dict, key: str, seed: str | None = None) -> dict:
     """Run one case with one method: checks, then the ``texture_mesh`` subflow into ``out``
-    (holding the folder's run lock), then its ``case.json``. Returns the summary row.
-    Raises what the run raised (the sweep records it)."""
+    (holding the folder's run lock; started from the run folder ``seed`` of the case's donor
+    when given, :func:`~consistentex.flows.sweep_plan.seed_run`), then its ``case.json``.
+    Returns the summary row. Raises what the run raised (the sweep records it)."""
     from prefect.runtime import task_run
 
     from consistentex.flows.texture import texture_mesh
@@ -160,6 +169,8 @@ def case_task(name: str, case: Case, method: str, out: str, config: dict, key: s
         done = read_marker(unit)
         if done is not None:
             return done["row"]
+        if seed is not None:
+            seed_run(Path(seed), Path(out))
         metrics = texture_mesh(str(case.mesh), out, views=str(case.views) if case.views else None,
                                texture=str(case.texture) if case.texture else None, config=config, progress=False)
         row = case_row(case.id, method, "done", metrics=metrics, seconds=time.perf_counter() - t0,
@@ -195,27 +206,65 @@ def _progress_artifact(done: int, total: int, artifact_id=None):
     return artifact_id
 
 
+def _slots(default: int) -> int:
+    """How many cases this flow's task runner runs at once: its Dask cluster's threads (asked of
+    the scheduler), else ``default``."""
+    from prefect.context import FlowRunContext
+
+    client = getattr(getattr(FlowRunContext.get(), "task_runner", None), "_client", None)
+    try:
+        return max(1, sum(client.nthreads().values())) if client is not None else max(1, int(default))
+    except Exception:  # a scheduler that does not answer: the submissions wait in its queue anyway
+        return max(1, int(default))
+
+
 @flow(name="sweep-cases", validate_parameters=False)
-def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int) -> dict:
-    """Submit every unit to this flow's task runner, largest mesh first is not known up front, so
-    manifest order; collect rows as they finish (failures included, one line each)."""
+def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int, seeds: dict | None = None,
+               workers: int = 2) -> dict:
+    """Run every unit on this flow's task runner and collect the rows as they finish (failures
+    included, one line each), in manifest order, case by case: a case's donor (``seeds``:
+    ``{unit.name: donor unit}``, :func:`~consistentex.flows.sweep_plan.donors`) first, its
+    other methods once it has ended, started from its store. At most twice as many units are
+    submitted as the runner has slots, the ready methods of started cases before new cases, so a
+    sweep stopped half-way has whole cases rather than every case's ``full`` alone."""
     from prefect.futures import as_completed
     from tqdm import tqdm
 
-    rows: dict[str, dict] = {}
-    futures = {}
+    seeds = seeds or {}
+    names = {u.name for u in units}
+    waiting: dict[str, list[Unit]] = {}     # donor name -> its dependents not yet submitted
+    ready: list[tuple[Unit, str | None]] = []  # (unit, seed folder) in submission order
     for u in units:
-        fut = case_task.submit(u.name, u.case, u.method, str(u.out), u.config, u.key)
-        futures[fut] = u
+        donor = seeds.get(u.name)
+        if donor is not None and donor.name in names:
+            waiting.setdefault(donor.name, []).append(u)
+        else:
+            ready.append((u, str(donor.out) if donor is not None else None))
+    window = 2 * _slots(workers)
+    rows: dict[str, dict] = {}
+    futures: dict = {}
+
+    def submit_some():
+        ready.sort(key=lambda us: us[1] is None)  # stable: seeded units (started cases) first
+        while ready and len(futures) < window:
+            u, seed = ready.pop(0)
+            futures[case_task.submit(u.name, u.case, u.method, str(u.out), u.config, u.key, seed)] = u
+
+    submit_some()
     art = _progress_artifact(done_before, total)
     with tqdm(total=total, initial=done_before, desc="sweep", unit="run", disable=not progress) as bar:
-        for n, fut in enumerate(as_completed(list(futures)), 1):
-            u = futures[fut]
+        n = 0
+        while futures:
+            fut = next(as_completed(list(futures)))
+            u = futures.pop(fut)
             try:  # the final state travels with the Dask future (the API's copy may lag behind)
                 value = fut.result(raise_on_failure=False)
             except (Exception, asyncio.CancelledError) as exc:  # a lost future (KilledWorker, cancelled) raises here
                 value = exc
             rows[u.name] = value if isinstance(value, dict) else _failed_row(u, value)
+            ready.extend((d, str(u.out)) for d in waiting.pop(u.name, []))  # done or failed: its store seeds them
+            submit_some()
+            n += 1
             bar.update(1)
             bar.set_postfix_str(f"{u.name} {rows[u.name]['status']}")
             _progress_artifact(done_before + n, total, art)
@@ -231,9 +280,12 @@ def _failed_row(u: Unit, value) -> dict:
 
 
 @flow(name="sweep-cases-in-turn", validate_parameters=False)
-def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, total: int) -> dict:
+def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, total: int,
+                       seeds: dict | None = None) -> dict:
     """Run the units one at a time in this process (``case_task`` called directly: its retries
-    apply), each case's pair tasks on this flow's Dask cluster (``runtime.dask_address``)."""
+    apply), each case's pair tasks on this flow's Dask cluster (``runtime.dask_address``); a
+    unit with a donor in ``seeds`` (that has ended by then: plan order puts donors first)
+    starts from its store."""
     from tqdm import tqdm
 
     from consistentex.tasks.blocks import flow_scheduler_address
@@ -248,7 +300,9 @@ def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, tota
             cfg = json.loads(json.dumps(u.config))
             cfg.setdefault("runtime", {}).update(dask_address=address)   # where, not what: the key stays
             try:
-                rows[u.name] = case_task(u.name, u.case, u.method, str(u.out), cfg, u.key)
+                donor = (seeds or {}).get(u.name)
+                rows[u.name] = case_task(u.name, u.case, u.method, str(u.out), cfg, u.key,
+                                         str(donor.out) if donor is not None else None)
             except Exception as exc:  # after its retries: recorded, the others go on
                 rows[u.name] = _failed_row(u, exc)
             bar.update(1)
@@ -313,12 +367,18 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
             for u in todo:
                 (turn if in_turn(u, fanout, workers, dask_address) else side).append(u)
             done_before = len(units) - len(todo)
+            seeds = donors(units)
+            donor_names = {d.name for d in seeds.values()}
+            case_order: dict[str, int] = {}
+            for k, u in enumerate(units):
+                case_order.setdefault(u.case.id, k)
+            turn.sort(key=lambda u: (case_order[u.case.id], u.name not in donor_names))  # a case's donor first
+            if turn:  # first: the cases side by side start from their stores
+                sub = _run_cases_in_turn.with_options(task_runner=_runner(workers, dask_address))
+                rows.update(sub(turn, progress, done_before, len(units), seeds))
             if side:
                 sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))
-                rows.update(sub(side, progress, done_before, len(units)))
-            if turn:
-                sub = _run_cases_in_turn.with_options(task_runner=_runner(workers, dask_address))
-                rows.update(sub(turn, progress, done_before + len(side), len(units)))
+                rows.update(sub(side, progress, done_before + len(turn), len(units), seeds, workers))
         else:
             _progress_artifact(len(units), len(units))
         ordered = label_rows(units, [rows[u.name] for u in units])

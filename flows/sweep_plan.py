@@ -128,6 +128,52 @@ def sort_units(units: list[Unit]) -> tuple[dict, list[Unit], list[Unit]]:
     return rows, failed, todo
 
 
+def donors(units: list[Unit]) -> dict[str, Unit]:
+    """``{unit.name: donor}``: for each case, the unit whose finished run store the case's other
+    methods start from (:func:`seed_run`), its ``full`` run when it has one (else its first unit
+    of method 'full'); cases without one have no donor. A seeded run computes only the stages
+    whose config or inputs differ from the donor's (the store's markers decide, as for any rerun
+    into one folder with another config), so ``full --iterations 1`` reuses the whole first
+    iteration of ``full``, and the baselines and ablations its cameras, renders and views."""
+    by_case: dict[str, list[Unit]] = {}
+    for u in units:
+        by_case.setdefault(u.case.id, []).append(u)
+    out = {}
+    for group in by_case.values():
+        full = [u for u in group if u.config is not None and u.config.get("method") == "full"]
+        if not full:
+            continue
+        donor = next((u for u in full if u.method == "full"), full[0])
+        out.update({u.name: donor for u in group if u is not donor and u.config is not None})
+    return out
+
+
+#: What :func:`seed_run` copies from a donor's run folder: the run store, and the views' cameras
+#: file that the views stage writes beside it (its output: without it the stage counts as not done).
+SEEDED = ("candidates", "run.zarr")
+
+
+def seed_run(donor: Path, out: Path) -> bool:
+    """Start the run folder ``out`` from the finished run folder ``donor`` of the same case: copy its
+    store (and :data:`SEEDED`) unless ``out`` has a store already (a run that stopped half-way
+    resumes from its own). Each is copied under a temporary name, then renamed: nothing is half
+    there after a crash. Returns whether it copied."""
+    import shutil
+
+    if (out / "run.zarr").exists() or not (donor / "run.zarr").is_dir():
+        return False
+    out.mkdir(parents=True, exist_ok=True)
+    for name in SEEDED:            # the store last: its presence says the seeding is complete
+        src, dst = donor / name, out / name
+        if not src.exists() or dst.exists():
+            continue
+        tmp = out / f".{name}.seeding"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        os.replace(tmp, dst)
+    return True
+
+
 def sweep_record(manifest: str, methods, sets, units: list[Unit]) -> str:
     """``sweep.json``: what was asked (manifest, methods, overrides, version) and the plan."""
     return json.dumps({

@@ -14,7 +14,7 @@ from consistentex.mesh import validate_mesh
 
 from .alternate import bake_sources
 from .context import RunContext, as_index
-from .runner import CPU_SUFFIX, RSS_SUFFIX, StageOutput, registry, run_stage
+from .runner import CPU_SUFFIX, RSS_SUFFIX, StageOutput, registry, result_groups, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
@@ -148,10 +148,12 @@ def compute_metrics(ctx: RunContext, t: int) -> StageOutput:
             seam = seam_error(gbr.face_id, labels, gbr.albedo)
         metrics["seam_error"] = seam.as_dict()
     recorded = dict(ctx.store.attrs("timings"))
-    timings = {k: v for k, v in recorded.items() if not k.endswith((RSS_SUFFIX, CPU_SUFFIX)) and k != "metrics"}
+    used = result_groups(ctx)  # not the stages of another config still in the store
+    timings = {k: v for k, v in recorded.items() if k in used}
     timings["evaluate"] = round(time.perf_counter() - t0, 4)  # this stage (the runner records it as 'metrics')
     metrics["timings_s"] = timings
-    metrics["peak_rss_mb"] = {k[: -len(RSS_SUFFIX)]: v for k, v in recorded.items() if k.endswith(RSS_SUFFIX)}
+    metrics["peak_rss_mb"] = {k[: -len(RSS_SUFFIX)]: v for k, v in recorded.items()
+                              if k.endswith(RSS_SUFFIX) and k[: -len(RSS_SUFFIX)] in used}
     # CPU seconds per stage (tasks.runner.CPU_SUFFIX): beside the wall seconds, what a busy
     # machine does not inflate; the pair flows' are their workers'
     cpu = {k[: -len(CPU_SUFFIX)]: v for k, v in recorded.items() if k.endswith(CPU_SUFFIX)}

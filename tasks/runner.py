@@ -139,6 +139,34 @@ def registry():
     return specs
 
 
+def result_groups(ctx: RunContext, start=None) -> set[str]:
+    """The store groups that the run's result depends on: the upstream closure of ``start`` (default
+    the metrics stage's upstream), the final labels' iteration read from the store. Groups of
+    another config left in the store (an earlier run into the same folder, a sweep's donor) are
+    not among them."""
+    sp = registry()
+    cfg = ctx.config
+    final = sp.FINAL_LABELS if cfg.method == "full" else sp.BASELINE_LABELS
+    where: dict[str, tuple] = {}
+    for spec in sp.STAGES:
+        if spec in (sp.FINAL_LABELS, sp.BASELINE_LABELS):
+            continue
+        for t in range(max(1, int(cfg.alternation.iterations))):
+            where.setdefault(spec.group(t), (spec, t))
+    last = int(ctx.store.attrs(sp.FINAL_LABELS_GROUP).get("iterations_run") or 1) - 1
+    where[sp.FINAL_LABELS_GROUP] = (final, max(0, last))
+    seen: set[str] = set()
+    todo = list(start if start is not None else sp.METRICS.upstream(0))
+    while todo:
+        g = todo.pop()
+        if g in seen or g not in where or not ctx.store.has(g):
+            continue
+        seen.add(g)
+        spec, t = where[g]
+        todo.extend(spec.upstream(t))
+    return seen
+
+
 def stage_key(ctx: RunContext, spec: StageSpec, t: int) -> tuple[str, str]:
     """``(config hash, inputs fingerprint)`` of ``spec`` at alternation ``t`` for this run."""
     s = ctx.store

@@ -422,3 +422,34 @@ def test_pairs_fanout_runs_the_full_cases_in_turn_on_the_cluster(tmp_path):
             assert ran["dask_address"] is None and ran["workers"] == 1, ran
     again = run_sweep(str(p), str(out), ["full", "average"], TINY, workers=1)
     assert again["ran"] == 0 and again["counts"] == res["counts"]
+
+
+def test_a_cases_methods_start_from_its_full_run_and_give_the_same_result(tmp_path):
+    """The other methods of a case start from the store of its ``full`` run (donor): they reuse
+    what their config shares with it (the views always; ``full-1-iter`` the whole first
+    iteration) and give bit for bit the rows of the same methods run from an empty store; their
+    metrics time only the stages of their own result."""
+    from consistentex.flows.sweep import run_sweep
+    from consistentex.tasks.store import RunStore
+
+    p = _manifest(tmp_path / "m", n=1)
+    methods = ["full-1-iter", "full", "average"]   # the donor need not come first
+    seeded = run_sweep(str(p), str(tmp_path / "seeded"), methods, TINY, workers=1)
+    alone = run_sweep(str(p), str(tmp_path / "alone"), ["full-1-iter"], TINY, workers=1)
+    alone_avg = run_sweep(str(p), str(tmp_path / "alone_avg"), ["average"], TINY, workers=1)
+    assert seeded["counts"] == {"done": 3, "failed": 0}
+    rows = {r["method"]: r for r in seeded["rows"]}
+    assert _det([rows["full-1-iter"]]) == _det(alone["rows"]) and _det([rows["average"]]) == _det(alone_avg["rows"])
+
+    case = tmp_path / "seeded" / "c0"
+    donor = RunStore.open_existing(case / "full" / "run.zarr", mode="r")
+    one = RunStore.open_existing(case / "full-1-iter" / "run.zarr", mode="r")
+    avg = RunStore.open_existing(case / "average" / "run.zarr", mode="r")
+    for g in ("views", "select", "iter/0/color", "iter/0/flow", "iter/0/warp", "iter/0/labels"):
+        assert one.attrs(g)["marker"] == donor.attrs(g)["marker"]
+        assert one.attrs(g).get("seconds") == donor.attrs(g).get("seconds"), g   # copied, not computed again
+    assert avg.attrs("views").get("seconds") == donor.attrs("views").get("seconds")
+    timed = json.loads((case / "full-1-iter" / "metrics.json").read_text())["timings_s"]
+    assert "iter/0/warp" in timed and not any(k.startswith(("iter/1/", "iter/2/")) for k in timed), timed
+    assert "iter/0/flow" not in json.loads((case / "average" / "metrics.json").read_text())["timings_s"]
+    assert not list(case.glob("*/.*.seeding"))
