@@ -46,6 +46,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from prefect import flow, task
@@ -218,10 +219,28 @@ def _slots(default: int) -> int:
         return max(1, int(default))
 
 
+#: The units of a sweep's subflows, by batch name: they stay in this process, the subflows'
+#: parameters name them (Prefect refuses flow parameters over 512 kB: a 60-case sweep of every
+#: method has 420 resolved configs).
+_BATCHES: dict[str, tuple[list[Unit], dict]] = {}
+
+
+@contextmanager
+def _batch(units: list[Unit], seeds: dict):
+    """The name of a batch of ``units`` for :func:`_run_cases` and :func:`_run_cases_in_turn`."""
+    import uuid
+
+    name = f"{len(units)} runs {uuid.uuid4().hex[:8]}"
+    _BATCHES[name] = (units, seeds)
+    try:
+        yield name
+    finally:
+        _BATCHES.pop(name, None)
+
+
 @flow(name="sweep-cases", validate_parameters=False)
-def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int, seeds: dict | None = None,
-               workers: int = 2) -> dict:
-    """Run every unit on this flow's task runner and collect the rows as they finish (failures
+def _run_cases(batch: str, progress: bool, done_before: int, total: int, workers: int = 2) -> dict:
+    """Run every unit of ``batch`` (:func:`_batch`) on this flow's task runner and collect the rows as they finish (failures
     included, one line each), in manifest order, case by case: a case's donor (``seeds``:
     ``{unit.name: donor unit}``, :func:`~consistentex.flows.sweep_plan.donors`) first, its
     other methods once it has ended, started from its store. At most twice as many units are
@@ -230,7 +249,7 @@ def _run_cases(units: list[Unit], progress: bool, done_before: int, total: int, 
     from prefect.futures import as_completed
     from tqdm import tqdm
 
-    seeds = seeds or {}
+    units, seeds = _BATCHES[batch]
     names = {u.name for u in units}
     waiting: dict[str, list[Unit]] = {}     # donor name -> its dependents not yet submitted
     ready: list[tuple[Unit, str | None]] = []  # (unit, seed folder) in submission order
@@ -280,9 +299,8 @@ def _failed_row(u: Unit, value) -> dict:
 
 
 @flow(name="sweep-cases-in-turn", validate_parameters=False)
-def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, total: int,
-                       seeds: dict | None = None) -> dict:
-    """Run the units one at a time in this process (``case_task`` called directly: its retries
+def _run_cases_in_turn(batch: str, progress: bool, done_before: int, total: int) -> dict:
+    """Run the units of ``batch`` (:func:`_batch`) one at a time in this process (``case_task`` called directly: its retries
     apply), each case's pair tasks on this flow's Dask cluster (``runtime.dask_address``); a
     unit with a donor in ``seeds`` (that has ended by then: plan order puts donors first)
     starts from its store."""
@@ -290,6 +308,7 @@ def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, tota
 
     from consistentex.tasks.blocks import flow_scheduler_address
 
+    units, seeds = _BATCHES[batch]
     address = flow_scheduler_address()
     if address is None:
         raise RuntimeError("_run_cases_in_turn needs a Dask task runner (texture_sweep gives it one)")
@@ -300,7 +319,7 @@ def _run_cases_in_turn(units: list[Unit], progress: bool, done_before: int, tota
             cfg = json.loads(json.dumps(u.config))
             cfg.setdefault("runtime", {}).update(dask_address=address)   # where, not what: the key stays
             try:
-                donor = (seeds or {}).get(u.name)
+                donor = seeds.get(u.name)
                 rows[u.name] = case_task(u.name, u.case, u.method, str(u.out), cfg, u.key,
                                          str(donor.out) if donor is not None else None)
             except Exception as exc:  # after its retries: recorded, the others go on
@@ -375,10 +394,12 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
             turn.sort(key=lambda u: (case_order[u.case.id], u.name not in donor_names))  # a case's donor first
             if turn:  # first: the cases side by side start from their stores
                 sub = _run_cases_in_turn.with_options(task_runner=_runner(workers, dask_address))
-                rows.update(sub(turn, progress, done_before, len(units), seeds))
+                with _batch(turn, seeds) as batch:
+                    rows.update(sub(batch, progress, done_before, len(units)))
             if side:
                 sub = _run_cases.with_options(task_runner=_runner(workers, dask_address))
-                rows.update(sub(side, progress, done_before + len(turn), len(units), seeds, workers))
+                with _batch(side, seeds) as batch:
+                    rows.update(sub(batch, progress, done_before + len(turn), len(units), workers))
         else:
             _progress_artifact(len(units), len(units))
         ordered = label_rows(units, [rows[u.name] for u in units])
