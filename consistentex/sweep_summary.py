@@ -479,3 +479,63 @@ def summary_html(rows: list[dict], title: str = "consistentex sweep", note: str 
 
 def write_summary_html(path: str | Path, rows: list[dict], title: str = "consistentex sweep", note: str = "") -> Path:
     return atomic_write(Path(path), summary_html(rows, title, note))
+
+
+# --- Markdown -----------------------------------------------------------------------------------
+
+def _md_ci(s: dict | None, fmt: str, signed: bool = False) -> str:
+    if not s or s.get("mean") is None:
+        return "n/a"
+    f = ("{:+" + fmt[2:]) if signed else fmt
+    if s.get("ci_low") is None:
+        return f.format(s["mean"])
+    return f"{f.format(s['mean'])} [{f.format(s['ci_low'])}, {f.format(s['ci_high'])}]"
+
+
+def paired_markdown(rows: list[dict], groups: str = "kind", reference: str = REFERENCE) -> str:
+    """:func:`paired_table` as Markdown (for a README or an issue): per group of cases (``groups``:
+    ``"*"`` every case only, ``"kind"`` every case then each kind, ``"all"`` each kind and
+    severity too) one table of methods: held-out PSNR mean [95 % interval], its paired difference to
+    ``reference`` (mean [interval], wins/losses, ``*`` where the interval excludes 0), SSIM, and
+    the mean seconds of a run."""
+    if groups not in ("*", "kind", "all"):
+        raise ValueError(f"groups must be '*', 'kind' or 'all', got {groups!r}")
+    if groups == "kind":  # one group per kind, its severities together
+        rows = [{**r, "severity": ""} for r in rows]
+    out = []
+    for g in paired_table(rows, reference):
+        if groups == "*" and g["kind"] != "*":
+            continue
+        name = "every case" if g["kind"] == "*" else f"{g['kind']} {g['severity']}".strip()
+        out += [f"**{name}** ({g['cases']} cases)", "",
+                f"| method | PSNR (dB) | − {reference}: PSNR (dB) | wins/losses | SSIM | s/run |",
+                "| --- | --- | --- | --- | --- | --- |"]
+        for e in g["methods"]:
+            secs = t_interval([r.get("seconds") for r in rows if r["method"] == e["method"] and r["status"] == "done"
+                               and (g["kind"] == "*" or (r.get("kind") or "", r.get("severity") or "")
+                                    == (g["kind"], g["severity"]))])
+            d = (e["diff"] or {}).get("psnr")
+            diff = "" if d is None else _md_ci(d, "{:.2f}", signed=True) + (" *" if d.get("significant") else "")
+            wl = "" if d is None else f"{d['wins']}/{d['losses']}"
+            fail = f" ({e['failed']} failed)" if e["failed"] else ""
+            out.append(f"| {e['method']}{fail} | {_md_ci(e['psnr'], '{:.2f}')} | {diff} | {wl} | "
+                       f"{_fmt(e['ssim']['mean'], '{:.4f}')} | {_fmt(secs['mean'], '{:.0f}')} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m consistentex.sweep_summary",
+                                 description="Print a sweep's paired table as Markdown, from its summary.csv.")
+    ap.add_argument("summary", help="a sweep's summary.csv")
+    ap.add_argument("--groups", choices=("*", "kind", "all"), default="kind",
+                    help="every case only (*), every case and each kind (kind, the default), or each severity too")
+    a = ap.parse_args(argv)
+    print(paired_markdown(read_summary_csv(a.summary), a.groups))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -113,6 +113,10 @@ class StageSpec:
     salt : ``fn(ctx) -> str`` added to the hash: what else the result depends on (input files).
     outputs : ``fn(ctx) -> list of paths`` the stage writes outside the store; it is redone when
         one of them is missing.
+    content : arrays of the group whose values, not the config that made them, are what the
+        stages after it depend on: its fingerprint names their hash (and its inputs) instead of
+        its config hash, so another config with the same result reruns nothing after it (Stage II
+        with every candidate kept, and ``--no-select``).
     """
 
     name: str
@@ -122,6 +126,7 @@ class StageSpec:
     salt: Callable[[RunContext], str] | None = None
     outputs: Callable[[RunContext], list] | None = None
     fanout: FanOut | None = None
+    content: tuple = ()
 
     def __post_init__(self):
         if (self.compute is None) == (self.fanout is None):
@@ -137,6 +142,18 @@ def registry():
     from . import specs
 
     return specs
+
+
+def content_hash(arrays: dict) -> str:
+    """A hash of the values of ``arrays`` (dtype, shape and bytes of each, by name)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}:{a.dtype.str}:{a.shape}:".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def result_groups(ctx: RunContext, start=None) -> set[str]:
@@ -206,7 +223,8 @@ def run_stage(store_path: str, spec: StageSpec, t: int = 0) -> str:
     out = spec.compute(ctx, int(t))
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     attrs = {**out.attrs, "seconds": round(seconds, 4)}
-    s.write_stage(group, out.arrays, h, inputs, _jsonable(attrs), per_view=out.per_view)
+    content = content_hash({k: out.arrays[k] for k in spec.content}) if spec.content else None
+    s.write_stage(group, out.arrays, h, inputs, _jsonable(attrs), per_view=out.per_view, content=content)
     g = s.root.require_group("timings")
     g.attrs.update({group: round(seconds, 4), f"{group}{CPU_SUFFIX}": round(cpu, 4),
                     f"{group}{RSS_SUFFIX}": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)})

@@ -62,8 +62,9 @@ RENDER = StageSpec(RENDER_GROUP, ("rig",), lambda t: [CAMERAS_GROUP], compute_re
 #: Stage I: the candidate views (imported, synthetic or by diffusion).
 VIEWS = StageSpec(VIEWS_GROUP, ("perturb", "seed", "generate"), lambda t: [CAMERAS_GROUP, RENDER_GROUP], compute_views,
                   salt=input_sources, outputs=lambda ctx: [transforms_path(ctx)])
-#: Stage II: view selection.
-SELECT = StageSpec(SELECT_GROUP, ("selection", "select"), lambda t: [RENDER_GROUP, VIEWS_GROUP], compute_select)
+#: Stage II: view selection. What follows depends on the views it kept, not on how it chose them.
+SELECT = StageSpec(SELECT_GROUP, ("selection", "select"), lambda t: [RENDER_GROUP, VIEWS_GROUP], compute_select,
+                   content=("indices",))
 #: A baseline's labels (instead of the loop).
 BASELINE_LABELS = StageSpec(FINAL_LABELS_GROUP, baseline_labels_sections,
                             lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP], compute_baseline_labels)

@@ -132,7 +132,7 @@ def compute_select(ctx: RunContext, t: int) -> StageOutput:
 
     n = len(ctx.cameras())
     if not ctx.config.select:
-        return StageOutput({"indices": np.arange(n)}, {"enabled": False})
+        return StageOutput({"indices": np.arange(n, dtype=np.int64)}, {"enabled": False})
     st = select_candidates(ctx.mesh, load_gbuffers(ctx), ctx.cameras(), ctx.store.read("views", "images"),
                            ctx.config.selection)
     res = st.selection

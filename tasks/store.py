@@ -316,11 +316,12 @@ class RunStore:
         arr[...] = a
 
     def write_stage(self, stage: str, arrays: dict[str, np.ndarray], stage_hash: str, inputs: str = "",
-                    attrs: dict | None = None, per_view: tuple[str, ...] | bool = ()) -> None:
+                    attrs: dict | None = None, per_view: tuple[str, ...] | bool = (), content: str | None = None) -> None:
         """Write a whole stage at once: clear, write every array, then the marker (last).
 
         ``per_view`` names the arrays stored one view per chunk (``True``: all of them); the
-        rest are stored as one chunk each.
+        rest are stored as one chunk each. ``content``: the hash of the arrays that the stages after
+        it depend on (:meth:`fingerprint`).
         """
         self.begin_stage(stage)
         expected = {}
@@ -330,15 +331,18 @@ class RunStore:
             expected[k] = (a.shape if a.ndim else (1,), a.dtype)
         if attrs:
             self.root[stage].attrs.update(attrs)
-        self.mark_complete(stage, stage_hash, inputs, expected)
+        self.mark_complete(stage, stage_hash, inputs, expected, content)
 
-    def mark_complete(self, stage: str, stage_hash: str, inputs: str = "", arrays: dict[str, tuple] | None = None) -> None:
+    def mark_complete(self, stage: str, stage_hash: str, inputs: str = "", arrays: dict[str, tuple] | None = None,
+                      content: str | None = None) -> None:
         """Write the completion marker of ``stage``, after :meth:`verify` (``arrays`` as there:
-        None = every array of the group). Raises :class:`StoreError` instead of marking a stage
-        whose data is missing."""
+        None = every array of the group; ``content`` as :meth:`write_stage`). Raises
+        :class:`StoreError` instead of marking a stage whose data is missing."""
         manifest = self.verify(stage, arrays)
-        self.root.require_group(stage).attrs["marker"] = {"complete": True, "config_hash": stage_hash, "inputs": inputs,
-                                                          "arrays": manifest}
+        marker = {"complete": True, "config_hash": stage_hash, "inputs": inputs, "arrays": manifest}
+        if content is not None:
+            marker["content"] = content
+        self.root.require_group(stage).attrs["marker"] = marker
 
     def read(self, stage: str, name: str, index: Any = ...) -> np.ndarray:
         """The array ``stage/name``, or ``[index]`` of it: a 1-D list or array of positions (or a
@@ -360,8 +364,12 @@ class RunStore:
         return dict(self.root[stage].attrs) if stage in self.root else {}
 
     def fingerprint(self, stage: str) -> str:
-        """The completion marker hash of ``stage`` (the input fingerprint of what follows it)."""
+        """The completion marker hash of ``stage`` (the input fingerprint of what follows it): its
+        config hash and inputs, or, for a stage whose marker holds the hash of its content
+        (``StageSpec.content``), that hash and its inputs."""
         m = self.attrs(stage).get("marker") or {}
+        if m.get("content") is not None:
+            return f"{stage}:={m['content']}:{m.get('inputs')}"
         return f"{stage}:{m.get('config_hash')}:{m.get('inputs')}"
 
 

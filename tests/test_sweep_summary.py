@@ -17,6 +17,7 @@ from consistentex.sweep_summary import (
     ROW_FIELDS,
     case_row,
     paired_difference,
+    paired_markdown,
     paired_table,
     read_summary_csv,
     summary_html,
@@ -123,6 +124,22 @@ def test_html_marks_the_differences_whose_interval_excludes_zero():
     avg = next(r for r in html.split("<tr>") if r.startswith("<td class=l>Average (baseline)"))
     assert "sig" not in avg and "3/3/0" in avg  # +-0.5 dB: not distinguishable from 0
     assert "all three at once, severities 0.9/0.25/3" in html and "content, severity 0.3: 2 cases" in html
+
+
+def test_markdown_table_per_kind_marks_the_real_differences():
+    rows = _kinds_rows()
+    md = paired_markdown(rows)                      # every case, then each kind (severities together)
+    blocks = md.split("**")[1::2]
+    assert blocks == ["every case", "content", "all"]
+    line = next(ln for ln in md.splitlines() if ln.startswith("| full-no-align"))
+    d = paired_table(rows)[0]["methods"][2]["diff"]["psnr"]
+    assert f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] *" in line and f"| 0/{d['losses']} |" in line
+    avg = next(ln for ln in md.splitlines() if ln.startswith("| average"))
+    assert "*" not in avg
+    assert paired_markdown(rows, "*").count("**") == 2
+    assert paired_markdown(rows, "all").count("**content ") == 2     # severities 0.3 and 0.9
+    with pytest.raises(ValueError, match="groups"):
+        paired_markdown(rows, "severity")
 
 
 def test_without_full_no_differences():

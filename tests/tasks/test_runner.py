@@ -151,3 +151,38 @@ def test_cpu_seconds_of_a_stage_and_of_a_fan_out_are_recorded(store):
     assert tm["iter/0/toy_cpu_s"] == pytest.approx(a["prepare_cpu_seconds"] + per_item.sum(), abs=1e-3)
     assert tm["iter/0/toy_cpu_s"] == pytest.approx(a["cpu_seconds"])
     assert per_item.sum() == pytest.approx(tm["iter/0/toy_cpu_s"], rel=0.5)  # the items' work is most of it
+
+
+def test_a_stage_fingerprinted_by_its_content_reruns_nothing_after_it_for_the_same_result(store):
+    """A spec with ``content``: another config that gives the same arrays leaves the stages after
+    it complete (their inputs fingerprint is the content's hash); a different result does not."""
+    calls = []
+
+    def choose(ctx, t):
+        calls.append("choose")
+        keep = ctx.config.selection.redundancy  # a config field that changes the result or not
+        return StageOutput({"indices": np.arange(3, dtype=np.int64)[: 2 if keep == 1 else 3]},
+                           {"how": int(keep)})
+
+    def after(ctx, t):
+        calls.append("after")
+        return StageOutput({"n": np.asarray([len(ctx.store.read("pick", "indices"))])})
+
+    pick = StageSpec(name="pick", sections=("selection",), upstream=lambda t: [], compute=choose,
+                     content=("indices",))
+    nxt = StageSpec(name="next", sections=(), upstream=lambda t: ["pick"], compute=after)
+
+    def run(redundancy):
+        ctx = RunContext.load(store)
+        cfg = ctx.config.model_dump(mode="json")
+        cfg["selection"]["redundancy"] = redundancy
+        ctx.store.root.attrs["config"] = cfg
+        run_stage(store, pick)
+        run_stage(store, nxt)
+
+    run(3)
+    run(2)     # Stage "pick" reruns (its config changed) but gives the same indices: "next" is kept
+    assert calls == ["choose", "after", "choose"]
+    run(1)     # another result: "next" reruns
+    assert calls == ["choose", "after", "choose", "choose", "after"]
+    assert RunContext.load(store).store.fingerprint("pick").startswith("pick:=")
