@@ -71,6 +71,12 @@ class AlternationConfig(BaseModel):
     tol: float = Field(0.005, ge=0.0, le=1.0, description="Stop early when the labels change on fewer than this fraction of the labelled faces between two alternations.")
     align: bool = Field(True, description="Run Stage III (colour adjustment, pairwise flows, joint warp) before each stitching; false = labels on the raw selected views (the 'no alignment' ablation).")
     reflow: bool = Field(False, description="Recompute the pairwise SIFT flows in every alternation over the focused overlaps (the paper's loop). false: iterations t >= 1 reuse iteration 0's flows, restricted to the focused overlaps.")
+    residual: bool = Field(False, description="Iterations t >= 1 refine iteration t-1's warp: the pairwise SIFT flows are computed again on the focused overlaps between the views as t-1 warped them (the residual misalignment at the cuts), and t's displacement is t-1's composed with the correction the joint warp solves from them. false: every iteration warps the adjusted views afresh.")
+
+    @property
+    def flows_each_iteration(self) -> bool:
+        """Whether iterations t >= 1 compute pair flows of their own (``reflow`` or ``residual``)."""
+        return self.reflow or self.residual
 
 
 class RunConfig(BaseModel):

@@ -111,7 +111,7 @@ def pairs_to_compute(ctx: RunContext) -> bool:
 
     sp = registry()
     before = ([sp.IMPORTED] if ctx.views_path else []) + [sp.CAMERAS, sp.RENDER, sp.VIEWS, sp.SELECT, sp.COLOR]
-    return ctx.config.alternation.reflow or not (all(is_done(ctx, spec, 0) for spec in before)
+    return ctx.config.alternation.flows_each_iteration or not (all(is_done(ctx, spec, 0) for spec in before)
                                                  and flow_stage_complete(ctx, 0))
 
 
@@ -150,7 +150,7 @@ def alternate(store_path: str, progress: bool = False) -> str:
     bar = tqdm(range(T), desc="alternation", unit="iter", disable=not progress, leave=False)
     for t in bar:
         if alt.align:
-            if t == 0 or alt.reflow:
+            if t == 0 or alt.flows_each_iteration:
                 bar.set_postfix_str(f"flows {t}")
                 pairs_on_runner(store_path, t, progress)
             bar.set_postfix_str(f"warp {t}")

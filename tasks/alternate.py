@@ -26,7 +26,7 @@ from prefect import task
 
 from .blocks import view_blocks
 from .context import RunContext, as_index
-from .sift_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, source_images
+from .sift_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, residual_source, source_images
 from .runner import StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
@@ -134,7 +134,7 @@ def _warp_terms(ctx: RunContext, t: int, sel, gb, cams, flows, focus):
     when needed."""
     from consistentex.align.warp import restrict_terms, warp_terms
 
-    if ctx.config.alternation.reflow:
+    if ctx.config.alternation.flows_each_iteration:
         return None
     key = _terms_key(ctx, sel)
     if _TERMS.get("key") != key:
@@ -156,7 +156,10 @@ def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.warp import align_views
 
     sel, gb, cams = _selected(ctx)
-    reuse = not ctx.config.alternation.reflow and t > 0 and _TERMS.get("key") == _terms_key(ctx, sel)
+    refine = residual_source(ctx, t)
+    if refine is not None:
+        return _refine_warp(ctx, t, sel, gb, cams, refine)
+    reuse = not ctx.config.alternation.flows_each_iteration and t > 0 and _TERMS.get("key") == _terms_key(ctx, sel)
     if reuse:  # the flows are in the kept terms already; only the focus is read
         flows, focus = {}, stored_flows(ctx, t, sel, focus_only=True)[1]
     else:
@@ -183,6 +186,43 @@ def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     attrs["warm_start"] = prior is not None
     return StageOutput({"images": res.images, "masks": res.masks, "displacement": res.displacement,
                         "controls": res.controls}, attrs, per_view=("images", "masks", "displacement"))
+
+
+def _refine_warp(ctx: RunContext, t: int, sel, gb, cams, previous: str) -> StageOutput:
+    """Iteration ``t`` of ``alternation.residual``: the joint warp solved on the views as
+    iteration t-1 warped them (``previous``), from the flows between them on the focus (what
+    misalignment is left at the cuts), gives a correction ``c``; the displacement of t is
+    t-1's composed with it, ``D_t(p) = c(p) + D_{t-1}(p + c(p))``, and the adjusted views are
+    resampled once through it. ``residual_before`` / ``after`` are the correction's: the
+    misalignment on the focus before and after this iteration."""
+    from consistentex.align.warp import align_views, compose_displacement, warp_by_displacement
+
+    s = ctx.store
+    flows, focus = stored_flows(ctx, t, sel)
+    prev_images = np.asarray(s.read(previous, "images"))
+    prev_masks = np.asarray(s.read(previous, "masks"), dtype=bool)
+    prev_disp = np.asarray(s.read(previous, "displacement"), dtype=np.float32)
+    if not flows:
+        res = None
+        disp = prev_disp
+    else:
+        with view_blocks(ctx.config.runtime) as map_fn:
+            res = align_views(ctx.mesh, gb, cams, prev_images, masks=prev_masks, flows=flows, focus=focus or None,
+                              config=ctx.config.warp, map_fn=map_fn)
+        disp = compose_displacement(res.displacement, prev_disp)
+    images, masks = warp_by_displacement(source_images(ctx, sel), _masks(ctx, sel), disp)
+    attrs = {"refines": previous, "terms_kept_from_t0": False, "warm_start": False,
+             "residual_before": res.residual_before if res else 0.0,
+             "residual_after": res.residual_after if res else 0.0}
+    if res is not None:
+        for k in ("objective", "iterations", "seconds"):
+            attrs[k] = getattr(res, k)
+        controls = res.controls
+    else:
+        attrs["skipped"] = "no overlapping pair of selected views"
+        controls = np.asarray(s.read(previous, "controls"))
+    return StageOutput({"images": images, "masks": masks, "displacement": disp, "controls": controls}, attrs,
+                       per_view=("images", "masks", "displacement"))
 
 
 # --- Stage IV ---------------------------------------------------------------------------------

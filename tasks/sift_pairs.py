@@ -44,8 +44,23 @@ def focus_stage(t: int) -> str:
 
 def flow_source(ctx: RunContext, t: int) -> str:
     """The flow group alternation ``t`` aligns with: its own ``iter/<t>/flow`` with
-    ``alternation.reflow``, else ``iter/0/flow`` (the focus then restricts it in the warp)."""
-    return flow_stage(t if ctx.config.alternation.reflow else 0)
+    ``alternation.reflow`` or ``alternation.residual``, else ``iter/0/flow`` (the focus then
+    restricts it in the warp)."""
+    return flow_stage(t if ctx.config.alternation.flows_each_iteration else 0)
+
+
+def residual_salt(ctx: RunContext) -> str:
+    """Stage III b and c's hash salt: with ``alternation.residual`` the flows of t >= 1 are of the
+    warped views and the warp refines the last one (the flag is in no section these stages hash)."""
+    return ":residual" if ctx.config.alternation.residual else ""
+
+
+def residual_source(ctx: RunContext, t: int) -> str | None:
+    """The warp group whose images alternation ``t`` computes its flows on and refines
+    (``alternation.residual``, t >= 1), else None (the colour-adjusted views)."""
+    if t > 0 and ctx.config.alternation.residual and ctx.config.alternation.align:
+        return f"iter/{int(t) - 1}/warp"
+    return None
 
 
 #: Stage III a's group (method 'full'): the colour-adjusted selected views the flows align.
@@ -119,7 +134,13 @@ def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
     views = sorted({int(v) for p in pairs for v in p})
     at = {v: k for k, v in enumerate(views)}
     cams = ctx.cameras()
-    gb_all, cams_all, images_all = load_gbuffers(ctx, views), [cams[v] for v in views], source_images(ctx, views)
+    gb_all, cams_all = load_gbuffers(ctx, views), [cams[v] for v in views]
+    warped = residual_source(ctx, t)
+    if warped is None:
+        images_all = source_images(ctx, views)
+    else:  # the views as iteration t-1 warped them (rows in selection order)
+        pos = {int(v): k for k, v in enumerate(as_index(s.read("select", "indices")))}
+        images_all = s.read(warped, "images", np.array([pos[v] for v in views], dtype=np.int64))
     acfg = ctx.config.align
     sf_config = acfg.flow_config(adjusted=colour_adjusted(ctx))
     focus = _focus_masks(ctx, t)

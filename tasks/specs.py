@@ -24,7 +24,7 @@ from .alternate import (
     warp_stage,
 )
 from .finish import OUTPUT_FILES, compute_bake, compute_metrics, compute_report
-from .sift_pairs import compute_flows, flow_stage, focus_stage, plan_flows
+from .sift_pairs import compute_flows, flow_stage, focus_stage, plan_flows, residual_salt
 from .runner import FanOut, StageSpec
 from .stages import (
     baseline_labels_sections,
@@ -74,14 +74,16 @@ BASELINE_LABELS = StageSpec(FINAL_LABELS_GROUP, baseline_labels_sections,
 #: Stage III a, once (t = 0): colour adjustment.
 COLOR = StageSpec(COLOR_GROUP, ("color",), lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP], compute_color)
 #: Stage III b: pairwise SIFT flows, one item per overlapping pair (a fan-out stage).
+#: With alternation.residual, iteration t >= 1's are of iteration t-1's warped views (upstream).
 FLOWS = StageSpec(FLOWS_GROUP, ("align",),
-                  lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP, COLOR_GROUP, focus_stage(t)],
-                  fanout=FanOut(key="pairs", plan=plan_flows, compute=compute_flows))
+                  lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP, COLOR_GROUP, focus_stage(t)]
+                  + ([warp_stage(t - 1)] if t > 0 else []),
+                  fanout=FanOut(key="pairs", plan=plan_flows, compute=compute_flows), salt=residual_salt)
 #: Stage III c: the joint warp. Both iter/0/flow and iter/<t>/flow are upstream (which one it
 #: reads follows alternation.reflow; one that appears or goes changes the fingerprint), and
 #: iter/<t-1>/warp, whose controls start iteration t's warp (warp.warm_start).
 WARP = StageSpec(WARP_GROUP, ("warp",), lambda t: [COLOR_GROUP, flow_stage(0), flow_stage(t), focus_stage(t)]
-                 + ([warp_stage(t - 1)] if t > 0 else []), compute_warp)
+                 + ([warp_stage(t - 1)] if t > 0 else []), compute_warp, salt=residual_salt)
 #: Stage IV: per-face labels by TRW-S.
 LABELS = StageSpec(LABELS_GROUP, ("stitch",), labels_upstream, compute_labels)
 #: The cuts of iteration t's labels, dilated: iteration t + 1's focused overlaps.

@@ -338,13 +338,22 @@ def apply_deformation(images: np.ndarray, masks: np.ndarray | None, controls: np
     if controls.shape != (n, 2, L, L) or not np.isfinite(controls).all():
         raise InputError(f"controls must be finite ({n}, 2, {L}, {L}) (config.L = {L}), got {controls.shape}")
     lat = Lattice(L, H, W)
+    disp = np.empty((n, H, W, 2), np.float32)
+    for v in range(n):
+        disp[v] = dense_displacement(lat, controls[v]).astype(np.float32)
+    out, out_m = warp_by_displacement(images, masks, disp)
+    return out, out_m, disp
+
+
+def warp_by_displacement(images: np.ndarray, masks: np.ndarray, displacement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``out_i(p) = I_i(p + d_i(p))`` (bilinear) for dense displacements ``(n, H, W, 2)``: the
+    images and masks of :func:`apply_deformation` (same background handling)."""
+    n, H, W = images.shape[:3]
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     out = np.empty_like(images)
     out_m = np.empty_like(masks)
-    disp = np.empty((n, H, W, 2), np.float32)
     for v in range(n):
-        d = dense_displacement(lat, controls[v]).astype(np.float32)
-        disp[v] = d
+        d = displacement[v]
         mx, my = xx + d[..., 0], yy + d[..., 1]
         mm = remap(masks[v].astype(np.float32), mx, my, cv2.BORDER_REPLICATE) > 0.5
         src = images[v]
@@ -357,7 +366,24 @@ def apply_deformation(images: np.ndarray, masks: np.ndarray | None, controls: np
         b = remap(src, mx, my, cv2.BORDER_REPLICATE)
         out[v] = np.where(mm[..., None], a, b)
         out_m[v] = mm
-    return out, out_m, disp
+    return out, out_m
+
+
+def compose_displacement(correction: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """The displacement of resampling through ``previous`` and then through ``correction`` (both
+    ``(n, H, W, 2)``, ``d(p) = D(p) - p``): ``c(p) + previous(p + c(p))``, ``previous`` sampled
+    bilinearly (border replicated). Warping an image by ``previous`` and the result by
+    ``correction`` equals warping it once by this, up to the one interpolation saved."""
+    correction = np.asarray(correction, dtype=np.float32)
+    previous = np.asarray(previous, dtype=np.float32)
+    n, H, W = correction.shape[:3]
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    out = np.empty_like(correction)
+    for v in range(n):
+        c = correction[v]
+        mx, my = xx + c[..., 0], yy + c[..., 1]
+        out[v] = c + remap(np.ascontiguousarray(previous[v]), mx, my, cv2.BORDER_REPLICATE)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

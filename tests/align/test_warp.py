@@ -445,3 +445,38 @@ def test_restricted_terms_are_the_terms_of_the_focus(triple):
     ref = align_views(mesh, g, cs, images, flows=flows, focus=focus, config=cfg)
     got = align_views(mesh, g, cs, images, focus=focus, config=cfg, terms=restricted)
     assert np.array_equal(ref.controls, got.controls) and np.array_equal(ref.images, got.images)
+
+
+def test_composed_displacement_warps_as_the_two_warps_in_turn():
+    """compose_displacement(c, d): one resampling through it equals resampling through d, then
+    the result through c (a smooth image, where bilinear interpolation is nearly exact), and it
+    equals c + d(p + c) at scattered points against scipy's map_coordinates."""
+    from scipy.ndimage import map_coordinates
+
+    from consistentex.align.warp import compose_displacement, warp_by_displacement
+
+    H, W = 48, 64
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    img = np.stack([128 + 100 * np.sin(xx / 9.0) * np.cos(yy / 11.0), 128 + 90 * np.cos((xx + yy) / 13.0),
+                    128 + 80 * np.sin(yy / 7.0)], -1).round().astype(np.uint8)[None]
+    d = np.stack([1.5 * np.sin(yy / 10.0), -1.2 * np.cos(xx / 12.0)], -1).astype(np.float32)[None]
+    c = np.stack([0.8 * np.cos(xx / 8.0), 0.6 * np.sin(yy / 9.0)], -1).astype(np.float32)[None]
+    masks = np.ones((1, H, W), bool)
+    once, _ = warp_by_displacement(img, masks, compose_displacement(c, d))
+    first, _ = warp_by_displacement(img, masks, d)
+    twice, _ = warp_by_displacement(first, masks, c)
+    inner = (slice(4, -4), slice(4, -4))
+    diff = np.abs(once[0][inner].astype(int) - twice[0][inner].astype(int))
+    assert diff.mean() < 1.0 and diff.max() <= 6
+    comp = compose_displacement(c, d)[0]
+    ref = np.stack([map_coordinates(d[0][..., k].astype(np.float64), [yy + c[0][..., 1], xx + c[0][..., 0]], order=1,
+                                    mode="nearest") for k in range(2)], -1) + c[0]
+    np.testing.assert_allclose(comp[inner], ref[inner], atol=6e-3)  # cv2.remap weighs in 1/32 px steps
+    # apply_deformation is warp_by_displacement through the FFD's dense field
+    from consistentex.align.ffd import Lattice, dense_displacement, identity_controls
+
+    ctrl = identity_controls(Lattice(8, H, W))[None] + 0.7
+    cfg = WarpConfig(L=8)
+    a_img, a_mask, a_disp = apply_deformation(img, masks, ctrl, cfg)
+    b_img, b_mask = warp_by_displacement(img, masks, a_disp)
+    np.testing.assert_array_equal(a_img, b_img) and np.testing.assert_array_equal(a_mask, b_mask)

@@ -116,6 +116,30 @@ def test_reflow_recomputes_the_flows_of_later_iterations_on_the_focus(full_run, 
     assert f1.sum() < np.asarray(g["iter/0/flow/mask_i"][:]).sum()
 
 
+def test_residual_alternation_refines_the_last_warp_from_flows_between_the_warped_views(full_run, tmp_path):
+    """alternation.residual: iteration 1's flows are computed on the focus between iteration 0's
+    warped views, its warp solves a correction from them (which lowers that misalignment) and its
+    displacement is iteration 0's composed with it; the adjusted views resampled once through it
+    are its images, and the bake samples through it."""
+    from consistentex.align.warp import warp_by_displacement
+
+    out = tmp_path / "spot"
+    m = _run(out, ["alternation.residual=true"])
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    w1 = g["iter/1/warp"].attrs
+    assert w1["refines"] == "iter/0/warp" and w1["residual_after"] <= w1["residual_before"]
+    f1 = np.asarray(g["iter/1/flow/mask_i"][:])
+    assert f1.any() and not (f1 & ~np.asarray(g["iter/1/focus/focus_i"][:])).any()
+    sel = np.asarray(g["select/indices"][:])
+    masks = np.asarray(g["views/masks"][:])[sel]
+    imgs, _ = warp_by_displacement(np.asarray(g["iter/0/color/images"][:]), masks,
+                                   np.asarray(g["iter/1/warp/displacement"][:]))
+    np.testing.assert_array_equal(imgs, np.asarray(g["iter/1/warp/images"][:]))
+    assert not np.array_equal(g["iter/1/warp/displacement"][:], g["iter/0/warp/displacement"][:])
+    assert g["labels"].attrs["images_from"] == "iter/1/warp" and np.isfinite(m["psnr"])
+    assert abs(m["psnr"] - full_run[1]["psnr"]) < 3.0
+
+
 def test_full_beats_its_baselines_against_the_true_texture(full_run, noalign_run, average_run, spot):
     """Against the ground truth (the synthetic views are perturbed renders of spot's own
     texture): the held-out PSNR the run reports is recomputed by hand from its stored held-out
