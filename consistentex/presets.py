@@ -37,9 +37,11 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "full-no-select": ("full", (SWITCHES["--no-select"],)),
     "full-no-align": ("full", (SWITCHES["--no-align"],)),
     "full-1-iter": ("full", ("alternation.iterations=1",)),
+    # not in the paper's table: the alternation refining the last warp (alternation.residual)
+    "full-residual": ("full", ("alternation.residual=true",)),
 }
-#: ``--method all``: every variant, in the table's order.
-PAPER_TABLE: tuple[str, ...] = tuple(VARIANTS)
+#: ``--method all``: the paper's table (every variant but those after it), in its order.
+PAPER_TABLE: tuple[str, ...] = ("average", "best-view", "mvs", "full", "full-no-select", "full-no-align", "full-1-iter")
 
 #: What ``consistentex demo`` changes from the defaults so that the paper's method runs in about
 #: two minutes on 2 cores (the figures behind each: benchmarks/README.md): 256 x 256 views, each

@@ -110,7 +110,7 @@ class StageSpec:
     compute : ``fn(ctx, t) -> StageOutput`` (None for a fan-out stage).
     fanout : the stage's :class:`FanOut` axis, whose items complete one by one (None: the stage
         is computed and written at once).
-    salt : ``fn(ctx) -> str`` added to the hash: what else the result depends on (input files).
+    salt : ``fn(ctx, t) -> str`` added to the hash: what else the result depends on (input files).
     outputs : ``fn(ctx) -> list of paths`` the stage writes outside the store; it is redone when
         one of them is missing.
     content : arrays of the group whose values, not the config that made them, are what the
@@ -123,7 +123,7 @@ class StageSpec:
     sections: tuple | Callable
     upstream: Callable[[int], list]
     compute: Callable[[RunContext, int], StageOutput] | None = None
-    salt: Callable[[RunContext], str] | None = None
+    salt: Callable[[RunContext, int], str] | None = None
     outputs: Callable[[RunContext], list] | None = None
     fanout: FanOut | None = None
     content: tuple = ()
@@ -189,7 +189,7 @@ def stage_key(ctx: RunContext, spec: StageSpec, t: int) -> tuple[str, str]:
     s = ctx.store
     ups = [s.fingerprint(g) if s.has(g) else f"{g}:absent" for g in spec.upstream(int(t))]
     sections = spec.sections(ctx.config) if callable(spec.sections) else spec.sections
-    h = ctx.config.stage_hash(*sections) + (spec.salt(ctx) if spec.salt is not None else "")
+    h = ctx.config.stage_hash(*sections) + (spec.salt(ctx, int(t)) if spec.salt is not None else "")
     return h, config_hash(ups)
 
 

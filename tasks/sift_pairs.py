@@ -49,10 +49,11 @@ def flow_source(ctx: RunContext, t: int) -> str:
     return flow_stage(t if ctx.config.alternation.flows_each_iteration else 0)
 
 
-def residual_salt(ctx: RunContext) -> str:
-    """Stage III b and c's hash salt: with ``alternation.residual`` the flows of t >= 1 are of the
-    warped views and the warp refines the last one (the flag is in no section these stages hash)."""
-    return ":residual" if ctx.config.alternation.residual else ""
+def residual_salt(ctx: RunContext, t: int = 0) -> str:
+    """Stage III b and c's hash salt at t >= 1: with ``alternation.residual`` the flows are of the
+    warped views and the warp refines the last one (the flag is in no section these stages hash;
+    iteration 0 is the same either way, so a run with it reuses one without)."""
+    return ":residual" if t > 0 and ctx.config.alternation.residual else ""
 
 
 def residual_source(ctx: RunContext, t: int) -> str | None:

@@ -40,12 +40,12 @@ def load_gbuffers(ctx: RunContext, views: np.ndarray | None = None) -> GBuffers:
 
 # --- the stages before the loop, as stage specs (run by tasks.runner.run_stage) -------------
 
-def input_sources(ctx: RunContext) -> str:
+def input_sources(ctx: RunContext, t: int = 0) -> str:
     """What a stage reading the run's input files depends on besides its config: their paths."""
     return f"|{ctx.texture}|{ctx.views_path}"
 
 
-def cameras_salt(ctx: RunContext) -> str:
+def cameras_salt(ctx: RunContext, t: int = 0) -> str:
     gen = ctx.config.generate
     many = gen.prompt and not ctx.views_path and gen.candidates_per_pose > 1
     return input_sources(ctx) + (f"|x{gen.candidates_per_pose}" if many else "")

@@ -120,12 +120,19 @@ def test_residual_alternation_refines_the_last_warp_from_flows_between_the_warpe
     """alternation.residual: iteration 1's flows are computed on the focus between iteration 0's
     warped views, its warp solves a correction from them (which lowers that misalignment) and its
     displacement is iteration 0's composed with it; the adjusted views resampled once through it
-    are its images, and the bake samples through it."""
+    are its images, and the bake samples through it. Iteration 0 is the same as without it: a
+    run into the folder of one without reuses it."""
+    import shutil
+
     from consistentex.align.warp import warp_by_displacement
 
     out = tmp_path / "spot"
+    shutil.copytree(full_run[0], out)
+    g0 = zarr.open_group(str(out / "run.zarr"), mode="r")
+    before = {k: dict(g0[k].attrs["marker"]) for k in ("iter/0/flow", "iter/0/warp", "iter/0/labels")}
     m = _run(out, ["alternation.residual=true"])
     g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    assert {k: dict(g[k].attrs["marker"]) for k in before} == before
     w1 = g["iter/1/warp"].attrs
     assert w1["refines"] == "iter/0/warp" and w1["residual_after"] <= w1["residual_before"]
     f1 = np.asarray(g["iter/1/flow/mask_i"][:])
