@@ -7,7 +7,8 @@ Iteration ``t`` works on the k selected views (``select/indices``, candidate ind
   overlaps (colour is not what the cuts focus; later iterations reuse it);
 * ``iter/<t>/flow``  Stage III b: pairwise SIFT flows of the adjusted views
   (:mod:`consistentex.tasks.sift_pairs`, one task per batch of `runtime.pairs_per_task` pairs): at t = 0 over the whole overlaps;
-  for t >= 1 only with ``alternation.reflow``, restricted to ``iter/<t>/focus``. By default the
+  for t >= 1 only with ``alternation.reflow``, restricted to ``iter/<t>/focus`` (with
+  ``alternation.residual``: between the views as ``iter/<t-1>/warp`` warped them). By default the
   warp of t >= 1 reuses ``iter/0/flow`` (the images it aligns do not change between iterations)
   and restricts it to the focus itself;
 * ``iter/<t>/warp``  Stage III c: the joint FFD warp of the adjusted views from those flows;
@@ -15,7 +16,8 @@ Iteration ``t`` works on the k selected views (``select/indices``, candidate ind
 * ``iter/<t+1>/focus`` the cuts of those labels, dilated: the next iteration's O_ij.
 
 Every iteration aligns the adjusted views afresh (deformations never compound); only the focus,
-and the labels as TRW-S's start, carry over. With ``alternation.align`` off (the 'no alignment'
+and the labels as TRW-S's start, carry over. With ``alternation.residual`` iteration t >= 1
+refines t-1's warp instead (:func:`_refine_warp`). With ``alternation.align`` off (the 'no alignment'
 ablation) only ``iter/0/labels`` runs, on the raw selected views.
 """
 

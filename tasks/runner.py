@@ -34,6 +34,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from consistentex.errors import StoreError
+from consistentex.hashing import array_hash
 
 from .context import RunContext, thread_limits
 from .store import config_hash
@@ -144,18 +145,6 @@ def registry():
     return specs
 
 
-def content_hash(arrays: dict) -> str:
-    """A hash of the values of ``arrays`` (dtype, shape and bytes of each, by name)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for k in sorted(arrays):
-        a = np.ascontiguousarray(arrays[k])
-        h.update(f"{k}:{a.dtype.str}:{a.shape}:".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()[:16]
-
-
 def result_groups(ctx: RunContext, start=None) -> set[str]:
     """The store groups that the run's result depends on: the upstream closure of ``start`` (default
     the metrics stage's upstream), the final labels' iteration read from the store. Groups of
@@ -223,7 +212,7 @@ def run_stage(store_path: str, spec: StageSpec, t: int = 0) -> str:
     out = spec.compute(ctx, int(t))
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     attrs = {**out.attrs, "seconds": round(seconds, 4)}
-    content = content_hash({k: out.arrays[k] for k in spec.content}) if spec.content else None
+    content = array_hash({k: out.arrays[k] for k in spec.content}) if spec.content else None
     s.write_stage(group, out.arrays, h, inputs, _jsonable(attrs), per_view=out.per_view, content=content)
     g = s.root.require_group("timings")
     g.attrs.update({group: round(seconds, 4), f"{group}{CPU_SUFFIX}": round(cpu, 4),

@@ -74,10 +74,11 @@ def colour_adjusted(ctx: RunContext) -> bool:
     return ctx.store.has(COLOR_STAGE, "images")
 
 
-def source_images(ctx: RunContext, views) -> np.ndarray:
+def source_images(ctx: RunContext, views, group: str | None = None) -> np.ndarray:
     """(len(views), H, W, 3) uint8: the images of candidate ``views`` that Stage III b and c align:
     the colour-adjusted ones of ``iter/0/color`` when the run has them (method 'full'), else the
-    candidates of ``views/``. ``views`` must be selected views in the first case."""
+    candidates of ``views/``. ``views`` must be selected views in the first case. ``group``: a
+    warp group instead (its rows in the same order, :func:`residual_source`)."""
     s = ctx.store
     idx = as_index(views)
     if colour_adjusted(ctx):
@@ -85,7 +86,7 @@ def source_images(ctx: RunContext, views) -> np.ndarray:
         missing = [int(v) for v in idx if int(v) not in pos]
         if missing:
             raise StoreError(f"views {missing} are not among the colour-adjusted views of {s.path}/iter/0/color")
-        return s.read(COLOR_STAGE, "images", np.array([pos[int(v)] for v in idx], dtype=np.int64))
+        return s.read(group or COLOR_STAGE, "images", np.array([pos[int(v)] for v in idx], dtype=np.int64))
     return s.read("views", "images", idx)
 
 
@@ -135,13 +136,9 @@ def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
     views = sorted({int(v) for p in pairs for v in p})
     at = {v: k for k, v in enumerate(views)}
     cams = ctx.cameras()
+    # with alternation.residual (t >= 1): the views as iteration t-1 warped them
     gb_all, cams_all = load_gbuffers(ctx, views), [cams[v] for v in views]
-    warped = residual_source(ctx, t)
-    if warped is None:
-        images_all = source_images(ctx, views)
-    else:  # the views as iteration t-1 warped them (rows in selection order)
-        pos = {int(v): k for k, v in enumerate(as_index(s.read("select", "indices")))}
-        images_all = s.read(warped, "images", np.array([pos[v] for v in views], dtype=np.int64))
+    images_all = source_images(ctx, views, residual_source(ctx, t))
     acfg = ctx.config.align
     sf_config = acfg.flow_config(adjusted=colour_adjusted(ctx))
     focus = _focus_masks(ctx, t)

@@ -80,7 +80,7 @@ FLOWS = StageSpec(FLOWS_GROUP, ("align",),
                   + ([warp_stage(t - 1)] if t > 0 else []),
                   fanout=FanOut(key="pairs", plan=plan_flows, compute=compute_flows), salt=residual_salt)
 #: Stage III c: the joint warp. Both iter/0/flow and iter/<t>/flow are upstream (which one it
-#: reads follows alternation.reflow; one that appears or goes changes the fingerprint), and
+#: reads follows alternation.reflow / .residual; one that appears or goes changes the fingerprint), and
 #: iter/<t-1>/warp, whose controls start iteration t's warp (warp.warm_start).
 WARP = StageSpec(WARP_GROUP, ("warp",), lambda t: [COLOR_GROUP, flow_stage(0), flow_stage(t), focus_stage(t)]
                  + ([warp_stage(t - 1)] if t > 0 else []), compute_warp, salt=residual_salt)

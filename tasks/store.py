@@ -17,7 +17,7 @@ place it is written down)::
                                    scores, consistency, z_rounds
       iter/0/color/                Stage III a (method 'full', once): images (k,H,W,3) u8, c0, c1
                                    (k,3,L,L), views (k,) candidate indices; attrs: residuals
-      iter/<t>/flow/               Stage III b (t = 0; t >= 1 only with alternation.reflow):
+      iter/<t>/flow/               Stage III b (t = 0; t >= 1 only with alternation.reflow or .residual):
                                    pairs (P,2) int64 (i, j), i < j, candidate indices;
                                    f_ij, f_ji (P,H,W,2) f32 flows in view i's / j's frame
                                    (consistentex.align.pairs); mask_i, mask_j (P,H,W) bool O_ij,
@@ -38,7 +38,7 @@ place it is written down)::
                                    lower bound per TRW-S iteration, changed_fraction
       iter/<t+1>/focus/            the cuts of iter/<t>/labels dilated by l px: pairs (P,2),
                                    focus_i, focus_j (P,H,W) bool (read by iter/<t+1>/warp, and
-                                   iter/<t+1>/flow with alternation.reflow)
+                                   iter/<t+1>/flow with alternation.reflow or .residual)
       labels/                      the final per-face labels (F,) candidate indices, of the
                                    baseline or of the last alternation; attrs: images_from (the
                                    group whose images the bake uses), per-iteration table
