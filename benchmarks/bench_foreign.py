@@ -20,6 +20,10 @@ Kinds (severity levels in brackets; pixels at the benchmark's view size):
 - ``wrong``   [1/8, 1/4, 1/2] of the views replaced by the same view of a different texture
               (the mesh's texture with its hue rotated 120 degrees and its rows flipped)
 - ``noise``   Gaussian noise sigma [2, 5, 10] / 255, then JPEG quality [85, 60, 35]
+- ``patch``   a quarter of the views get the wrong texture (as ``wrong``) pasted over an elliptic
+              region of [10, 25, 40] % of their object pixels (a repainted region: partly wrong views)
+- ``patch-mix`` ``patch``, then every view's exposure as ``exposure`` at s = 0.2 and a shift of
+              1 px as ``shift`` (views that are partly wrong, lit differently and drifted at once)
 
     python benchmarks/bench_foreign.py                      # spot, 192 px, all kinds, full/average/mvs
     python benchmarks/bench_foreign.py --meshes duck --kinds shift wrong --levels 1 2
@@ -54,11 +58,16 @@ LEVELS = {
     "blur": [0.7, 1.5, 3.0],
     "wrong": [0.125, 0.25, 0.5],
     "noise": [2.0, 5.0, 10.0],
+    "patch": [0.1, 0.25, 0.4],
+    "patch-mix": [0.1, 0.25, 0.4],
 }
 JPEG_QUALITY = [85, 60, 35]
 BACKGROUND = 255
 METHODS = {"full": ["--method", "full"], "average": ["--method", "average"], "mvs": ["--method", "mvs"],
            "best-view": ["--method", "best-view"], "full --iterations 1": ["--method", "full", "--iterations", "1"],
+           "full --no-select": ["--method", "full", "--no-select"],
+           # the selection of view regions off (the view-level selection alone)
+           "full --set selection.regions=false": ["--method", "full", "--set", "selection.regions=false"],
            # the paper's bake (each face from its labelled view alone); the default blends (bake.blend_sigma)
            "full --set bake.blend_sigma=0": ["--method", "full", "--set", "bake.blend_sigma=0"],
            # MVS-Texturing's own inlier start (every view that sees the face); the default starts from the median
@@ -84,6 +93,36 @@ def _other_texture(img: np.ndarray) -> np.ndarray:
     hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
     hsv[..., 0] = (hsv[..., 0].astype(np.int32) + 60) % 180
     return np.ascontiguousarray(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[::-1])
+
+
+def patch_region(mask: np.ndarray, fraction: float, rng) -> np.ndarray:
+    """(H, W) bool: an ellipse (random centre on the object, orientation and aspect in [0.6, 1])
+    grown until it covers ``fraction`` of the object pixels of ``mask``."""
+    H, W = mask.shape
+    ys, xs = np.nonzero(mask)
+    if not len(ys):
+        return mask.copy()
+    c = rng.integers(len(ys))
+    ang, aspect = rng.uniform(0, np.pi), rng.uniform(0.6, 1.0)
+    yy, xx = np.mgrid[:H, :W]
+    u = (xx - xs[c]) * np.cos(ang) + (yy - ys[c]) * np.sin(ang)
+    v = (yy - ys[c]) * np.cos(ang) - (xx - xs[c]) * np.sin(ang)
+    r2 = u ** 2 + (v / aspect) ** 2
+    inside = np.sort(r2[mask])
+    return (r2 <= inside[min(int(fraction * len(inside)), len(inside) - 1)]) & mask
+
+
+def paste_patches(images: np.ndarray, masks: np.ndarray, wrong_views: np.ndarray, fraction: float, rng,
+                  share: float = 0.25) -> tuple[np.ndarray, list[int]]:
+    """``share`` of the views (at least one) with ``wrong_views`` pasted over a :func:`patch_region`
+    of ``fraction`` of their object pixels; returns the images and the views changed."""
+    n = len(images)
+    changed = sorted(rng.choice(n, max(1, round(share * n)), replace=False).tolist())
+    out = images.copy()
+    for k in changed:
+        region = patch_region(masks[k], fraction, rng)
+        out[k][region] = wrong_views[k][region]
+    return out, changed
 
 
 def corrupt(clean: np.ndarray, masks: np.ndarray, wrong_views: np.ndarray | None, kind: str, level: int,
@@ -120,6 +159,16 @@ def corrupt(clean: np.ndarray, masks: np.ndarray, wrong_views: np.ndarray | None
         changed = sorted(rng.choice(n, max(1, round(s * n)), replace=False).tolist())
         for k in changed:
             out[k] = np.where(masks[k][..., None], wrong_views[k], np.uint8(BACKGROUND))
+    elif kind in ("patch", "patch-mix"):
+        out, changed = paste_patches(on_white, masks, wrong_views, s, rng)
+        if kind == "patch-mix":
+            for k in range(n):
+                shared, own = rng.uniform(-1, 1), rng.uniform(-1, 1, 3)
+                x = out[k].astype(np.float64) / 255.0
+                y = np.where(masks[k][..., None], np.clip(x * (1 + 0.2 * (0.7 * shared + 0.3 * own)), 0, 1), x)
+                a = rng.uniform(0, 2 * np.pi)
+                out[k] = _affine(np.round(y * 255).astype(np.uint8), np.float32([[1, 0, np.cos(a)], [0, 1, np.sin(a)]]))
+            changed = list(range(n))
     elif kind == "noise":
         for k in range(n):
             y = on_white[k].astype(np.float64) + rng.normal(0, s, on_white[k].shape)

@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from .cameras import Camera, camera_to_pyrender_pose
-from .errors import RenderError
+from .errors import InputError, RenderError
 from .mesh import Mesh
 from .sampling import remap_points  # sample_texture's sampler; render.remap_points stays a public name
 
@@ -75,6 +75,20 @@ def subset_gbuffers(gb: GBuffers, views) -> GBuffers:
     """The G-buffers of ``views`` only (indices into ``gb``), albedo dropped."""
     idx = np.asarray(views, dtype=np.int64).reshape(-1)
     return GBuffers(gb.face_id[idx], gb.bary[idx], gb.depth[idx], gb.normal[idx], gb.mask[idx], albedo=None)
+
+
+def restrict_gbuffers(gb: GBuffers, usable: np.ndarray) -> GBuffers:
+    """The G-buffers of views that see the surface only where ``usable (n, H, W) bool``: every
+    other pixel is background (face -1, mask False; depth, normal and barycentrics kept, so a
+    cut-out pixel still occludes nothing that it did not). Visibility tests against the result
+    (:func:`consistentex.correspond.visible_in`, the correspondences, the face statistics) then
+    never use a cut-out pixel. Albedo dropped."""
+    usable = np.asarray(usable, dtype=bool)
+    if usable.shape != gb.mask.shape:
+        raise InputError(f"usable masks must have the G-buffers' shape {gb.mask.shape}, got {usable.shape}")
+    keep = usable & gb.mask
+    return GBuffers(np.where(keep, gb.face_id, -1).astype(gb.face_id.dtype), gb.bary, gb.depth, gb.normal, keep,
+                    albedo=None)
 
 
 def _check_gl_libraries() -> None:

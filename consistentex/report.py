@@ -273,6 +273,13 @@ def _line_plot_svg(series: Mapping[str, Sequence[float]], x_label: str = "iterat
     return "".join(parts)
 
 
+def mark_regions(image: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: ``image`` with the pixels of ``region (H, W) bool`` blended half with red."""
+    out = np.asarray(image, dtype=np.float32).copy()
+    out[region] = 0.5 * out[region] + 0.5 * np.float32([255, 0, 0])
+    return np.round(out).astype(np.uint8)
+
+
 def checker_composite(a: np.ndarray, b: np.ndarray, tile: int = 16) -> np.ndarray:
     """(H, W, 3) uint8: tiles of ``a`` and ``b`` alternating like a checkerboard, so that any
     misalignment between the two shows as broken edges at the tile borders."""
@@ -484,6 +491,7 @@ def write_report(
     aligned_pairs: Sequence[tuple[np.ndarray, np.ndarray, str]] | None = None,
     alternation: Sequence[Mapping] | None = None,
     warnings: Sequence[str] | None = None,
+    regions: tuple[np.ndarray, Sequence[str]] | None = None,
 ) -> Path:
     """Write the standard run report; every section is optional.
 
@@ -505,6 +513,8 @@ def write_report(
     inputs_vs_result : (inputs (m, H, W, 3) uint8, renders (m, H, W, 3) uint8, captions)
         The textured result rendered from input viewpoints, beside those input views.
     color : (before (k, H, W, 3), after (k, H, W, 3), captions): Stage III a thumbnails.
+    regions : (images (m, H, W, 3) uint8, captions): views with the regions cut out of them
+        (``selection.regions``) marked, e.g. by :func:`mark_regions`.
     aligned_pairs : [(before (H, W, 3), after (H, W, 3), caption), ...]: Stage III c, e.g.
         :func:`checker_composite` of a view and its neighbour brought into it, before and after the warp.
     alternation : one dict per alternation (energy, lower_bound, changed_fraction, residuals):
@@ -545,6 +555,10 @@ def write_report(
         before, after, caps = color
         rep.add_images("Stage III a: colour adjustment of the selected views",
                        *_interleave(before, after, [(f"{c} before", f"{c} adjusted") for c in caps]))
+    if regions is not None:
+        imgs, caps = regions
+        rep.add_images("Regions cut out of the selected views (the other views contradict them)", list(imgs), list(caps),
+                       note="Red: what the flows, the warp, the labels and the bake do not use of that view.")
     if aligned_pairs:
         before, after, caps = zip(*aligned_pairs)
         rep.add_images("Stage III c: aligned pairs (checkerboard of view i and view j brought into i)",

@@ -28,7 +28,8 @@ from prefect import task
 
 from .blocks import view_blocks
 from .context import RunContext, as_index
-from .sift_pairs import COLOR_STAGE, flow_source, flow_stage, focus_stage, residual_source, source_images
+from .sift_pairs import (COLOR_STAGE, flow_source, flow_stage, focus_stage, regions_on, residual_source, source_images,
+                         stage_gbuffers, usable_masks)
 from .runner import StageOutput, registry, run_stage
 from .stages import TASK_OPTS, load_gbuffers
 
@@ -43,10 +44,12 @@ def warp_stage(t: int) -> str:
     return WARP.format(t=int(t))
 
 
-def _selected(ctx: RunContext):
+def _selected(ctx: RunContext, whole: bool = False):
+    """``(sel, gb, cams)`` of the selected views; ``gb`` without the regions Stage III a cut out
+    (:func:`stage_gbuffers`) unless ``whole``."""
     sel = as_index(ctx.store.read("select", "indices"))
     cams = ctx.cameras()
-    return sel, load_gbuffers(ctx, sel), [cams[i] for i in sel]
+    return sel, (load_gbuffers(ctx, sel) if whole else stage_gbuffers(ctx, sel)), [cams[i] for i in sel]
 
 
 def _to_local(labels: np.ndarray, sel: np.ndarray) -> np.ndarray:
@@ -57,8 +60,15 @@ def _to_local(labels: np.ndarray, sel: np.ndarray) -> np.ndarray:
     return lut[labels]  # -1 indexes the last entry, which is -1
 
 
-def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
+def _view_masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
     return np.asarray(ctx.store.read("views", "masks", sel), dtype=bool)
+
+
+def _masks(ctx: RunContext, sel: np.ndarray) -> np.ndarray:
+    """The selected views' masks as Stages III b-IV use them: without the cut-out regions."""
+    masks = _view_masks(ctx, sel)
+    usable = usable_masks(ctx, sel)
+    return masks if usable is None else masks & usable
 
 
 # --- Stage III a ------------------------------------------------------------------------------
@@ -67,19 +77,34 @@ def compute_color(ctx: RunContext, t: int) -> StageOutput:
     from consistentex.align.color import adjust_colors
     from consistentex.align.pairs import overlapping_pairs
 
-    sel, gb, cams = _selected(ctx)
+    sel, gb, cams = _selected(ctx, whole=True)
     images = ctx.store.read("views", "images", sel)
     if len(sel) < 2 or not overlapping_pairs(ctx.mesh, gb, cams, None, min_fraction=ctx.config.color.min_overlap):
         # nothing to agree with: the views stay as they are
         L = ctx.config.color.L
         zero = np.zeros((len(sel), 3, L, L))
-        return StageOutput({"images": images, "c0": zero, "c1": zero, "views": sel},
+        return StageOutput({"images": images, "c0": zero, "c1": zero, "views": sel, "usable": _view_masks(ctx, sel)},
                            {"skipped": f"{len(sel)} selected view(s), no overlapping pair: nothing to adjust"},
-                           per_view=("images", "c0", "c1"))
-    res = adjust_colors(ctx.mesh, gb, cams, images, masks=_masks(ctx, sel), config=ctx.config.color)
-    return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel},
-                       {"residual_before": res.residual_before, "residual_after": res.residual_after},
-                       per_view=("images", "c0", "c1"))
+                           per_view=("images", "c0", "c1", "usable"))
+    masks = _view_masks(ctx, sel)
+    res = adjust_colors(ctx.mesh, gb, cams, images, masks=masks, config=ctx.config.color)
+    usable, attrs = masks, {}
+    if regions_on(ctx):
+        # the selection of view regions: cut out what the other views contradict, adjust again without it
+        from consistentex.render import restrict_gbuffers
+        from consistentex.select.regions import inconsistent_regions
+
+        reg = inconsistent_regions(ctx.mesh, gb, cams, res.images, masks=masks, config=ctx.config.selection)
+        usable = reg.usable
+        cut = reg.regions.reshape(len(sel), -1).sum(1)
+        attrs.update(regions_cut_px=int(cut.sum()), regions_fraction=[round(float(f), 4) for f in reg.fraction()],
+                     regions_first_residual_after=res.residual_after)
+        if cut.any():
+            res = adjust_colors(ctx.mesh, restrict_gbuffers(gb, usable), cams, images, masks=usable,
+                                config=ctx.config.color)
+    attrs.update(residual_before=res.residual_before, residual_after=res.residual_after)
+    return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel, "usable": usable}, attrs,
+                       per_view=("images", "c0", "c1", "usable"))
 
 
 

@@ -15,6 +15,7 @@ from consistentex.mesh import validate_mesh
 from .alternate import bake_sources
 from .context import RunContext, as_index
 from .runner import CPU_SUFFIX, RSS_SUFFIX, StageOutput, registry, result_groups, run_stage
+from .sift_pairs import stage_gbuffers
 from .stages import TASK_OPTS, load_gbuffers
 
 OUTPUT_FILES = ("textured.glb", "textured.obj", "textured.mtl", "textured.png")
@@ -39,7 +40,8 @@ def compute_bake(ctx: RunContext, t: int) -> StageOutput:
     mesh = ctx.mesh.without_texture()
     atlas = uv_atlas(mesh, use_existing_uv=cfg.bake.use_existing_uv, size=cfg.bake.size, padding=cfg.bake.gutter)
     views, warp_fn, leveling_views = bake_sources(ctx)
-    res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), views, load_gbuffers(ctx),
+    # method 'full' sees the selected views without the regions Stage III a cut out (selection.regions)
+    res, attrs = bake(cfg.method, mesh, atlas, ctx.cameras(), views, stage_gbuffers(ctx),
                       as_index(ctx.store.read("labels", "labels")), selected=as_index(ctx.store.read("select", "indices")),
                       size=cfg.bake.size, gutter=cfg.bake.gutter, seam_leveling=bool(cfg.bake.seam_leveling),
                       blend_sigma=cfg.bake.blend_sigma or None, warp_fn=warp_fn, leveling_views=leveling_views)
@@ -267,6 +269,16 @@ def _alignment_pictures(ctx: RunContext, n_views: int = 6, n_pairs: int = 3) -> 
     k = min(n_views, len(sel))
     out["color"] = (s.read("views", "images", sel[:k]), s.read(COLOR, "images", np.arange(k)),
                     [f"view {i}" for i in sel[:k]])
+    frac = np.asarray(s.attrs(COLOR).get("regions_fraction") or [], dtype=np.float64)
+    if s.attrs(COLOR).get("regions_cut_px") and s.has(COLOR, "usable"):
+        from consistentex.report import mark_regions
+
+        most = [int(q) for q in np.argsort(-frac, kind="stable")[:n_views] if frac[q] > 0]
+        usable = np.asarray(s.read(COLOR, "usable", np.asarray(most)), dtype=bool)
+        masks = np.asarray(s.read("views", "masks", sel[most]), dtype=bool)
+        images = s.read("views", "images", sel[most])
+        out["regions"] = ([mark_regions(im, m & ~u) for im, m, u in zip(images, masks, usable)],
+                          [f"view {sel[q]}: {100 * frac[q]:.0f} % cut" for q in most])
     t = int(attrs.get("iterations_run", 1)) - 1
     fg = flow_stage(0)  # every iteration aligns the same pairs
     if not (s.has(warp_stage(t), "images") and s.has(fg, "pairs")):

@@ -97,7 +97,7 @@ def plan_flows(ctx: RunContext, t: int) -> FanPlan:
 
     s = ctx.store
     sel = as_index(s.read("select", "indices"))
-    gb = load_gbuffers(ctx)
+    gb = stage_gbuffers(ctx)
     acfg = ctx.config.align
     pairs, area = pair_overlaps(ctx.mesh, gb, ctx.cameras(), sel, min_fraction=acfg.min_overlap,
                                 max_neighbours=acfg.max_neighbours)
@@ -137,7 +137,7 @@ def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
     at = {v: k for k, v in enumerate(views)}
     cams = ctx.cameras()
     # with alternation.residual (t >= 1): the views as iteration t-1 warped them
-    gb_all, cams_all = load_gbuffers(ctx, views), [cams[v] for v in views]
+    gb_all, cams_all = stage_gbuffers(ctx, views), [cams[v] for v in views]
     images_all = source_images(ctx, views, residual_source(ctx, t))
     acfg = ctx.config.align
     sf_config = acfg.flow_config(adjusted=colour_adjusted(ctx))
@@ -154,6 +154,51 @@ def compute_flows(ctx: RunContext, t: int, slots: list, pairs: list):
                        reduce=flow_reduction(*gb_all.mask.shape[1:], acfg.flow_max_side))
         yield ({"f_ij": pf.f_ij, "f_ji": pf.f_ji, "mask_i": pf.mask_i, "mask_j": pf.mask_j},
                f"({i},{j}) {pf.seconds:.2f}s {int(pf.mask_i.sum())}+{int(pf.mask_j.sum())}px")
+
+
+def regions_on(ctx: RunContext) -> bool:
+    """Whether Stage III a cuts the views' inconsistent regions out (``selection.regions``, with
+    the selection and the alignment on: :mod:`consistentex.select.regions`)."""
+    cfg = ctx.config
+    return bool(cfg.select and cfg.selection.regions and cfg.alternation.align and cfg.method == "full")
+
+
+def regions_salt(ctx: RunContext, t: int = 0) -> str:
+    """Stage III a's hash salt: the region test's parameters when it runs (they live in the
+    ``selection`` section, which Stage III a does not hash whole), else nothing (a store made
+    before the region test keeps its colours)."""
+    if not regions_on(ctx):
+        return ""
+    sel = ctx.config.selection
+    return ":regions" + "".join(f"|{k}={getattr(sel, k)}" for k in sorted(type(sel).model_fields) if k.startswith("region_"))
+
+
+def usable_masks(ctx: RunContext, views) -> np.ndarray | None:
+    """(len(views), H, W) bool: where Stages III b-IV may use candidate ``views`` (their object
+    pixels minus the regions Stage III a cut out; a view it did not adjust keeps all), or None
+    when no region was cut."""
+    s = ctx.store
+    idx = as_index(views)
+    if not regions_on(ctx) or not s.has(COLOR_STAGE, "usable") or not s.attrs(COLOR_STAGE).get("regions_cut_px"):
+        return None
+    pos = {int(v): k for k, v in enumerate(as_index(s.read(COLOR_STAGE, "views")))}
+    out = np.ones((len(idx),) + tuple(s.read("render", "mask", idx[:1]).shape[1:]), dtype=bool)
+    mine = [k for k, v in enumerate(idx) if int(v) in pos]
+    if mine:
+        out[mine] = np.asarray(s.read(COLOR_STAGE, "usable", np.array([pos[int(idx[k])] for k in mine], np.int64)),
+                               dtype=bool)
+    return out
+
+
+def stage_gbuffers(ctx: RunContext, views=None):
+    """The G-buffers of candidate ``views`` (None: all) as Stages III b-IV and the bake of
+    method 'full' see them: without the regions Stage III a cut out
+    (:func:`consistentex.render.restrict_gbuffers`)."""
+    from consistentex.render import restrict_gbuffers
+
+    gb = load_gbuffers(ctx, views)
+    usable = usable_masks(ctx, np.arange(gb.n_views) if views is None else views)
+    return gb if usable is None else restrict_gbuffers(gb, usable)
 
 
 def flow_stage_complete(ctx: RunContext, t: int) -> bool:

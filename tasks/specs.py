@@ -24,7 +24,7 @@ from .alternate import (
     warp_stage,
 )
 from .finish import OUTPUT_FILES, compute_bake, compute_metrics, compute_report
-from .sift_pairs import compute_flows, flow_stage, focus_stage, plan_flows, residual_salt
+from .sift_pairs import compute_flows, flow_stage, focus_stage, plan_flows, regions_salt, residual_salt
 from .runner import FanOut, StageSpec
 from .stages import (
     baseline_labels_sections,
@@ -72,7 +72,9 @@ BASELINE_LABELS = StageSpec(FINAL_LABELS_GROUP, baseline_labels_sections,
 # --- the alternation of method 'full' (t = 0, 1, ...) --------------------------------------------
 
 #: Stage III a, once (t = 0): colour adjustment.
-COLOR = StageSpec(COLOR_GROUP, ("color",), lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP], compute_color)
+#: With selection.regions, also the views' usable masks (the regions the other views contradict cut out).
+COLOR = StageSpec(COLOR_GROUP, ("color",), lambda t: [RENDER_GROUP, VIEWS_GROUP, SELECT_GROUP], compute_color,
+                  salt=regions_salt)
 #: Stage III b: pairwise SIFT flows, one item per overlapping pair (a fan-out stage).
 #: With alternation.residual, iteration t >= 1's are of iteration t-1's warped views (upstream).
 FLOWS = StageSpec(FLOWS_GROUP, ("align",),

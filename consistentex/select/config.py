@@ -172,6 +172,32 @@ class SelectConfig(BaseModel):
         "more than this many robust standard deviations above the median view's. None: all enter the SDP (the paper).",
     )
 
+    regions: bool = Field(
+        True,
+        description="Selection of view regions (not in the paper): after the colour adjustment, the regions of a selected view "
+                    "whose colour a strict majority of the other views contradicts are cut out of that view for the flows, the warp, "
+                    "the labels and the bake, and the colours are adjusted again without them (consistentex.select.regions). "
+                    "Runs with the selection ('--no-select' turns both off) and Stage III (not with '--no-align').")
+    region_threshold: float = Field(
+        0.1, gt=0.0, le=1.0,
+        description="Two views disagree at a surface point when their blurred, colour-adjusted colours there are more than "
+                    "this far apart (Euclidean RGB distance, sRGB in [0, 1]; 0.1 is the mean-shift bandwidth).")
+    region_blur_px: float = Field(
+        2.5, ge=0.0, le=20.0,
+        description="Gaussian sigma (pixels) of the blur before the comparison: a drift of a few pixels moves edges, "
+                    "not the local mean colour; regions thinner than about 4 sigma are dropped as drift at edges.")
+    region_tolerance_px: int = Field(
+        2, ge=0, le=32,
+        description="A view agrees with another at a point when its colour is within region_threshold of any colour the "
+                    "other has within this many pixels (views drift against each other by a few pixels).")
+    region_min_fraction: float = Field(
+        0.01, gt=0.0, lt=1.0,
+        description="A region is cut out only when it covers at least this fraction of the view's object pixels.")
+    region_min_others: int = Field(
+        2, ge=2, le=16,
+        description="A point is judged only where at least this many other views see it (two views alone cannot say "
+                    "which of them is wrong).")
+
     def sdp_kwargs(self) -> dict:
         """Keyword arguments of :func:`consistentex.select.sdp.select_views` from this config."""
         return dict(

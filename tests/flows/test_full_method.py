@@ -178,3 +178,58 @@ def test_full_is_the_default_and_ablations_are_recorded(noalign_run):
     assert "iter/0/labels" in g and "iter/0/warp" not in g and m["coverage"] > 0.9
     assert g["bake"].attrs["through_warp"] is False  # no warp to sample through
 
+
+
+def test_a_repainted_region_is_cut_out_of_the_flows_the_labels_and_the_bake(tmp_path, spot):
+    """Views made elsewhere, two of them repainted over a third of the object by this test's own
+    code: Stage III a cuts those regions out (selection.regions), no pair flow and no label uses
+    them, and the bake samples those views only outside them."""
+    import cv2
+
+    from consistentex.render import render_gbuffers
+    from consistentex.rig import default_rig
+    from consistentex.views_io import save_transforms
+
+    # the outlier rule off and selection.redundancy=8: the cover keeps (nearly) every view, the repainted ones too
+    cfg = load_config(None, TINY + ["rig.width=144", "rig.height=144", "alternation.iterations=1",
+                                    "selection.redundancy=8", "selection.outlier_z=null"])
+    cams = default_rig(cfg.rig)
+    gb = render_gbuffers(spot, cams)
+    images, truth = gb.albedo.copy(), np.zeros(gb.mask.shape, dtype=bool)
+    for v in (2, 7):
+        ys, xs = np.nonzero(gb.mask[v])
+        yy, xx = np.mgrid[: gb.mask.shape[1], : gb.mask.shape[2]]
+        r2 = (xx - xs.mean()) ** 2 + (yy - ys.mean()) ** 2
+        truth[v] = (r2 <= np.sort(r2[gb.mask[v]])[int(0.33 * len(ys))]) & gb.mask[v]
+        hsv = cv2.cvtColor(images[v], cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = (hsv[..., 0].astype(np.int32) + 60) % 180
+        hsv[..., 2] = 255 - hsv[..., 2] // 2
+        images[v][truth[v]] = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[truth[v]]
+    tj = save_transforms(tmp_path / "views" / "transforms.json", spot, cams, images, gb.mask)
+    out = tmp_path / "out"
+    texture_mesh(str(mesh_path("spot", "spot_triangulated.obj")), str(out), views=str(tj), config=cfg.model_dump(mode="json"))
+    g = zarr.open_group(str(out / "run.zarr"), mode="r")
+    sel = np.asarray(g["select/indices"][:]).tolist()
+    usable = np.asarray(g["iter/0/color/usable"][:])
+    frac = g["iter/0/color"].attrs["regions_fraction"]
+    patched = [v for v in (2, 7) if v in sel]
+    assert patched, "the selection dropped both repainted views: nothing left to test"
+    for v in patched:
+        k = sel.index(v)
+        # (what fewer than two other views of this sparse rig see cannot be judged, and stays)
+        assert frac[k] > 0.1 and (usable[k] & truth[v]).sum() < 0.7 * truth[v].sum(), (v, frac[k])
+    assert max(f for k, f in enumerate(frac) if sel[k] not in (2, 7)) < 0.02
+    # no pair flow is computed on a cut-out pixel
+    pairs = np.asarray(g["iter/0/flow/pairs"][:])
+    mi, mj = np.asarray(g["iter/0/flow/mask_i"][:]), np.asarray(g["iter/0/flow/mask_j"][:])
+    for p, (i, j) in enumerate(pairs):
+        assert not (mi[p] & ~usable[sel.index(int(i))]).any() and not (mj[p] & ~usable[sel.index(int(j))]).any()
+    # faces seen by a repainted view only inside its region are never labelled with it
+    labels = np.asarray(g["labels/labels"][:])
+    for v in patched:
+        fid = gb.face_id[v]
+        inside = np.bincount(fid[truth[v] & ~usable[sel.index(v)]], minlength=spot.n_faces)
+        seen = np.bincount(fid[gb.mask[v]], minlength=spot.n_faces)
+        only_cut = (seen > 0) & (inside == seen)
+        assert only_cut.sum() > 20 and not (labels[only_cut] == v).any()
+    assert g["bake"].attrs["marker"]["complete"]

@@ -1,0 +1,169 @@
+"""Selection of view regions: the parts of a view that the other views contradict.
+
+Not in the paper, whose selection keeps or drops whole views. The usual failure of views painted
+by diffusion is a view that is right but for one region (a repainted patch, a wrong detail): the
+view-level selection then either keeps the wrong region or loses the whole view. Here a kept view
+loses only the region the others contradict (``SelectConfig.regions``).
+
+The test, on the colour-adjusted views (so that a view lit differently is not "inconsistent"):
+
+1. every view is blurred inside its mask by a Gaussian of ``region_blur_px`` (normalized
+   convolution: the background does not bleed in), so a drift of a few pixels changes little;
+2. for every object pixel ``p`` of view ``i`` and every other view ``j`` that sees its surface
+   point ``q`` (the geometric correspondence :func:`consistentex.correspond.correspondence`), the
+   two views *disagree* at ``p`` when view i's blurred colour there is more than
+   ``region_threshold`` (Euclidean RGB, sRGB in [0, 1]) from every colour view j has within
+   ``region_tolerance_px`` pixels of ``q`` (per channel, the distance to the range
+   ``[min, max]`` of those colours): the views may drift by that much against each other;
+3. ``p`` is *contradicted* when at least ``region_min_others`` other views see it and a strict
+   majority of them disagree with view ``i`` (two views alone cannot tell which one is wrong, and
+   a point where the others are split stays);
+4. the contradicted pixels of a view are cleaned: a morphological opening by a disk of radius
+   ``2 sigma`` drops thin residues (a drift at an edge, a misregistered silhouette), connected
+   components under ``region_min_fraction`` of the view's object pixels are dropped, and what is
+   left is dilated by ``sigma + 1`` pixels (the blur softened the region's border) within the
+   pixels that were judged.
+
+The result is the views' *usable* masks: object pixels minus their regions. Stages III and IV see
+a view only there (:func:`consistentex.render.restrict_gbuffers`: a cut-out pixel is background).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..cameras import Camera
+from ..correspond import correspondence
+from ..errors import InputError
+from ..mesh import Mesh
+from ..render import GBuffers, restrict_gbuffers
+from .config import SelectConfig
+
+
+@dataclass(frozen=True, eq=False)
+class RegionResult:
+    """Result of :func:`inconsistent_regions`.
+
+    Attributes
+    ----------
+    usable : (k, H, W) bool
+        Object pixels of each view outside its regions (what Stages III and IV may use).
+    regions : (k, H, W) bool
+        The cut-out regions.
+    contradicted : (k, H, W) bool
+        The pixels a majority of the other views contradicted, before cleaning.
+    judged : (k, H, W) bool
+        The pixels at least ``region_min_others`` other views see.
+    """
+
+    usable: np.ndarray
+    regions: np.ndarray
+    contradicted: np.ndarray
+    judged: np.ndarray
+
+    def fraction(self) -> np.ndarray:
+        """(k,) float: the cut-out fraction of each view's usable-or-cut object pixels."""
+        obj = (self.usable | self.regions).reshape(len(self.usable), -1).sum(1)
+        return self.regions.reshape(len(self.regions), -1).sum(1) / np.maximum(obj, 1)
+
+
+def _blur_inside(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """(H, W, 3) float32: a Gaussian blur of ``image`` (float, [0, 1]) over ``mask`` only."""
+    if sigma <= 0:
+        return image.astype(np.float32)
+    m = mask.astype(np.float32)
+    num = cv2.GaussianBlur(image.astype(np.float32) * m[..., None], (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.GaussianBlur(m, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+    return num / np.maximum(den, 1e-6)[..., None]
+
+
+def _local_range(blurred: np.ndarray, mask: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel, the least and largest colour of the object within ``radius`` pixels of every
+    pixel: ``(lo, hi)``, each (H, W, 3) float32 (where nothing of the object is near, lo > hi)."""
+    if radius <= 0:
+        return blurred, blurred
+    big = np.float32(1e3)
+    m = mask[..., None]
+    lo = cv2.erode(np.where(m, blurred, big).astype(np.float32), _disk(radius))
+    hi = cv2.dilate(np.where(m, blurred, -big).astype(np.float32), _disk(radius))
+    return lo, hi
+
+
+def _disk(radius: int) -> np.ndarray:
+    r = max(int(radius), 0)
+    return (np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r).astype(np.uint8)
+
+
+def _clean(contradicted: np.ndarray, judged: np.ndarray, n_object: int, sigma: float, min_fraction: float) -> np.ndarray:
+    """Step 4 of the module doc on one view: (H, W) bool regions."""
+    if not contradicted.any():
+        return contradicted
+    r = max(1, int(np.ceil(2.0 * sigma)))
+    m = cv2.morphologyEx(contradicted.astype(np.uint8), cv2.MORPH_OPEN, _disk(r))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_fraction * max(n_object, 1)
+    m = keep[lab].astype(np.uint8)
+    if not m.any():
+        return m.astype(bool)
+    m = cv2.dilate(m, _disk(int(np.ceil(sigma)) + 1)) > 0
+    return m & judged
+
+
+def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray,
+                         masks: np.ndarray | None = None, config: SelectConfig | None = None) -> RegionResult:
+    """The regions of each view that the other views contradict (module doc).
+
+    Parameters
+    ----------
+    mesh, gb, cameras : the mesh, the G-buffers of the k views, their cameras.
+    images : (k, H, W, 3) uint8 sRGB, the views (colour-adjusted: the test compares colours).
+    masks : (k, H, W) bool or None, the views' own masks (intersected with ``gb.mask``).
+    config : SelectConfig (its ``region_*`` fields) or None (the defaults).
+
+    Returns
+    -------
+    RegionResult
+    """
+    cfg = config or SelectConfig()
+    images = np.asarray(images)
+    k, H, W = gb.face_id.shape
+    if images.shape != (k, H, W, 3) or images.dtype != np.uint8:
+        raise InputError(f"images must be ({k}, {H}, {W}, 3) uint8 sRGB, one per G-buffer view; got {images.shape} {images.dtype}")
+    if len(cameras) != k:
+        raise InputError(f"need one camera per view: {k} G-buffer views, {len(cameras)} cameras")
+    obj = gb.mask if masks is None else (np.asarray(masks, dtype=bool) & gb.mask)
+    view_gb = restrict_gbuffers(gb, obj)  # a view's own mask limits what it sees
+    sigma = float(cfg.region_blur_px)
+    blurred = [_blur_inside(images[v].astype(np.float32) / 255.0, obj[v], sigma) for v in range(k)]
+    ranges = [_local_range(blurred[v], obj[v], int(cfg.region_tolerance_px)) for v in range(k)]
+    thr2 = float(cfg.region_threshold) ** 2
+    contradicted = np.zeros((k, H, W), dtype=bool)
+    judged = np.zeros((k, H, W), dtype=bool)
+    regions = np.zeros((k, H, W), dtype=bool)
+    for i in range(k):
+        if not obj[i].any():
+            continue
+        seen = np.zeros((H, W), dtype=np.int32)
+        disagree = np.zeros((H, W), dtype=np.int32)
+        for j in range(k):
+            if j == i:
+                continue
+            coords, overlap = correspondence(mesh, view_gb, cameras, i, j)
+            if not overlap.any():
+                continue
+            ys, xs = np.nonzero(overlap)
+            c = coords[ys, xs]
+            lo, hi = (cv2.remap(r, c[:, 0].reshape(-1, 1), c[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3) for r in ranges[j])
+            mine = blurred[i][ys, xs]
+            d2 = (np.maximum(lo - mine, 0) ** 2 + np.maximum(mine - hi, 0) ** 2).sum(-1)
+            seen[ys, xs] += 1
+            disagree[ys, xs] += d2 > thr2
+        judged[i] = seen >= int(cfg.region_min_others)
+        contradicted[i] = judged[i] & (2 * disagree > seen)
+        regions[i] = _clean(contradicted[i], judged[i], int(obj[i].sum()), sigma, float(cfg.region_min_fraction))
+    return RegionResult(obj & ~regions, regions, contradicted, judged)
