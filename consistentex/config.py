@@ -67,7 +67,7 @@ class AlternationConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    iterations: int = Field(3, ge=1, le=10, description="At most this many alternations of alignment and stitching (the paper: typically 2-3). 1 = no alternation (an ablation).")
+    iterations: int = Field(1, ge=1, le=10, description="At most this many alternations of alignment and stitching (the paper: typically 2-3; 3 restores it). 1 = no alternation, the default: on the 60-case sweep one iteration measured +0.09 dB [-0.03, +0.21] against three, at less cost (benchmarks/README.md).")
     tol: float = Field(0.005, ge=0.0, le=1.0, description="Stop early when the labels change on fewer than this fraction of the labelled faces between two alternations.")
     align: bool = Field(True, description="Run Stage III (colour adjustment, pairwise flows, joint warp) before each stitching; false = labels on the raw selected views (the 'no alignment' ablation).")
     reflow: bool = Field(False, description="Recompute the pairwise SIFT flows in every alternation over the focused overlaps (the paper's loop). false: iterations t >= 1 reuse iteration 0's flows, restricted to the focused overlaps.")

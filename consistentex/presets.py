@@ -38,7 +38,9 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "full-no-align": ("full", (SWITCHES["--no-align"],)),
     "full-1-iter": ("full", ("alternation.iterations=1",)),
     # not in the paper's table: the alternation refining the last warp (alternation.residual)
-    "full-residual": ("full", ("alternation.residual=true",)),
+    "full-residual": ("full", ("alternation.residual=true", "alternation.iterations=3")),
+    # the paper's loop (up to 3 alternations; the default is one, which measured as well)
+    "full-3-iter": ("full", ("alternation.iterations=3",)),
 }
 #: ``--method all``: the paper's table (every variant but those after it), in its order.
 PAPER_TABLE: tuple[str, ...] = ("average", "best-view", "mvs", "full", "full-no-select", "full-no-align", "full-1-iter")

@@ -40,7 +40,8 @@ _FLOAT_FIELDS = frozenset(k for k, *_ in QUALITY)
 #: How the paper's table names each variant.
 LABELS = {"average": "Average (baseline)", "best-view": "Best view (baseline)", "mvs": "MVS-Texturing (baseline)",
           "full": "Ours (full)", "full-no-select": "Ours w/o view selection", "full-no-align": "Ours w/o alignment",
-          "full-1-iter": "Ours, 1 iteration (no alternation)", "full-residual": "Ours, residual alternation"}
+          "full-1-iter": "Ours, 1 iteration (no alternation)", "full-residual": "Ours, residual alternation",
+          "full-3-iter": "Ours, 3 iterations (the paper's alternation)"}
 
 
 def case_row(case: str, method: str, status: str, error: str | None = None, metrics: dict | None = None,

@@ -266,7 +266,7 @@ def test_version_help_defaults_and_examples():
     h = CliRunner().invoke(app, ["texture", "-h"]).output
     flat = " ".join(h.split())
     for flag, default in (("--method", "[default: (full)]"), ("--select / --no-select", "[default: (on for full, off for the baselines)]"),
-                          ("--seed", "[default: (0)]"), ("--iterations", "[default: (3)"), ("--up", "[default: (y")):
+                          ("--seed", "[default: (0)]"), ("--iterations", "[default: (1)"), ("--up", "[default: (y")):
         assert re.search(re.escape(flag + " ") + r"[^\[]*" + re.escape(default), flat), (flag, flat)
     for flag in ("--no-align", "--wait", "--allow-missing-texture", "--views", "--synthetic", "--texture", "--set", "--config", "--prompt", "--quiet"):
         assert flag in h
