@@ -138,7 +138,8 @@ def test_residual_alternation_refines_the_last_warp_from_flows_between_the_warpe
     f1 = np.asarray(g["iter/1/flow/mask_i"][:])
     assert f1.any() and not (f1 & ~np.asarray(g["iter/1/focus/focus_i"][:])).any()
     sel = np.asarray(g["select/indices"][:])
-    masks = np.asarray(g["views/masks"][:])[sel]
+    # the views' masks without the regions Stage III a cut out (selection.regions)
+    masks = np.asarray(g["views/masks"][:])[sel] & np.asarray(g["iter/0/color/usable"][:])
     imgs, _ = warp_by_displacement(np.asarray(g["iter/0/color/images"][:]), masks,
                                    np.asarray(g["iter/1/warp/displacement"][:]))
     np.testing.assert_array_equal(imgs, np.asarray(g["iter/1/warp/images"][:]))
