@@ -133,6 +133,8 @@ def compute_select(ctx: RunContext, t: int) -> StageOutput:
     n = len(ctx.cameras())
     if not ctx.config.select:
         return StageOutput({"indices": np.arange(n, dtype=np.int64)}, {"enabled": False})
+    if not ctx.config.selection.views:  # every candidate kept; only their regions are selected (Stage III a)
+        return StageOutput({"indices": np.arange(n, dtype=np.int64)}, {"enabled": True, "views": False})
     st = select_candidates(ctx.mesh, load_gbuffers(ctx), ctx.cameras(), ctx.store.read("views", "images"),
                            ctx.config.selection)
     res = st.selection

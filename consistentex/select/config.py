@@ -172,6 +172,10 @@ class SelectConfig(BaseModel):
         "more than this many robust standard deviations above the median view's. None: all enter the SDP (the paper).",
     )
 
+    views: bool = Field(
+        True,
+        description="Whether the sequential SDP (and the outlier rule before it) drops whole views. false: every candidate "
+                    "is kept and only their regions are selected (selection.regions).")
     regions: bool = Field(
         True,
         description="Selection of view regions (not in the paper): after the colour adjustment, the regions of a selected view "

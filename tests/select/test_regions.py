@@ -142,3 +142,26 @@ def test_the_region_settings_change_the_result_as_documented(patched):
     assert inconsistent_regions(mesh, gb, cams, images, config=SelectConfig(region_min_fraction=0.9)).regions.sum() == 0
     assert inconsistent_regions(mesh, gb, cams, images, config=SelectConfig(region_threshold=1.0)).regions.sum() == 0
     assert base > 0
+
+
+def test_the_region_cut_runs_with_the_selection_and_the_alignment_of_full_only():
+    """``--no-select`` and ``--no-align`` turn it off, and so does a baseline; with
+    ``selection.views=false`` Stage II keeps every candidate and only the regions are selected."""
+    from types import SimpleNamespace
+
+    from consistentex.config import load_config
+    from consistentex.tasks.sift_pairs import regions_on, regions_salt
+    from consistentex.tasks.stages import compute_select
+
+    def ctx(*sets, method="full"):
+        return SimpleNamespace(config=load_config(None, list(sets), method=method), cameras=lambda: [None] * 5)
+
+    assert regions_on(ctx()) and regions_salt(ctx()).startswith(":regions")
+    for off in (ctx("select=false"), ctx("alternation.align=false"), ctx("selection.regions=false"),
+                ctx(method="mvs"), ctx("select=true", method="average")):
+        assert not regions_on(off) and regions_salt(off) == ""
+    assert regions_salt(ctx("selection.region_threshold=0.2")) != regions_salt(ctx())
+    views_off = ctx("selection.views=false")
+    assert regions_on(views_off)
+    out = compute_select(views_off, 0)
+    assert out.arrays["indices"].tolist() == [0, 1, 2, 3, 4] and out.attrs == {"enabled": True, "views": False}
