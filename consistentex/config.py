@@ -86,7 +86,7 @@ class RunConfig(BaseModel):
 
     method: Literal["full", "average", "best-view", "mvs"] = Field(
         "full", description="How faces get their colour: 'full' (the paper: selection, then alignment alternating with TRW-S stitching) or a baseline: 'average', 'best-view', 'mvs' (MVS-Texturing).")
-    select: bool = Field(False, description="Whether Stage II (sequential-SDP view selection) runs; its parameters are the 'selection' section. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
+    select: bool = Field(False, description="Whether Stage II runs: for 'full' the selection of view regions (and with selection.views the sequential SDP's of whole views), for a baseline the SDP; its parameters are the 'selection' section. Unset: on for 'full', off for the baselines ('--no-select' is the 'no selection' ablation of 'full').")
     seed: int = Field(0, ge=0, description="Seed of everything random (synthetic perturbations, procedural texture).")
     max_faces: int = Field(2_000_000, ge=1, description="Refuse meshes with more faces than this.")
     allow_missing_texture: bool = Field(False, description="A texture image named in an OBJ's MTL but missing: give those faces the material's base colour (with a warning) instead of refusing the mesh.")

@@ -15,6 +15,8 @@ from __future__ import annotations
 #: belongs to the paper's bake.
 METHOD_DEFAULTS: dict[str, dict[str, object]] = {
     "select": {"full": True, "*": False},
+    # 'full' selects regions, not views: measured better (benchmarks/README.md); a baseline's --select runs the SDP
+    "selection.views": {"full": False, "*": True},
     "bake.seam_leveling": {"mvs": True, "*": False},
     "bake.blend_sigma": {"full": 0.1, "*": 0.0},
 }

@@ -15,7 +15,10 @@ def test_unset_fields_follow_the_method(method, select, leveling, blend):
     # a value given wins over the method's default
     c = load_config(None, ["select=false", "bake.seam_leveling=true", "bake.blend_sigma=0.25"], method=method)
     assert (c.select, c.bake.seam_leveling, c.bake.blend_sigma) == (False, True, 0.25)
-    assert set(METHOD_DEFAULTS) == {"select", "bake.seam_leveling", "bake.blend_sigma"}
+    assert set(METHOD_DEFAULTS) == {"select", "selection.views", "bake.seam_leveling", "bake.blend_sigma"}
+    assert load_config(None, [], method="full").selection.views is False
+    assert load_config(None, ["select=true"], method="mvs").selection.views is True
+    assert load_config(None, ["selection.views=true"], method="full").selection.views is True
 
 
 def test_variants_are_distinct_valid_configs_and_the_cli_switches_make_the_same():

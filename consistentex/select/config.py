@@ -172,10 +172,11 @@ class SelectConfig(BaseModel):
         "more than this many robust standard deviations above the median view's. None: all enter the SDP (the paper).",
     )
 
-    views: bool = Field(
-        True,
-        description="Whether the sequential SDP (and the outlier rule before it) drops whole views. false: every candidate "
-                    "is kept and only their regions are selected (selection.regions).")
+    views: bool | None = Field(
+        None,
+        description="Whether the sequential SDP (and the outlier rule before it) drops whole views (the paper). false: every "
+                    "candidate is kept and only their regions are selected (selection.regions). Unset: false for 'full' "
+                    "(measured better: benchmarks/README.md, 'Selection of view regions'), true for a baseline run with --select.")
     regions: bool = Field(
         True,
         description="Selection of view regions (not in the paper): after the colour adjustment, the regions of a selected view "
