@@ -40,6 +40,7 @@ from ..correspond import correspondence
 from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers, restrict_gbuffers
+from ..sampling import bilinear
 from .config import SelectConfig
 
 
@@ -157,8 +158,8 @@ def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images
                 continue
             ys, xs = np.nonzero(overlap)
             c = coords[ys, xs]
-            lo, hi = (cv2.remap(r, c[:, 0].reshape(-1, 1), c[:, 1].reshape(-1, 1), cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3) for r in ranges[j])
+            # (bilinear, not cv2.remap: remap refuses maps of 32767 points or more)
+            lo, hi = (bilinear(r, c[:, 0], c[:, 1], border="replicate").astype(np.float32) for r in ranges[j])
             mine = blurred[i][ys, xs]
             d2 = (np.maximum(lo - mine, 0) ** 2 + np.maximum(mine - hi, 0) ** 2).sum(-1)
             seen[ys, xs] += 1

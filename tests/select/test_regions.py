@@ -165,3 +165,20 @@ def test_the_region_cut_runs_with_the_selection_and_the_alignment_of_full_only()
     assert regions_on(views_off)
     out = compute_select(views_off, 0)
     assert out.arrays["indices"].tolist() == [0, 1, 2, 3, 4] and out.attrs == {"enabled": True, "views": False}
+
+
+def test_large_views_are_judged_too(spot):
+    """Overlaps of more than 32767 pixels (OpenCV's remap refuses maps that long): two 512-px
+    views and a third, one of them patched, run and cut the patch."""
+    from consistentex.render import render_gbuffers
+    from consistentex.rig import RigConfig, default_rig
+
+    cams = default_rig(RigConfig(width=512, height=512, n_azimuth=12, elevations_deg=[10.0], top=False, bottom=False))
+    cams = cams[:3]
+    gb = render_gbuffers(spot, cams)
+    images = gb.albedo.copy()
+    region = _ellipse(gb.mask[1], 0.25, seed=1)
+    images[1] = _repaint(images[1], region)
+    res = inconsistent_regions(spot, gb, cams, images)
+    assert correspondence(spot, gb, cams, 1, 0)[1].sum() > 40000
+    assert res.fraction()[1] > 0.05 and res.fraction()[[0, 2]].max() == 0.0
