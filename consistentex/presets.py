@@ -47,11 +47,10 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 #: ``--method all``: the paper's table (every variant but those after it), in its order.
 PAPER_TABLE: tuple[str, ...] = ("average", "best-view", "mvs", "full", "full-no-select", "full-no-align", "full-1-iter")
 
-#: What ``consistentex demo`` changes from the defaults so that the paper's method runs in about
-#: two minutes on 2 cores (the figures behind each: benchmarks/README.md): 256 x 256 views, each
-#: view aligned with its 4 largest overlaps, the warp sampled at every third pixel, 2 alternations.
-DEMO_SETTINGS: tuple[str, ...] = ("rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3",
-                                  "alternation.iterations=2")
+#: What ``consistentex demo`` changes from the defaults so that the main job runs in about a minute
+#: on 2 cores (the figures behind each: benchmarks/README.md): 256 x 256 views, each view aligned with
+#: its 4 largest overlaps, the warp sampled at every third pixel (one alternation, the default).
+DEMO_SETTINGS: tuple[str, ...] = ("rig.width=256", "rig.height=256", "align.max_neighbours=4", "warp.stride=3")
 
 
 def iterations_override(n: int) -> str:

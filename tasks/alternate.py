@@ -101,7 +101,7 @@ def compute_color(ctx: RunContext, t: int) -> StageOutput:
                      regions_first_residual_after=res.residual_after)
         if cut.any():
             res = adjust_colors(ctx.mesh, restrict_gbuffers(gb, usable), cams, images, masks=usable,
-                                config=ctx.config.color)
+                                config=ctx.config.color, start=(res.c0, res.c1))
     attrs.update(residual_before=res.residual_before, residual_after=res.residual_after)
     return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel, "usable": usable}, attrs,
                        per_view=("images", "c0", "c1", "usable"))

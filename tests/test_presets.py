@@ -38,5 +38,5 @@ def test_variants_are_distinct_valid_configs_and_the_cli_switches_make_the_same(
 
 def test_demo_settings():
     c = load_config(None, list(DEMO_SETTINGS))
-    assert (c.rig.width, c.rig.height, c.align.max_neighbours, c.warp.stride, c.alternation.iterations) == (256, 256, 4, 3, 2)
+    assert (c.rig.width, c.rig.height, c.align.max_neighbours, c.warp.stride, c.alternation.iterations) == (256, 256, 4, 3, 1)
     assert c.method == "full"

@@ -772,7 +772,8 @@ def _mean_residual(images_u8: np.ndarray, prob: ColorProblem) -> float:
 
 
 def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray, masks: np.ndarray | None = None,
-                  config: ColorConfig | None = None, focus: dict | None = None) -> ColorResult:
+                  config: ColorConfig | None = None, focus: dict | None = None,
+                  start: tuple[np.ndarray, np.ndarray] | None = None) -> ColorResult:
     """Adjust the colours of overlapping views jointly (paper Sec. 3.3; see the module doc).
 
     Parameters
@@ -786,6 +787,9 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     focus : dict {(i, j): (H, W) bool} or None
         Focused overlap O_ij in view i's frame: ordered pair (i, j)'s terms use only its overlap
         pixels inside ``focus[(i, j)]``; pairs not in the dict use their whole overlap.
+    start : (c0, c1) or None
+        Controls to start the solver from (e.g. a fit of the same views with other masks); the
+        optimum is the same, found in fewer iterations.
 
     Returns
     -------
@@ -800,7 +804,7 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     config = _config(config)
     prob = color_problem(mesh, gb, cameras, images, masks, config, focus)
     t1 = time.perf_counter()
-    c0, c1, info = solve_color_problem(prob, config)
+    c0, c1, info = solve_color_problem(prob, config, x0=None if start is None else _controls_matrix(*start))
     rounds = config.robust_rounds if config.robust_scale is not None else 0
     base = prob.weight
     for _ in range(rounds):

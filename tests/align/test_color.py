@@ -344,6 +344,21 @@ def test_deterministic(ring, relit):
     assert np.array_equal(a.images, b.images) and np.array_equal(a.c0, b.c0) and np.array_equal(a.c1, b.c1)
 
 
+def test_a_warm_start_reaches_the_same_fit_in_fewer_iterations(ring, relit):
+    """``start``: the fit of the same views with part of one view masked off, started from the
+    fit without the mask (what the region cut does), against the same fit from zero."""
+    mesh, cams, gb, _ = ring
+    cfg = ColorConfig(stride=3, tol=1e-7)
+    first = adjust_colors(mesh, gb, cams, relit, config=cfg)
+    masks = gb.mask.copy()
+    masks[0, :, : masks.shape[2] // 3] = False
+    cold = adjust_colors(mesh, gb, cams, relit, masks=masks, config=cfg)
+    warm = adjust_colors(mesh, gb, cams, relit, masks=masks, config=cfg, start=(first.c0, first.c1))
+    assert warm.iterations < cold.iterations
+    assert np.abs(warm.c0 - cold.c0).max() < 2e-3 and np.abs(warm.c1 - cold.c1).max() < 2e-3
+    assert np.abs(warm.images.astype(int) - cold.images.astype(int)).max() <= 1
+
+
 # --------------------------------------------------------------------------------------------
 # errors
 
