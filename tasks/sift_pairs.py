@@ -74,6 +74,11 @@ def colour_adjusted(ctx: RunContext) -> bool:
     return ctx.store.has(COLOR_STAGE, "images")
 
 
+def colour_rows(ctx: RunContext) -> dict:
+    """``{candidate index: row}`` of the views Stage III a adjusted (the rows of its arrays)."""
+    return {int(v): k for k, v in enumerate(as_index(ctx.store.read(COLOR_STAGE, "views")))}
+
+
 def source_images(ctx: RunContext, views, group: str | None = None) -> np.ndarray:
     """(len(views), H, W, 3) uint8: the images of candidate ``views`` that Stage III b and c align:
     the colour-adjusted ones of ``iter/0/color`` when the run has them (method 'full'), else the
@@ -82,7 +87,7 @@ def source_images(ctx: RunContext, views, group: str | None = None) -> np.ndarra
     s = ctx.store
     idx = as_index(views)
     if colour_adjusted(ctx):
-        pos = {int(v): k for k, v in enumerate(as_index(s.read(COLOR_STAGE, "views")))}
+        pos = colour_rows(ctx)
         missing = [int(v) for v in idx if int(v) not in pos]
         if missing:
             raise StoreError(f"views {missing} are not among the colour-adjusted views of {s.path}/iter/0/color")
@@ -181,7 +186,7 @@ def usable_masks(ctx: RunContext, views) -> np.ndarray | None:
     idx = as_index(views)
     if not regions_on(ctx) or not s.has(COLOR_STAGE, "usable") or not s.attrs(COLOR_STAGE).get("regions_cut_px"):
         return None
-    pos = {int(v): k for k, v in enumerate(as_index(s.read(COLOR_STAGE, "views")))}
+    pos = colour_rows(ctx)
     out = np.ones((len(idx),) + tuple(s.read("render", "mask", idx[:1]).shape[1:]), dtype=bool)
     mine = [k for k, v in enumerate(idx) if int(v) in pos]
     if mine:
