@@ -11,7 +11,8 @@ import os
 from distributed.diagnostics.plugin import WorkerPlugin
 from prefect_dask import DaskTaskRunner
 
-from .worker_setup import ENGINE_LOG_ENV, _warm_in_background, drain_prefect_services, limit_threads, route_engine_logs
+from .worker_setup import (ENGINE_LOG_ENV, _warm_in_background, drain_prefect_services, interrupts_stay_here, limit_threads,
+                           route_engine_logs)
 
 
 class WorkerSetup(WorkerPlugin):
@@ -76,13 +77,14 @@ class ConsistentexDaskTaskRunner(DaskTaskRunner):
         return dup
 
     def __enter__(self):
-        out = super().__enter__()
-        # Start the cluster and register the setup plugin now, so that the workers warm up while
-        # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
-        # the parent flow's runner around every task it runs (hydrated_context), and registering
-        # the plugin from there again cost every task a round trip to all workers.
-        if not _in_dask_worker():
-            self.client  # noqa: B018
+        with interrupts_stay_here():  # a local cluster's workers leave a Ctrl-C to this process
+            out = super().__enter__()
+            # Start the cluster and register the setup plugin now, so that the workers warm up while
+            # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
+            # the parent flow's runner around every task it runs (hydrated_context), and registering
+            # the plugin from there again cost every task a round trip to all workers.
+            if not _in_dask_worker():
+                self.client  # noqa: B018
         return out
 
     @property
@@ -113,6 +115,10 @@ class BackgroundCluster:
         return self
 
     def _start(self) -> None:
+        with interrupts_stay_here():  # this thread's workers and loop leave a Ctrl-C to the run
+            self._start_cluster()
+
+    def _start_cluster(self) -> None:
         try:
             from distributed import Client, LocalCluster
 

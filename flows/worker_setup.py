@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 log = logging.getLogger("consistentex")
@@ -86,6 +88,35 @@ def _route_engine_warnings() -> None:
 
     show._consistentex_engine = True
     warnings.showwarning = show
+
+
+@contextmanager
+def interrupts_stay_here():
+    """Block SIGINT in this thread while the body runs, so that what the body starts (a local Dask
+    cluster's loop thread, its nannies' worker processes: threads inherit the signal mask, and a
+    spawned process keeps it across fork and exec) never takes a Ctrl-C itself.
+
+    A Ctrl-C in a terminal goes to the whole foreground process group, the workers included; a
+    worker that takes it prints a KeyboardInterrupt traceback over the run's one-line "interrupted"
+    (:func:`consistentex.flows.cli._stoppable`). The run's own process decides: it ends at once,
+    and its workers end with it. A SIGINT that arrives meanwhile waits until the body has run.
+    A no-op where threads have no signal masks (Windows).
+
+    multiprocessing's resource tracker is started first: starting it later, from the cluster's
+    loop thread, unblocks SIGINT in that thread (``resource_tracker.ensure_running`` blocks and
+    then *unblocks* SIGINT and SIGTERM around its spawn), and the workers spawned after it would
+    take a Ctrl-C again."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def limit_threads(n: int = 1) -> dict:

@@ -164,3 +164,43 @@ def test_engine_lines_go_to_the_file_and_not_the_terminal(tmp_path, capfd):
         for n, (prop, level, handlers) in saved.items():
             g = logging.getLogger(n)
             g.propagate, g.level, g.handlers = prop, level, handlers
+
+
+def _blocked(pid: int) -> int:
+    """The signal mask of ``pid``'s main thread (``SigBlk`` of /proc/PID/status)."""
+    with open(f"/proc/{pid}/status") as f:
+        return int(next(ln for ln in f if ln.startswith("SigBlk:")).split()[1], 16)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs /proc")
+@pytest.mark.parametrize("how", ["background", "task-runner"])
+def test_local_workers_leave_a_ctrl_c_to_the_run(how):
+    """A Ctrl-C reaches the terminal's whole process group: a local cluster's worker processes
+    must not take it (their KeyboardInterrupt tracebacks buried the run's one-line message). They
+    block SIGINT and live through one; the run's own thread takes it as before."""
+    import signal
+    import time
+
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, set())
+    if how == "background":
+        cluster = runtime.start_local_cluster(1)
+        address, close = cluster.address, cluster.close
+    else:
+        runner = runtime.dask_task_runner(n_workers=1)
+        runner.__enter__()
+        address, close = runner._client.scheduler.address, lambda: runner.__exit__(None, None, None)
+    try:
+        from distributed import Client
+
+        with Client(address, set_as_default=False) as client:
+            pids = list(client.run(os.getpid).values())
+        assert pids and all(pid != os.getpid() for pid in pids)
+        for pid in pids:
+            assert _blocked(pid) & (1 << (signal.SIGINT - 1)), f"worker {pid} takes SIGINT"
+            os.kill(pid, signal.SIGINT)
+        time.sleep(1.0)
+        for pid in pids:
+            os.kill(pid, 0)  # still there (raises ProcessLookupError otherwise)
+        assert signal.pthread_sigmask(signal.SIG_BLOCK, set()) == before  # this thread's mask restored
+    finally:
+        close()
