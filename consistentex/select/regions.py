@@ -34,13 +34,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from ..cameras import Camera
 from ..correspond import correspondence
 from ..errors import InputError
 from ..mesh import Mesh
 from ..render import GBuffers, restrict_gbuffers
-from ..sampling import bilinear
 from .config import SelectConfig
 
 
@@ -114,6 +114,41 @@ def _clean(contradicted: np.ndarray, judged: np.ndarray, n_object: int, sigma: f
     return m & judged
 
 
+@njit(cache=True, nogil=True)
+def _count_disagreements(coords, overlap, lo, hi, mine, thr2, seen, disagree):  # pragma: no cover (numba)
+    """Step 2 of the module doc for one pair (i, j), added into ``seen`` / ``disagree (H, W)
+    int32``: at every ``overlap`` pixel of view i, view j's range ``lo, hi (h, w, 3)`` looked up
+    bilinearly at ``coords`` (border replicated, as ``sampling.bilinear(border="replicate")``)
+    and the squared distance of ``mine (H, W, 3)`` to it compared with ``thr2``. One pass; the
+    numpy version (gather, two lookups, temporaries) cost 3.4 s of a 512-px run's 6.7."""
+    H, W = overlap.shape
+    h, w = lo.shape[0], lo.shape[1]
+    for y in range(H):
+        for x in range(W):
+            if not overlap[y, x]:
+                continue
+            cx = np.float64(coords[y, x, 0])
+            cy = np.float64(coords[y, x, 1])
+            x0 = min(max(int(np.floor(cx)), 0), w - 2)
+            y0 = min(max(int(np.floor(cy)), 0), h - 2)
+            fx = min(max(cx - x0, 0.0), 1.0)
+            fy = min(max(cy - y0, 0.0), 1.0)
+            d2 = 0.0
+            for c in range(3):
+                a = (lo[y0, x0, c] * (1 - fx) + lo[y0, x0 + 1, c] * fx) * (1 - fy) \
+                    + (lo[y0 + 1, x0, c] * (1 - fx) + lo[y0 + 1, x0 + 1, c] * fx) * fy
+                b = (hi[y0, x0, c] * (1 - fx) + hi[y0, x0 + 1, c] * fx) * (1 - fy) \
+                    + (hi[y0 + 1, x0, c] * (1 - fx) + hi[y0 + 1, x0 + 1, c] * fx) * fy
+                v = mine[y, x, c]
+                if a > v:
+                    d2 += (a - v) ** 2
+                if v > b:
+                    d2 += (v - b) ** 2
+            seen[y, x] += 1
+            if d2 > thr2:
+                disagree[y, x] += 1
+
+
 def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray,
                          masks: np.ndarray | None = None, config: SelectConfig | None = None) -> RegionResult:
     """The regions of each view that the other views contradict (module doc).
@@ -156,14 +191,7 @@ def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images
             coords, overlap = correspondence(mesh, view_gb, cameras, i, j)
             if not overlap.any():
                 continue
-            ys, xs = np.nonzero(overlap)
-            c = coords[ys, xs]
-            # (bilinear, not cv2.remap: remap refuses maps of 32767 points or more)
-            lo, hi = (bilinear(r, c[:, 0], c[:, 1], border="replicate").astype(np.float32) for r in ranges[j])
-            mine = blurred[i][ys, xs]
-            d2 = (np.maximum(lo - mine, 0) ** 2 + np.maximum(mine - hi, 0) ** 2).sum(-1)
-            seen[ys, xs] += 1
-            disagree[ys, xs] += d2 > thr2
+            _count_disagreements(coords, overlap, ranges[j][0], ranges[j][1], blurred[i], thr2, seen, disagree)
         judged[i] = seen >= int(cfg.region_min_others)
         contradicted[i] = judged[i] & (2 * disagree > seen)
         regions[i] = _clean(contradicted[i], judged[i], int(obj[i].sum()), sigma, float(cfg.region_min_fraction))

@@ -182,3 +182,34 @@ def test_large_views_are_judged_too(spot):
     res = inconsistent_regions(spot, gb, cams, images)
     assert correspondence(spot, gb, cams, 1, 0)[1].sum() > 40000
     assert res.fraction()[1] > 0.05 and res.fraction()[[0, 2]].max() == 0.0
+
+
+def test_the_fused_disagreement_count_matches_the_numpy_formula():
+    """``_count_disagreements`` (one numba pass) against step 2 of the module doc written with
+    ``sampling.bilinear`` (border replicated), coordinates inside, on and outside the image."""
+    from consistentex.sampling import bilinear
+    from consistentex.select.regions import _count_disagreements
+
+    rng = np.random.default_rng(3)
+    H, W, h, w = 23, 31, 17, 19
+    lo = rng.random((h, w, 3), dtype=np.float32) * 0.6
+    hi = lo + rng.random((h, w, 3), dtype=np.float32) * 0.3
+    mine = rng.random((H, W, 3), dtype=np.float32)
+    coords = np.stack([rng.uniform(-2, w + 1, (H, W)), rng.uniform(-2, h + 1, (H, W))], -1).astype(np.float32)
+    coords[0, :, 0] = np.arange(W) % w  # integer positions, the last row and column included
+    overlap = rng.random((H, W)) < 0.7
+    thr2 = 0.1 ** 2
+    seen = np.full((H, W), 2, np.int32)
+    disagree = np.ones((H, W), np.int32)
+    _count_disagreements(coords, overlap, lo, hi, mine, thr2, seen, disagree)
+    ys, xs = np.nonzero(overlap)
+    c = coords[ys, xs].astype(np.float64)
+    a, b = (bilinear(r.astype(np.float64), c[:, 0], c[:, 1], border="replicate") for r in (lo, hi))
+    m = mine[ys, xs]
+    d2 = (np.maximum(a - m, 0) ** 2 + np.maximum(m - b, 0) ** 2).sum(-1)
+    want_seen = np.full((H, W), 2, np.int32)
+    want_seen[ys, xs] += 1
+    want = np.ones((H, W), np.int32)
+    want[ys, xs] += d2 > thr2
+    assert np.array_equal(seen, want_seen) and np.array_equal(disagree, want)
+    assert 0 < (disagree > 1).sum() < overlap.sum()  # both outcomes occur
