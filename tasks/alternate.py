@@ -99,9 +99,9 @@ def compute_color(ctx: RunContext, t: int) -> StageOutput:
         cut = reg.regions.reshape(len(sel), -1).sum(1)
         attrs.update(regions_cut_px=int(cut.sum()), regions_fraction=[round(float(f), 4) for f in reg.fraction()],
                      regions_first_residual_after=res.residual_after)
-        if cut.any():
+        if cut.any():  # one solve more of the first fit's reweighting, without the regions
             res = adjust_colors(ctx.mesh, restrict_gbuffers(gb, usable), cams, images, masks=usable,
-                                config=ctx.config.color, start=(res.c0, res.c1))
+                                config=ctx.config.color, start=(res.c0, res.c1), rounds=0, weights_at_start=True)
     attrs.update(residual_before=res.residual_before, residual_after=res.residual_after)
     return StageOutput({"images": res.images, "c0": res.c0, "c1": res.c1, "views": sel, "usable": usable}, attrs,
                        per_view=("images", "c0", "c1", "usable"))

@@ -773,7 +773,8 @@ def _mean_residual(images_u8: np.ndarray, prob: ColorProblem) -> float:
 
 def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray, masks: np.ndarray | None = None,
                   config: ColorConfig | None = None, focus: dict | None = None,
-                  start: tuple[np.ndarray, np.ndarray] | None = None) -> ColorResult:
+                  start: tuple[np.ndarray, np.ndarray] | None = None, rounds: int | None = None,
+                  weights_at_start: bool = False) -> ColorResult:
     """Adjust the colours of overlapping views jointly (paper Sec. 3.3; see the module doc).
 
     Parameters
@@ -790,6 +791,15 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     start : (c0, c1) or None
         Controls to start the solver from (e.g. a fit of the same views with other masks); the
         optimum is the same, found in fewer iterations.
+    rounds : int or None
+        Reweighted solves after the first (None: ``config.robust_rounds``; with
+        ``config.robust_scale`` None there are none).
+    weights_at_start : bool
+        With ``start``: the first solve already uses the robust (Cauchy) weights of the residuals
+        at ``start``, so that the fit continues the iterative reweighting of the fit that gave
+        ``start`` instead of starting it over (the region cut's second fit: one solve, where
+        starting over took three; on a 512-px case its images differ from those of the three
+        by 0.05 levels on average, at most 2).
 
     Returns
     -------
@@ -804,15 +814,21 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     config = _config(config)
     prob = color_problem(mesh, gb, cameras, images, masks, config, focus)
     t1 = time.perf_counter()
-    c0, c1, info = solve_color_problem(prob, config, x0=None if start is None else _controls_matrix(*start))
-    rounds = config.robust_rounds if config.robust_scale is not None else 0
+    robust = config.robust_scale is not None
     base = prob.weight
-    for _ in range(rounds):
-        # IRLS: Cauchy weights of the residuals at the current solution (see robust_scale)
-        X = _controls_matrix(c0, c1)
+
+    def reweighted(X):
+        # IRLS: Cauchy weights of the residuals at X (see robust_scale)
         e = np.linalg.norm(_Operator(prob, config).censored_residual(X), axis=1)
-        prob = replace(prob, weight=base / (1.0 + (e / config.robust_scale) ** 2))
-        c0, c1, more = solve_color_problem(prob, config, x0=X)
+        return replace(prob, weight=base / (1.0 + (e / config.robust_scale) ** 2))
+
+    x0 = None if start is None else _controls_matrix(*start)
+    first = reweighted(x0) if robust and weights_at_start and x0 is not None else prob
+    c0, c1, info = solve_color_problem(first, config, x0=x0)
+    rounds = (config.robust_rounds if rounds is None else int(rounds)) if robust else 0
+    for _ in range(rounds):
+        X = _controls_matrix(c0, c1)
+        c0, c1, more = solve_color_problem(reweighted(X), config, x0=X)
         info = {**more, "iterations": info["iterations"] + more["iterations"]}
     t2 = time.perf_counter()
     images = np.asarray(images)

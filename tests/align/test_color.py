@@ -359,6 +359,25 @@ def test_a_warm_start_reaches_the_same_fit_in_fewer_iterations(ring, relit):
     assert np.abs(warm.images.astype(int) - cold.images.astype(int)).max() <= 1
 
 
+def test_a_fit_continued_from_a_start_is_the_reweighted_fit_in_one_solve(ring, relit):
+    """``weights_at_start`` with ``rounds=0`` (the region cut's second fit): one solve with the
+    Cauchy weights at the start gives the robust fit that a cold start reaches in 1 + 2 solves,
+    in fewer iterations; without the start weights the one solve is the unweighted fit."""
+    mesh, cams, gb, _ = ring
+    cfg = ColorConfig(stride=3)
+    first = adjust_colors(mesh, gb, cams, relit, config=cfg)
+    masks = gb.mask.copy()
+    masks[0, :, : masks.shape[2] // 3] = False
+    cold = adjust_colors(mesh, gb, cams, relit, masks=masks, config=cfg)
+    go_on = adjust_colors(mesh, gb, cams, relit, masks=masks, config=cfg, start=(first.c0, first.c1), rounds=0,
+                          weights_at_start=True)
+    plain = adjust_colors(mesh, gb, cams, relit, masks=masks, config=cfg, start=(first.c0, first.c1), rounds=0)
+    assert go_on.iterations < cold.iterations
+    near = lambda r: max(np.abs(r.c0 - cold.c0).max(), np.abs(r.c1 - cold.c1).max())  # noqa: E731
+    assert near(go_on) < 5e-3 and near(go_on) < 0.5 * near(plain), (near(go_on), near(plain))
+    assert np.abs(go_on.images.astype(int) - cold.images.astype(int)).max() <= 2
+
+
 # --------------------------------------------------------------------------------------------
 # errors
 
