@@ -201,6 +201,8 @@ def compute_warp(ctx: RunContext, t: int) -> StageOutput:
     if t > 0 and ctx.config.warp.warm_start and ctx.store.has(warp_stage(t - 1), "controls"):
         prior = np.asarray(ctx.store.read(warp_stage(t - 1), "controls"))
     terms = _warp_terms(ctx, t, sel, gb, cams, flows or None, focus)
+    if terms is not None:  # the flows are in the terms now: free their full-size fields before the solve
+        flows = {}
     with view_blocks(ctx.config.runtime) as map_fn:
         res = align_views(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows or None,
                           focus=focus or None, config=ctx.config.warp, prior=prior, map_fn=map_fn, terms=terms)
