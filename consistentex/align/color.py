@@ -73,8 +73,14 @@ deviation of the adjusted foreground over that of the input and of the clean vie
   agrees better and compresses contrast more: spot, severity 0.3, 256 px: mu1 0.01 -> RMSE 5.6,
   contrast 0.85; 0.05 -> 7.3, 0.90; 0.2 -> 8.4, 0.93; RMSE before 12.9).
 
-**Solver.** A Jacobi-preconditioned accelerated projected gradient (FISTA with
-gradient-based adaptive restart). The Hessian is never formed: the data term is applied through
+**Solver.** The constraints are rarely active at the optimum (none was on the demo and a
+512-px case: the controls stayed within [-0.2, 0.8]), so the unconstrained quadratic is solved
+first, by Jacobi-preconditioned conjugate gradients; when its minimiser is feasible it is the
+QP's optimum (the KKT conditions hold with zero multipliers), found in 2-3 times fewer
+Hessian products than the projected method needs (demo: 82 against 139, with a lower
+objective). Otherwise (or with censored samples, whose data term is not quadratic), a
+Jacobi-preconditioned accelerated projected gradient (FISTA with gradient-based adaptive
+restart) starts from the projection of that minimiser. The Hessian is never formed: the data term is applied through
 one sparse matrix of the samples' B-spline weights (16 per end of each residual), shared by the
 three channels and by ``c0``/``c1``; the projection onto ``{c0, c1 >= -expand, c0 + c1 <= 1}`` is the
 closed-form projection onto a triangle, per control. Checked against cvxpy/Clarabel in the tests.
@@ -601,24 +607,37 @@ def _project(Y: np.ndarray, s0: np.ndarray, s1: np.ndarray, b: float = 0.0) -> n
 
 
 def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Solve the colour QP of ``prob``.
+    """Solve the colour QP of ``prob`` (module doc, "Solver").
 
-    Jacobi-preconditioned FISTA with gradient-based adaptive restart; the step is the inverse of
-    1.1 x the largest eigenvalue of the preconditioned Hessian (power iteration, fixed start).
+    Without censored samples, the unconstrained minimiser by preconditioned CG from ``x0``,
+    returned when feasible. Otherwise Jacobi-preconditioned FISTA with gradient-based adaptive
+    restart (from the projected CG minimiser, or ``x0``); its step is the inverse of 1.2 x the
+    largest eigenvalue of the preconditioned Hessian (power iteration, fixed start).
 
     Returns
     -------
     c0, c1 : (n, 3, L, L) float64
-    info : dict with ``iterations``, ``converged``, ``objective_before``, ``objective_after``
-        (summed over channels), ``lipschitz``.
+    info : dict with ``iterations`` (Hessian products of CG plus FISTA steps), ``converged``,
+        ``objective_before``, ``objective_after`` (summed over channels), ``lipschitz`` (None
+        without FISTA), ``method`` (``"cg"``, ``"cg+fista"`` or ``"fista"``).
     """
     config = _config(config)
     op = _Operator(prob, config)
     n = prob.shape[0]
     L = prob.L
     nv = n * L * L
-    sq = np.sqrt(op.d)                  # y = sq * x
     act = op.active
+    b = float(config.expand)
+    X = np.zeros((nv, 6)) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(nv, 6).copy()
+    X[~act] = 0.0
+    cg_iterations = 0
+    if not op.side.any():  # a quadratic: its unconstrained minimiser first (module doc, "Solver")
+        X_u, cg_iterations, cg_ok = _unconstrained_minimiser(op, X)
+        if cg_ok and _is_feasible(X_u, b):
+            return _solution(op, X_u, n, L, {"iterations": cg_iterations, "converged": True, "lipschitz": None,
+                                             "method": "cg"})
+        X = _project_plain(X_u, b)
+    sq = np.sqrt(op.d)                  # y = sq * x
     # power iteration on D^-1/2 H D^-1/2 (deterministic start)
     v = np.where(act[:, None], 1.0, 0.0) * np.linspace(1.0, 2.0, 6)[None, :]
     lam = 1.0
@@ -631,9 +650,6 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
         v = w / nrm
     lip = 1.2 * max(lam, 1e-12)  # 12 power steps reach within ~5 % of the top eigenvalue here
     s0, s1 = sq[:, :3], sq[:, 3:]
-    X = np.zeros((nv, 6)) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(nv, 6).copy()
-    X[~act] = 0.0
-    b = float(config.expand)
     Y = _project(X * sq, s0, s1, b)
     Z = Y.copy()
     theta = 1.0
@@ -659,13 +675,61 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
     X = Y / sq
     X[~act] = 0.0
     X = _feasible(X, b)
+    return _solution(op, X, n, L, {"iterations": cg_iterations + it, "converged": converged, "lipschitz": lip,
+                                   "method": "cg+fista" if cg_iterations else "fista"})
+
+
+#: Relative residual (preconditioned CG, against the gradient at zero) at which the unconstrained
+#: minimiser is taken: the controls then lie within ~1e-4 of the optimum, as close as the
+#: projected method's ``tol`` gets (measured on the demo), at a lower objective.
+CG_RTOL = 1e-6
+
+
+def _unconstrained_minimiser(op: "_Operator", X0: np.ndarray) -> tuple[np.ndarray, int, bool]:
+    """Minimise ``op``'s quadratic objective over the active controls without the constraints:
+    solve ``H X = -grad(0)`` by CG from ``X0``, preconditioned by the Hessian's diagonal
+    (``op.d``). Returns ``(X, iterations, converged)``."""
+    from scipy.sparse import linalg as sla
+
+    shape = X0.shape
+    size = X0.size
+    rhs = -op.gradient(np.zeros(shape)).reshape(-1)
+    dinv = np.where(op.active[:, None], 1.0 / op.d, 0.0).reshape(-1)
+    H = sla.LinearOperator((size, size), dtype=np.float64,
+                           matvec=lambda v: op.hessian_vec(np.reshape(v, shape)).reshape(-1))
+    M = sla.LinearOperator((size, size), dtype=np.float64, matvec=lambda v: dinv * np.ravel(v))
+    its = [0]
+
+    def count(_):
+        its[0] += 1
+
+    x, info = sla.cg(H, rhs, x0=X0.reshape(-1), rtol=CG_RTOL, atol=0.0, maxiter=10 * int(op.n_a) + 100, M=M,
+                     callback=count)
+    X = x.reshape(shape)
+    X[~op.active] = 0.0
+    return X, its[0], info == 0 and bool(np.isfinite(X).all())
+
+
+def _is_feasible(X: np.ndarray, b: float) -> bool:
+    """Whether controls ``X (nv, 6)`` lie in {c >= -b, c0 + c1 <= 1} (to float round-off)."""
+    return bool((X >= -b - 1e-12).all() and (X[:, :3] + X[:, 3:] <= 1.0 + 1e-12).all())
+
+
+def _project_plain(X: np.ndarray, b: float) -> np.ndarray:
+    """The Euclidean projection of controls ``X (nv, 6)`` onto the constraint set."""
+    one = np.ones((X.shape[0], 3))
+    return _project(X, one, one, b)
+
+
+def _solution(op: "_Operator", X: np.ndarray, n: int, L: int, info: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    nv = X.shape[0]
     obj0 = float(op.objective(np.zeros((nv, 6))).sum())
     obj1 = float(op.objective(X).sum())
     if not np.isfinite(obj1) or obj1 > obj0 * (1 + 1e-9):
         raise SolverError(f"colour QP solver diverged: objective {obj1} at the solution, {obj0} at the identity")
     c = X.reshape(n, L, L, 2, 3).transpose(3, 0, 4, 1, 2)  # (2, n, 3, L, L)
     return np.ascontiguousarray(c[0]), np.ascontiguousarray(c[1]), {
-        "iterations": it, "converged": converged, "objective_before": obj0, "objective_after": obj1, "lipschitz": lip}
+        **info, "objective_before": obj0, "objective_after": obj1}
 
 
 def _feasible(X: np.ndarray, b: float = 0.0) -> np.ndarray:

@@ -129,7 +129,7 @@ def test_fused_gradient_equals_the_sparse_matrix_products(ring, relit):
 @pytest.mark.parametrize("expand,bright", [(0.0, False), (0.5, False), (0.5, True)])
 def test_solver_matches_cvxpy_clarabel(ring, relit, expand, bright):
     """The documented objective, rebuilt here from the samples with scipy's B-splines and solved by
-    Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our FISTA, with the
+    Clarabel: same optimum (objective rel. 1e-6) and same controls (1e-3) as our solver, with the
     paper's bounds c >= 0 and with the expanded ones c >= -expand; ``bright``: the views lit up
     until many samples clip, whose residuals count on one side only (censored)."""
     cp = pytest.importorskip("cvxpy")
@@ -147,6 +147,9 @@ def test_solver_matches_cvxpy_clarabel(ring, relit, expand, bright):
     assert (side != 0).mean() > 0.05 if bright else True
     c0, c1, info = solve_color_problem(prob, cfg)
     assert info["converged"]
+    # every path of the solver: bounds active at the unconstrained minimiser (c >= 0), none
+    # active (CG alone), censored samples (FISTA alone)
+    assert info["method"] == ("fista" if bright else "cg" if expand else "cg+fista"), info["method"]
 
     n, H, W = prob.shape
     L = cfg.L
