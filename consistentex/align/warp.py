@@ -58,7 +58,8 @@ the identity ``r_ij = f_ij`` exactly and zero flows leave every view untouched
 (:func:`composed_residual`). The unknowns are the control displacements ``d_i``.
 
 Assembly. The rows of the normal equations that view i's terms (i, j) add are one pure function,
-:func:`assemble_view_block` (blocks (i,i), (j,j), (i,j), (j,i) and the gradient), summed by the
+:func:`assemble_view_block` (blocks (i,i), (j,j), (i,j) and the gradient; (j,i) is the
+transpose of (i,j), used as such and never stored), summed by the
 driver :func:`solve_controls`, which takes a ``map_fn`` (builtin ``map`` by default; a process
 pool's or Dask's ``map`` fan the views out). Products of the 4 x 4 supports are accumulated by
 ``np.bincount`` into ``L^2 x L^2`` bins, so neither J nor a per-pixel triplet list is formed.
@@ -158,7 +159,9 @@ def _regularizer(L: int, mu1: float, mu2: float) -> sparse.csr_matrix:
 def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stats: dict,
            cache: dict) -> np.ndarray:
     """Solve the normal equations given as ``grid[a][b]``, the ``(m, m)`` CSR blocks of views a, b
-    (None where zero; every diagonal block present)."""
+    (None where zero; every diagonal block present) of which only one of ``(a, b)``, ``(b, a)``
+    may be stored off the diagonal: the matrix is ``D + U + U^T``, ``U`` the stored off-diagonal
+    blocks (a block stored on both sides counts with its transpose on the other)."""
     if config.solver == "splu":
         Hm = _global_matrix(grid, n, m)
         stats["matrix_nnz"] = int(Hm.nnz)
@@ -172,13 +175,18 @@ def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stat
         stats["precond_nnz"] = int(sum(lu.L.nnz + lu.U.nnz for lu in cache["lus"]))
         stats["diag_blocks_nnz"] = int(sum(grid[v][v].nnz for v in range(n)))
     lus = cache["lus"]
-    stats["matrix_nnz"] = int(sum(b.nnz for row in grid for b in row if b is not None))
-    rows = [[(b, blk) for b, blk in enumerate(row) if blk is not None] for row in grid]
+    off = [(a, b, blk) for a, row in enumerate(grid) for b, blk in enumerate(row) if blk is not None and a != b]
+    stats["matrix_nnz"] = int(sum(grid[v][v].nnz for v in range(n)) + sum(blk.nnz for _, _, blk in off))  # held
 
     def matvec(x):
-        # block by block: the global matrix is never assembled (it would double the memory)
+        # block by block, each stored off-diagonal block also as its transpose (a CSC view, no
+        # copy): the global matrix is never assembled (it would double the memory)
         x = np.asarray(x).reshape(n, m)
-        return np.concatenate([sum(blk @ x[b] for b, blk in row) for row in rows])
+        y = np.stack([grid[v][v] @ x[v] for v in range(n)])
+        for a, b, blk in off:
+            y[a] += blk @ x[b]
+            y[b] += blk.T @ x[a]
+        return y.reshape(-1)
 
     def prec(x):
         x = np.asarray(x).reshape(-1)
@@ -199,8 +207,19 @@ def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stat
 
 
 def _global_matrix(grid: list, n: int, m: int) -> sparse.csr_matrix:
+    """The whole matrix ``D + U + U^T`` of :func:`_solve`'s ``grid``."""
+    full = [[None] * n for _ in range(n)]
+    for a, row in enumerate(grid):
+        for b, blk in enumerate(row):
+            if blk is None:
+                continue
+            if a == b:
+                full[a][a] = blk
+            else:
+                full[a][b] = blk if full[a][b] is None else full[a][b] + blk
+                full[b][a] = blk.T.tocsr() if full[b][a] is None else full[b][a] + blk.T
     empty = sparse.csr_matrix((m, m))
-    rows = [sparse.hstack([b if b is not None else empty for b in row], format="csr") for row in grid]
+    rows = [sparse.hstack([b if b is not None else empty for b in row], format="csr") for row in full]
     return sparse.vstack(rows, format="csr")
 
 

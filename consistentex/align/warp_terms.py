@@ -127,7 +127,8 @@ class BlockPattern:
     of each of a group's 16 x 16 support products; nnz : entries of one coordinate block;
     indptr, indices, perm : CSR structure of the ``(2 L^2, 2 L^2)`` block ``[[xx, xy], [yx, yy]]``
     and, for each of its entries, the index into the coordinate-block-major value vector
-    (``cd * nnz + e``); indptr_t, indices_t, perm_t : the same for the transposed block.
+    (``cd * nnz + e``). The (j, i) block is this one's transpose (the normal equations are
+    symmetric): the solver uses it as such, so it has no pattern of its own.
     """
 
     grp: np.ndarray
@@ -136,9 +137,6 @@ class BlockPattern:
     indptr: np.ndarray
     indices: np.ndarray
     perm: np.ndarray
-    indptr_t: np.ndarray
-    indices_t: np.ndarray
-    perm_t: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +146,7 @@ class PairTerms:
     Attributes
     ----------
     i, j : int, the views (indices into the controls).
-    p : (N, 2) float64, sample pixels of view i; base_p (N,) int64, A (N, 16) float64: b(p).
+    p : (N, 2) float64, sample pixels of view i; base_p (N,) int64, A (N, 16) float32: b(p).
     q : (N, 2) float64, ``g_ji(p)`` in view j; base_q, B: b(q).
     f : (N, 2) float64, ``f_ij(p)``; w : (N,) float64, weight (confidence times the scale s).
     field : (h, w, 2) float32, ``correspondence(..., j, i)`` (the paper's g_ij) on the window of
@@ -241,8 +239,11 @@ def _lookup_window(coords: np.ndarray, cell_ok: np.ndarray) -> tuple[np.ndarray,
 def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern, origin=None) -> PairTerms:
     """The terms from their samples; ``corr_ji = (coords, overlap, cell_ok)`` of the whole view j,
     or, with ``origin``, a lookup window already cut (``PairTerms.field, _, cell_ok``)."""
+    # the basis weights as float32 (the kernels sum them in float64): half the memory of the
+    # terms' largest per-sample arrays; the displacements moved by 2e-7 px at most (a 512-px case)
     base_p, A = basis(lattice, p)
     base_q, B = basis(lattice, q)
+    A, B = A.astype(np.float32), B.astype(np.float32)
     pattern = _pair_pattern(base_p, base_q, lattice.L) if with_pattern and len(p) else None
     if origin is None:
         fld, cells, origin = _lookup_window(corr_ji[0], corr_ji[2])
@@ -443,19 +444,17 @@ def _pair_pattern(base_p: np.ndarray, base_q: np.ndarray, L: int) -> BlockPatter
            for cd in range(4)]
     blk = sparse.bmat([[one[0], one[1]], [one[2], one[3]]], format="csr")
     blk.sort_indices()
-    bt = blk.T.tocsr()
-    bt.sort_indices()
     # int32 positions: a pattern holds 256 per group and 4 per entry (half the memory of int64)
     return BlockPattern(grp.reshape(-1).astype(np.int64), inv.reshape(len(key), 256).astype(np.int32), nnz,
-                        blk.indptr, blk.indices, (blk.data - 1).astype(np.int32),
-                        bt.indptr, bt.indices, (bt.data - 1).astype(np.int32))
+                        blk.indptr, blk.indices, (blk.data - 1).astype(np.int32))
 
 
 @dataclass(frozen=True, eq=False)
 class ViewBlock:
     """What one view's terms add to the normal equations (see :func:`assemble_view_block`).
 
-    blocks : dict ``(a, b) -> (2 L^2, 2 L^2) CSR``, a != b: the rows of view a, columns of view b;
+    blocks : dict ``(a, b) -> (2 L^2, 2 L^2) CSR``, a != b: the rows of view a, columns of view b
+        (the block (b, a) of these terms is its transpose, not stored);
     stencils : dict ``a -> (L^2 * 49, 3) float64``, the diagonal block (a, a) as 7 x 7 stencils of
         its coordinate blocks xx, xy (= yx), yy (see ``_stencils_to_block``);
     grad : dict ``a -> (2 L^2,) float64``; data : float, its data objective ``sum w |r|^2``;
@@ -513,11 +512,8 @@ def assemble_view_block(terms: list[PairTerms] | tuple, deltas: np.ndarray, L: i
         pt = t.pattern
         vals = np.zeros((pt.nnz, 4))
         _pattern_kernel(pt.grp, t.orders[2], pt.pos, t.A, t.B, np.ascontiguousarray(-w[:, None] * M.reshape(-1, 4)), vals)
-        flat = vals.T.ravel()
-        for key, d, ind, ptr in (((i, j), flat[pt.perm], pt.indices, pt.indptr),
-                                 ((j, i), flat[pt.perm_t], pt.indices_t, pt.indptr_t)):
-            blk = sparse.csr_matrix((d, ind, ptr), shape=(m, m))
-            blocks[key] = blocks[key] + blk if key in blocks else blk
+        blk = sparse.csr_matrix((vals.T.ravel()[pt.perm], pt.indices, pt.indptr), shape=(m, m))
+        blocks[(i, j)] = blocks[(i, j)] + blk if (i, j) in blocks else blk
         ip = (t.base_p[:, None] + off[None]).ravel()
         iq = (t.base_q[:, None] + off[None]).ravel()
         gi = np.concatenate([np.bincount(ip, (t.A * (w * r[:, 0])[:, None]).ravel(), minlength=L2),

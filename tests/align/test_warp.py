@@ -158,7 +158,8 @@ def test_jacobian_matches_central_differences(triple):
     H[:m, :m] = _stencils_to_block(vb.stencils[0], L).toarray()
     H[m:, m:] = _stencils_to_block(vb.stencils[1], L).toarray()
     H[:m, m:] = vb.blocks[(0, 1)].toarray()
-    H[m:, :m] = vb.blocks[(1, 0)].toarray()
+    assert (1, 0) not in vb.blocks  # the transpose of (0, 1), never stored
+    H[m:, :m] = vb.blocks[(0, 1)].toarray().T
     grad = np.concatenate([vb.grad[0], vb.grad[1]])
     scale = np.abs(H_fd).max()
     np.testing.assert_allclose(H, H_fd, atol=1e-5 * scale)
