@@ -187,10 +187,17 @@ def drift_residual(mesh: Mesh, gb: GBuffers, cams: list[Camera], i: int, j: int,
     return (at(g_ji, s) - grid).astype(np.float32), valid
 
 
+_SQUARE = np.ones((3, 3), np.uint8)
+
+
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask (H, W) bool`` eroded ``px`` times by the 3 x 3 square, outside the image counting as
+    False: ``scipy.ndimage.binary_erosion(mask, ones((3, 3)), iterations=px, border_value=0)``
+    (tests/align/test_pairs.py checks the two agree), by OpenCV, ~90x faster at 512 px."""
     if px <= 0:
         return mask
-    return ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), iterations=px, border_value=0)
+    m = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    return cv2.erode(m, _SQUARE, iterations=int(px), borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
 
 
 def _sample_mask(mask: np.ndarray, coords: np.ndarray) -> np.ndarray:
@@ -279,14 +286,24 @@ def _check(gb: GBuffers, cams: list[Camera], images: np.ndarray, i: int, j: int,
 
 
 def warped_into(mesh: Mesh, gb: GBuffers, cams: list[Camera], images: np.ndarray, a: int, b: int,
-                coords=None, overlap=None) -> np.ndarray:
+                coords=None, overlap=None, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """View ``b`` brought into view ``a``'s frame through the ground-truth map (the image SIFT
     Flow aligns view ``a`` to: see :func:`warp_to_view`); ``coords, overlap`` of
-    ``correspondence(mesh, gb, cams, a, b)`` when already computed."""
+    ``correspondence(mesh, gb, cams, a, b)`` when already computed. ``window (y0, y1, x0, x1)``:
+    only those pixels are needed: they are the same, the warp is computed on the smallest box
+    holding the window and every pixel it resamples (so each pixel's nearest resampled one is
+    inside too), and outside that box the image is view ``a``'s own."""
     if coords is None or overlap is None:
         coords, overlap = correspondence(mesh, gb, cams, a, b)
     use = overlap & _sample_mask(_erode(gb.mask[b], 1), coords)
-    return warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
+    if window is None or not use.any():
+        return warp_to_view(images[b], coords, use, images[a], extend=gb.mask[a])
+    u0, u1, v0, v1 = flow_window(use, 0)
+    y0, y1, x0, x1 = min(window[0], u0), max(window[1], u1), min(window[2], v0), max(window[3], v1)
+    box = (slice(y0, y1), slice(x0, x1))
+    out = np.array(images[a], copy=True)
+    out[box] = warp_to_view(images[b], coords[box], use[box], images[a][box], extend=gb.mask[a][box])
+    return out
 
 
 def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px, reduce) -> tuple[np.ndarray, np.ndarray]:
@@ -295,8 +312,8 @@ def _one_way(mesh, gb, cams, images, a, b, focus, config, erode_px, reduce) -> t
     H, W = m.shape
     if not m.any():  # sift_flow refuses an empty mask; no overlap left means no flow
         return np.zeros((H, W, 2), np.float32), m
-    warped = warped_into(mesh, gb, cams, images, a, b, coords, overlap)
     y0, y1, x0, x1 = flow_window(m, FLOW_MARGIN_PX * reduce)
+    warped = warped_into(mesh, gb, cams, images, a, b, coords, overlap, window=(y0, y1, x0, x1))
     flow = np.zeros((H, W, 2), np.float32)
     flow[y0:y1, x0:x1] = reduced_sift_flow(images[a][y0:y1, x0:x1], warped[y0:y1, x0:x1], m[y0:y1, x0:x1],
                                            config, reduce)

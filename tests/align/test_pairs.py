@@ -291,3 +291,37 @@ def test_bad_inputs(scene):
         pair_flow(mesh, gb, cams, gb.albedo, 0, 1, focus_i=np.ones((4, 4), bool))
     with pytest.raises(InputError, match="camera"):
         pair_flow(mesh, gb, cams[:3], gb.albedo, 0, 1)
+
+
+def test_the_silhouette_erosion_is_scipys():
+    """``pairs._erode`` (OpenCV) against ``scipy.ndimage.binary_erosion`` with the 3 x 3 square,
+    the outside counting as background, on blobs touching the image border."""
+    from consistentex.align.pairs import _erode
+
+    rng = np.random.default_rng(5)
+    for trial in range(8):
+        m = ndimage.binary_dilation(rng.random((61, 83)) < 0.03, iterations=4)
+        m[0, ::3] = True
+        m[:, -1] = trial % 2 == 0
+        for px in (0, 1, 2, 3):
+            want = m if px == 0 else ndimage.binary_erosion(m, structure=np.ones((3, 3), bool), iterations=px,
+                                                            border_value=0)
+            got = _erode(m, px)
+            assert got.dtype == bool and np.array_equal(got, want), (trial, px)
+
+
+def test_the_warp_into_a_window_is_the_whole_warp_there(scene, drifted):
+    """``warped_into(..., window=)`` (what the pair flows compute) gives the pixels of the whole
+    warp inside the window, for windows smaller than, across and beyond the overlap."""
+    from consistentex.align.pairs import flow_window, warped_into
+
+    mesh, cams, gb, _ = scene
+    _, images, _ = drifted
+    for a, b in ((I, J), (J, I), (0, 3)):
+        coords, overlap = correspondence(mesh, gb, cams, a, b)
+        full = warped_into(mesh, gb, cams, images, a, b, coords, overlap)
+        y0, y1, x0, x1 = flow_window(overlap, 0)
+        for w in ((y0, y1, x0, x1), (y0 + 5, y0 + 30, x0 + 3, x1 - 4), (0, S, 0, S), flow_window(overlap, 24)):
+            got = warped_into(mesh, gb, cams, images, a, b, coords, overlap, window=w)
+            assert np.array_equal(got[w[0]:w[1], w[2]:w[3]], full[w[0]:w[1], w[2]:w[3]]), (a, b, w)
+        assert (full[y0:y1, x0:x1] != images[a][y0:y1, x0:x1]).any()  # the warp changed something there
