@@ -175,17 +175,17 @@ def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stat
         stats["precond_nnz"] = int(sum(lu.L.nnz + lu.U.nnz for lu in cache["lus"]))
         stats["diag_blocks_nnz"] = int(sum(grid[v][v].nnz for v in range(n)))
     lus = cache["lus"]
-    off = [(a, b, blk) for a, row in enumerate(grid) for b, blk in enumerate(row) if blk is not None and a != b]
-    stats["matrix_nnz"] = int(sum(grid[v][v].nnz for v in range(n)) + sum(blk.nnz for _, _, blk in off))  # held
+    # each stored off-diagonal block with its transpose (a CSC view of the same arrays, no copy)
+    off = [(a, b, blk, blk.T) for a, row in enumerate(grid) for b, blk in enumerate(row) if blk is not None and a != b]
+    stats["matrix_nnz"] = int(sum(grid[v][v].nnz for v in range(n)) + sum(blk.nnz for _, _, blk, _ in off))  # held
 
     def matvec(x):
-        # block by block, each stored off-diagonal block also as its transpose (a CSC view, no
-        # copy): the global matrix is never assembled (it would double the memory)
+        # block by block: the global matrix is never assembled (it would double the memory)
         x = np.asarray(x).reshape(n, m)
         y = np.stack([grid[v][v] @ x[v] for v in range(n)])
-        for a, b, blk in off:
+        for a, b, blk, blk_t in off:
             y[a] += blk @ x[b]
-            y[b] += blk.T @ x[a]
+            y[b] += blk_t @ x[a]
         return y.reshape(-1)
 
     def prec(x):
@@ -290,6 +290,10 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
             del vb
         for a in range(n):
             grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
+            for c in range(a):  # (a, c) below the diagonal joins (c, a) above it, transposed
+                if grid[a][c] is not None:
+                    low, grid[a][c] = grid[a][c].T, None
+                    grid[c][a] = low.tocsr() if grid[c][a] is None else grid[c][a] + low
         g += Rg @ (delta - delta0).reshape(-1)
         spent("assembly", t0)
         info["iterations"] = it + 1
