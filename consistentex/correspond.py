@@ -79,7 +79,7 @@ def correspondence(mesh: Mesh, gb: GBuffers, cameras: list[Camera], i: int, j: i
     return coords, overlap
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _correspondence_kernel(fid, bary, normal, mask_i, V, F, R, t, K, center, depth_j, mask_j, tol,
                            coords, overlap):  # pragma: no cover (numba)
     """Per foreground pixel of view i: its surface point, projected into view j, kept where

@@ -115,8 +115,11 @@ class BackgroundCluster:
         return self
 
     def _start(self) -> None:
-        with interrupts_stay_here():  # this thread's workers and loop leave a Ctrl-C to the run
-            self._start_cluster()
+        try:
+            with interrupts_stay_here():  # this thread's workers and loop leave a Ctrl-C to the run
+                self._start_cluster()
+        except BaseException as exc:  # said by .address, in the thread that needs the cluster
+            self._error = exc
 
     def _start_cluster(self) -> None:
         try:

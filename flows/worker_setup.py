@@ -99,21 +99,24 @@ def interrupts_stay_here():
     A Ctrl-C in a terminal goes to the whole foreground process group, the workers included; a
     worker that takes it prints a KeyboardInterrupt traceback over the run's one-line "interrupted"
     (:func:`consistentex.flows.cli._stoppable`). The run's own process decides: it ends at once,
-    and its workers end with it. A SIGINT that arrives meanwhile waits until the body has run.
-    A no-op where threads have no signal masks (Windows).
+    and its workers end with it. Meanwhile a SIGINT goes to a thread of this process that does not
+    block it (the main thread's handler runs either way). A no-op where threads have no signal
+    masks (Windows). A subprocess that a worker's task starts inherits the mask too.
 
     multiprocessing's resource tracker is started first: starting it later, from the cluster's
     loop thread, unblocks SIGINT in that thread (``resource_tracker.ensure_running`` blocks and
     then *unblocks* SIGINT and SIGTERM around its spawn), and the workers spawned after it would
-    take a Ctrl-C again."""
+    take a Ctrl-C again. (A tracker that dies later and is restarted from that thread does the
+    same: the workers started after that take a Ctrl-C.)"""
     if not hasattr(signal, "pthread_sigmask"):
         yield
         return
     from multiprocessing import resource_tracker
 
-    resource_tracker.ensure_running()
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, set())  # this thread's mask as it came in
     try:
+        resource_tracker.ensure_running()  # (it leaves SIGINT and SIGTERM unblocked here)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old | {signal.SIGINT})
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from prefect import task
 
-from .blocks import view_blocks
+from .blocks import core_threads, view_blocks
 from .context import RunContext, as_index
 from .sift_pairs import (COLOR_STAGE, flow_source, flow_stage, focus_stage, regions_on, residual_source, source_images,
                          stage_gbuffers, usable_masks)
@@ -94,7 +94,9 @@ def compute_color(ctx: RunContext, t: int) -> StageOutput:
         from consistentex.render import restrict_gbuffers
         from consistentex.select.regions import inconsistent_regions
 
-        reg = inconsistent_regions(ctx.mesh, gb, cams, res.images, masks=masks, config=ctx.config.selection)
+        with core_threads() as map_fn:
+            reg = inconsistent_regions(ctx.mesh, gb, cams, res.images, masks=masks, config=ctx.config.selection,
+                                       map_fn=map_fn)
         usable = reg.usable
         cut = reg.regions.reshape(len(sel), -1).sum(1)
         attrs.update(regions_cut_px=int(cut.sum()), regions_fraction=[round(float(f), 4) for f in reg.fraction()],
@@ -168,8 +170,9 @@ def _warp_terms(ctx: RunContext, t: int, sel, gb, cams, flows, focus):
         _TERMS.clear()
         if flows is None:
             flows, _ = stored_flows(ctx, 0, sel)
-        base = warp_terms(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
-                          config=ctx.config.warp)
+        with core_threads(serial=ctx.config.runtime.warp_blocks == "serial") as map_fn:
+            base = warp_terms(ctx.mesh, gb, cams, source_images(ctx, sel), masks=_masks(ctx, sel), flows=flows,
+                              config=ctx.config.warp, map_fn=map_fn)
         _TERMS.update(key=key, terms=base)
     return _TERMS["terms"] if t == 0 else restrict_terms(_TERMS["terms"], focus)
 

@@ -76,6 +76,20 @@ def _cores() -> int:
 
 
 @contextmanager
+def core_threads(serial: bool = False) -> Iterator[Callable]:
+    """A thread pool's ``map``, one thread per core of this process, for work whose kernels
+    release the GIL (numba ``nogil``, numpy); the builtin ``map`` on one core or with ``serial``."""
+    n = 1 if serial else _cores()
+    if n <= 1:
+        yield map
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="consistentex-cores") as pool:
+        yield pool.map
+
+
+@contextmanager
 def view_blocks(runtime) -> Iterator[Callable]:
     """The ``map_fn`` of the warp's per-view blocks for a run's ``runtime`` config: a
     :class:`DaskViewBlocks` on a client of the run's cluster with ``runtime.warp_blocks = "dask"``
@@ -83,15 +97,9 @@ def view_blocks(runtime) -> Iterator[Callable]:
     else the builtin ``map``."""
     address = _cluster_address(runtime) if runtime.warp_blocks == "dask" else None
     if address is None:
-        n = _cores() if runtime.warp_blocks == "threads" else 1
-        if n <= 1:
-            yield map
-            return
-        from concurrent.futures import ThreadPoolExecutor
-
         # the assembly's kernels release the GIL (numba nogil, numpy), so threads share the cores
-        with ThreadPoolExecutor(max_workers=n, thread_name_prefix="warp-blocks") as pool:
-            yield pool.map
+        with core_threads(serial=runtime.warp_blocks != "threads") as map_fn:
+            yield map_fn
         return
     from distributed import Client
 

@@ -636,7 +636,8 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
         if cg_ok and _is_feasible(X_u, b):
             return _solution(op, X_u, n, L, {"iterations": cg_iterations, "converged": True, "lipschitz": None,
                                              "method": "cg"})
-        X = _project_plain(X_u, b)
+        if np.isfinite(X_u).all():  # (else FISTA starts where CG did)
+            X = _project_plain(X_u, b)
     sq = np.sqrt(op.d)                  # y = sq * x
     # power iteration on D^-1/2 H D^-1/2 (deterministic start)
     v = np.where(act[:, None], 1.0, 0.0) * np.linspace(1.0, 2.0, 6)[None, :]

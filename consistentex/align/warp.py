@@ -206,6 +206,17 @@ def _solve(grid: list, rhs: np.ndarray, n: int, m: int, config: WarpConfig, stat
     return x
 
 
+def _fold_lower(grid: list) -> None:
+    """In place: every block ``grid[a][c]`` below the diagonal (a > c) joins the block above it,
+    transposed (``grid[c][a] += grid[a][c]^T``), and is removed; the matrix ``D + U + U^T`` of
+    :func:`_solve` stays the same, with as few stored blocks (and block products) as pairs."""
+    for a in range(len(grid)):
+        for c in range(a):
+            if grid[a][c] is not None:
+                low, grid[a][c] = grid[a][c].T, None
+                grid[c][a] = low.tocsr() if grid[c][a] is None else grid[c][a] + low
+
+
 def _global_matrix(grid: list, n: int, m: int) -> sparse.csr_matrix:
     """The whole matrix ``D + U + U^T`` of :func:`_solve`'s ``grid``."""
     full = [[None] * n for _ in range(n)]
@@ -290,10 +301,7 @@ def solve_controls(view_terms: list[list[PairTerms]], n: int, lattice: Lattice, 
             del vb
         for a in range(n):
             grid[a][a] = R if a not in stencils else _stencils_to_block(stencils[a], L) + R
-            for c in range(a):  # (a, c) below the diagonal joins (c, a) above it, transposed
-                if grid[a][c] is not None:
-                    low, grid[a][c] = grid[a][c].T, None
-                    grid[c][a] = low.tocsr() if grid[c][a] is None else grid[c][a] + low
+        _fold_lower(grid)
         g += Rg @ (delta - delta0).reshape(-1)
         spent("assembly", t0)
         info["iterations"] = it + 1
@@ -481,17 +489,19 @@ def _mean_stats(res_list, weights):
     return (num / den if den else 0.0), (wnum / wden if wden else 0.0)
 
 
-def warp_terms(mesh, gb, cameras, images, masks=None, flows=None, focus=None, config=None) -> list[list[PairTerms]]:
+def warp_terms(mesh, gb, cameras, images, masks=None, flows=None, focus=None, config=None,
+               map_fn: Callable = map) -> list[list[PairTerms]]:
     """The data terms :func:`align_views` solves with (same parameters), grouped by their first
     view: computed once, restricted to a focus by :func:`restrict_terms`, passed back as
-    ``align_views(..., terms=...)``."""
+    ``align_views(..., terms=...)``. ``map_fn``: ``map`` or a thread pool's ``map`` over the
+    pairs (the same terms, in the same order)."""
     config = _config(config)
     images, masks = _check_inputs(gb, cameras, images, masks, flows, focus)
     focus = focus or {}
     if flows is None:
         flows = _default_flows(mesh, gb, cameras, images, focus, config)
     lattice, stride, scale = _sampling(gb, config)
-    return _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride)
+    return _collect_terms(mesh, gb, cameras, images, masks, flows, focus, lattice, config, scale, stride, map_fn)
 
 
 def restrict_terms(view_terms: list[list[PairTerms]], focus: dict) -> list[list[PairTerms]]:
@@ -606,32 +616,31 @@ def _check_prior(prior, n: int, L: int) -> np.ndarray:
 
 
 def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, lattice: Lattice,
-                   config: WarpConfig, scale: float, stride: int) -> list[list[PairTerms]]:
+                   config: WarpConfig, scale: float, stride: int, map_fn: Callable = map) -> list[list[PairTerms]]:
     """The data terms of both ordered pairs (i, j), (j, i) of every flow, grouped by their first
     view (ascending; views without terms left out).
 
     ``images`` (n, H, W, 3) uint8, ``masks`` (n, H, W) bool; each ordered pair's samples are
-    its flow mask, times the view's mask and the focus. The correspondences are computed once
-    per ordered pair and dropped after its pair (the terms keep the windows they look up).
+    its flow mask, times the view's mask and the focus. The correspondences are computed per
+    pair and dropped after it (the terms keep the windows they look up). ``map_fn`` maps over
+    the pairs (``map``, or a thread pool's: the kernels release the GIL); the terms come out in
+    the pairs' order either way.
     """
     from consistentex.correspond import correspondence
-
-    corr: dict = {}
-
-    def cor(a, b):
-        if (a, b) not in corr:
-            co, ov = correspondence(mesh, gb, cameras, a, b)
-            corr[(a, b)] = (co, ov, _cell_ok(co, ov, config.max_cell_jump_px))
-        return corr[(a, b)]
 
     structure = {}
     if config.confidence in ("texture", "both"):
         used = sorted({k for key in flows for k in key})
         structure = {v: texture_strength(images[v], masks[v], config.texture_sigma_px) for v in used}
 
-    terms_by_view: dict[int, list] = {}
-    for (i, j) in sorted(flows):
+    def cor(a, b):
+        co, ov = correspondence(mesh, gb, cameras, a, b)
+        return co, ov, _cell_ok(co, ov, config.max_cell_jump_px)
+
+    def pair_terms(key) -> list[PairTerms]:
+        i, j = key
         pf = flows[(i, j)]
+        out, corr = [], {}
         for a, b, f_ab, f_ba, m_a, m_b in ((i, j, pf.f_ij, pf.f_ji, pf.mask_i, pf.mask_j),
                                              (j, i, pf.f_ji, pf.f_ij, pf.mask_j, pf.mask_i)):
             sm = m_a & masks[a]
@@ -640,7 +649,10 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
                 sm = sm & fm
             if not sm.any():
                 continue
-            c_ab, c_ba = cor(a, b), cor(b, a)
+            for key2 in ((a, b), (b, a)):
+                if key2 not in corr:
+                    corr[key2] = cor(*key2)
+            c_ab, c_ba = corr[(a, b)], corr[(b, a)]
 
             def weight(p, f_ab=f_ab, f_ba=f_ba, m_b=m_b, c_ab=c_ab, c_ba=c_ba, a=a):
                 if config.confidence == "none":
@@ -650,9 +662,13 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
             t = prepare_pair_terms(a, b, lattice, sm, f_ab, c_ab, c_ba, weight, scale, stride,
                                    config.max_cell_jump_px)
             if t.n:
-                terms_by_view.setdefault(a, []).append(t)
-        corr.pop((i, j), None)
-        corr.pop((j, i), None)
+                out.append(t)
+        return out
+
+    terms_by_view: dict[int, list] = {}
+    for ts in map_fn(pair_terms, sorted(flows)):
+        for t in ts:
+            terms_by_view.setdefault(t.i, []).append(t)
     view_ids = sorted(terms_by_view)
     return [terms_by_view[v] for v in view_ids]
 

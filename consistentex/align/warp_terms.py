@@ -239,8 +239,9 @@ def _lookup_window(coords: np.ndarray, cell_ok: np.ndarray) -> tuple[np.ndarray,
 def _terms(i, j, lattice, p, q, f, w, gq, corr_ji, with_pattern, origin=None) -> PairTerms:
     """The terms from their samples; ``corr_ji = (coords, overlap, cell_ok)`` of the whole view j,
     or, with ``origin``, a lookup window already cut (``PairTerms.field, _, cell_ok``)."""
-    # the basis weights as float32 (the kernels sum them in float64): half the memory of the
-    # terms' largest per-sample arrays; the displacements moved by 2e-7 px at most (a 512-px case)
+    # the basis weights as float32 (products of two weights are float32 in the kernels, ~1e-7
+    # relative; the sums are float64): half the memory of the terms' largest per-sample arrays;
+    # the displacements moved by 2e-7 px at most (a 512-px case)
     base_p, A = basis(lattice, p)
     base_q, B = basis(lattice, q)
     A, B = A.astype(np.float32), B.astype(np.float32)

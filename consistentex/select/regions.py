@@ -31,6 +31,7 @@ a view only there (:func:`consistentex.render.restrict_gbuffers`: a cut-out pixe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -119,8 +120,10 @@ def _count_disagreements(coords, overlap, lo, hi, mine, thr2, seen, disagree):  
     """Step 2 of the module doc for one pair (i, j), added into ``seen`` / ``disagree (H, W)
     int32``: at every ``overlap`` pixel of view i, view j's range ``lo, hi (h, w, 3)`` looked up
     bilinearly at ``coords`` (border replicated, as ``sampling.bilinear(border="replicate")``)
-    and the squared distance of ``mine (H, W, 3)`` to it compared with ``thr2``. One pass; the
-    numpy version (gather, two lookups, temporaries) cost 3.4 s of a 512-px run's 6.7."""
+    and the squared distance of ``mine (H, W, 3)`` to it compared with ``thr2``, in float64. One
+    pass; the numpy version it replaced (gather, two lookups, temporaries; float32) cost 3.4 s of
+    a 512-px run's 6.7, and gave the same regions on that run (a count can differ only where
+    the distance is within float32 rounding of the threshold)."""
     H, W = overlap.shape
     h, w = lo.shape[0], lo.shape[1]
     for y in range(H):
@@ -150,7 +153,8 @@ def _count_disagreements(coords, overlap, lo, hi, mine, thr2, seen, disagree):  
 
 
 def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.ndarray,
-                         masks: np.ndarray | None = None, config: SelectConfig | None = None) -> RegionResult:
+                         masks: np.ndarray | None = None, config: SelectConfig | None = None,
+                         map_fn: Callable = map) -> RegionResult:
     """The regions of each view that the other views contradict (module doc).
 
     Parameters
@@ -159,6 +163,8 @@ def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images
     images : (k, H, W, 3) uint8 sRGB, the views (colour-adjusted: the test compares colours).
     masks : (k, H, W) bool or None, the views' own masks (intersected with ``gb.mask``).
     config : SelectConfig (its ``region_*`` fields) or None (the defaults).
+    map_fn : ``map`` (default) or a thread pool's ``map``: the views are judged one per call (the
+        kernels release the GIL), with the same result.
 
     Returns
     -------
@@ -177,22 +183,25 @@ def inconsistent_regions(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images
     blurred = [_blur_inside(images[v].astype(np.float32) / 255.0, obj[v], sigma) for v in range(k)]
     ranges = [_local_range(blurred[v], obj[v], int(cfg.region_tolerance_px)) for v in range(k)]
     thr2 = float(cfg.region_threshold) ** 2
-    contradicted = np.zeros((k, H, W), dtype=bool)
-    judged = np.zeros((k, H, W), dtype=bool)
-    regions = np.zeros((k, H, W), dtype=bool)
-    for i in range(k):
+    min_others, min_fraction = int(cfg.region_min_others), float(cfg.region_min_fraction)
+
+    def judge(i: int):
+        """(judged, contradicted, regions) of view i, each (H, W) bool."""
         if not obj[i].any():
-            continue
+            none = np.zeros((H, W), dtype=bool)
+            return none, none, none
         seen = np.zeros((H, W), dtype=np.int32)
         disagree = np.zeros((H, W), dtype=np.int32)
         for j in range(k):
             if j == i:
                 continue
             coords, overlap = correspondence(mesh, view_gb, cameras, i, j)
-            if not overlap.any():
-                continue
-            _count_disagreements(coords, overlap, ranges[j][0], ranges[j][1], blurred[i], thr2, seen, disagree)
-        judged[i] = seen >= int(cfg.region_min_others)
-        contradicted[i] = judged[i] & (2 * disagree > seen)
-        regions[i] = _clean(contradicted[i], judged[i], int(obj[i].sum()), sigma, float(cfg.region_min_fraction))
+            if overlap.any():
+                _count_disagreements(coords, overlap, ranges[j][0], ranges[j][1], blurred[i], thr2, seen, disagree)
+        judged = seen >= min_others
+        contradicted = judged & (2 * disagree > seen)
+        return judged, contradicted, _clean(contradicted, judged, int(obj[i].sum()), sigma, min_fraction)
+
+    per_view = list(map_fn(judge, range(k)))
+    judged, contradicted, regions = (np.array([v[n] for v in per_view], dtype=bool).reshape(k, H, W) for n in range(3))
     return RegionResult(obj & ~regions, regions, contradicted, judged)

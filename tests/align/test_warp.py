@@ -264,6 +264,43 @@ def test_splu_and_cg_agree(triple):
     np.testing.assert_allclose(a.controls, b.controls, atol=1e-6)
 
 
+def test_the_stored_blocks_and_their_transposes_make_the_whole_matrix():
+    """``_fold_lower`` then ``_solve``'s CG product and ``_global_matrix``: the matrix whose
+    off-diagonal blocks are each stored block (a, b) plus the transpose of (b, a), built densely
+    here, for pairs with blocks in both directions, in one, and a view with none."""
+    import scipy.sparse as sps
+
+    from consistentex.align.warp import _fold_lower, _global_matrix, _solve
+
+    rng = np.random.default_rng(2)
+    n, m = 4, 6
+
+    def blk(sym=False):
+        b = sps.random(m, m, density=0.4, random_state=rng).toarray()
+        return sps.csr_matrix(b + b.T + 6 * np.eye(m) if sym else b)
+
+    grid = [[None] * n for _ in range(n)]
+    for v in range(n):
+        grid[v][v] = blk(sym=True)
+    grid[0][1], grid[1][0] = blk(), blk()  # both directions have terms
+    grid[2][0] = blk()                      # one direction, below the diagonal
+    grid[1][2] = blk()                      # one direction, above it; view 3 pairs with no one
+    dense = np.zeros((n * m, n * m))
+    for a in range(n):
+        for b in range(n):
+            if grid[a][b] is not None:
+                dense[a * m:(a + 1) * m, b * m:(b + 1) * m] += grid[a][b].toarray()
+                if a != b:
+                    dense[b * m:(b + 1) * m, a * m:(a + 1) * m] += grid[a][b].toarray().T
+    _fold_lower(grid)
+    assert all(grid[a][c] is None for a in range(n) for c in range(a))
+    np.testing.assert_allclose(_global_matrix(grid, n, m).toarray(), dense, atol=1e-12)
+    rhs = rng.standard_normal(n * m)
+    for solver in ("cg", "splu"):
+        x = _solve(grid, rhs, n, m, WarpConfig(solver=solver, cg_rtol=1e-12, cg_maxiter=500), {}, {})
+        np.testing.assert_allclose(dense @ x, rhs, atol=1e-8)
+
+
 # ---------------------------------------------------------------------------------------------
 # confidence
 
