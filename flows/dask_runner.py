@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import nullcontext
 
 from distributed.diagnostics.plugin import WorkerPlugin
 from prefect_dask import DaskTaskRunner
@@ -77,13 +78,14 @@ class ConsistentexDaskTaskRunner(DaskTaskRunner):
         return dup
 
     def __enter__(self):
-        with interrupts_stay_here():  # a local cluster's workers leave a Ctrl-C to this process
-            out = super().__enter__()
-            # Start the cluster and register the setup plugin now, so that the workers warm up while
-            # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
-            # the parent flow's runner around every task it runs (hydrated_context), and registering
-            # the plugin from there again cost every task a round trip to all workers.
-            if not _in_dask_worker():
+        out = super().__enter__()
+        # Start the cluster and register the setup plugin now, so that the workers warm up while
+        # the flow still prepares. Not inside a Dask worker: there Prefect enters a duplicate of
+        # the parent flow's runner around every task it runs (hydrated_context), and registering
+        # the plugin from there again cost every task a round trip to all workers.
+        if not _in_dask_worker():
+            # a local cluster (no address) starts here: its workers leave a Ctrl-C to this process
+            with interrupts_stay_here() if self.address is None else nullcontext():
                 self.client  # noqa: B018
         return out
 

@@ -633,8 +633,8 @@ def solve_color_problem(prob: ColorProblem, config: ColorConfig | None = None, x
     cg_iterations = 0
     if not op.side.any():  # a quadratic: its unconstrained minimiser first (module doc, "Solver")
         X_u, cg_iterations, cg_ok = _unconstrained_minimiser(op, X)
-        if cg_ok and _is_feasible(X_u, b):
-            return _solution(op, X_u, n, L, {"iterations": cg_iterations, "converged": True, "lipschitz": None,
+        if cg_ok and _is_feasible(X_u, b):  # (_feasible: only round-off to remove)
+            return _solution(op, _feasible(X_u, b), n, L, {"iterations": cg_iterations, "converged": True, "lipschitz": None,
                                              "method": "cg"})
         if np.isfinite(X_u).all():  # (else FISTA starts where CG did)
             X = _project_plain(X_u, b)

@@ -640,7 +640,7 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
     def pair_terms(key) -> list[PairTerms]:
         i, j = key
         pf = flows[(i, j)]
-        out, corr = [], {}
+        out, corr = [], None  # corr: both directions' correspondences, once a direction has samples
         for a, b, f_ab, f_ba, m_a, m_b in ((i, j, pf.f_ij, pf.f_ji, pf.mask_i, pf.mask_j),
                                              (j, i, pf.f_ji, pf.f_ij, pf.mask_j, pf.mask_i)):
             sm = m_a & masks[a]
@@ -649,9 +649,8 @@ def _collect_terms(mesh, gb, cameras, images, masks, flows: dict, focus: dict, l
                 sm = sm & fm
             if not sm.any():
                 continue
-            for key2 in ((a, b), (b, a)):
-                if key2 not in corr:
-                    corr[key2] = cor(*key2)
+            if corr is None:
+                corr = {(i, j): cor(i, j), (j, i): cor(j, i)}
             c_ab, c_ba = corr[(a, b)], corr[(b, a)]
 
             def weight(p, f_ab=f_ab, f_ba=f_ba, m_b=m_b, c_ab=c_ab, c_ba=c_ba, a=a):
