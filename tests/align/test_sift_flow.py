@@ -20,9 +20,13 @@ from consistentex.align.dense_sift import (
 from consistentex.align.sift_flow import (
     SiftFlowConfig,
     _dual_layer_bp,
+    _gauss_newton_step,
+    _half_kernel,
+    _half_sift,
     _pass_h,
     _pass_v,
     _range_term,
+    _sum_pool,
     sift_flow,
     sift_flow_energy,
 )
@@ -126,6 +130,77 @@ def test_subpixel_refinement_lowers_epe():
     e_int, e_ref = _epe(integer, gt, valid), _epe(refined, gt, valid)
     assert e_ref < 0.75 * e_int, (e_int, e_ref)
     assert e_ref < 0.35
+
+
+@pytest.mark.parametrize("shape", [(300, 310, 128), (151, 77, 128), (37, 41, 8), (5, 4, 128), (1, 1, 3), (2, 9, 128)])
+def test_half_sift_is_the_two_pass_smoothing_and_decimation(shape):
+    """The pyramid step (one pass with a ring of x-smoothed rows) against the plain two-pass
+    form in numpy: x taps at 2X + t - 2, then y taps, border clamped, float32 sums in tap order,
+    +0.5 and truncated to uint8. fastmath may fuse a multiply-add: at most 1 level apart, and on
+    almost every entry the same."""
+    s = np.random.default_rng(shape[0] * shape[1]).integers(0, 256, shape, dtype=np.uint8)
+    k = _half_kernel()
+    H, W, _ = shape
+    H2, W2 = (H + 1) // 2, (W + 1) // 2
+    tmp = np.zeros((H, W2, shape[2]), np.float32)
+    for t in range(6):
+        tmp += k[t] * s[:, np.clip(2 * np.arange(W2) + t - 2, 0, W - 1)].astype(np.float32)
+    acc = np.zeros((H2, W2, shape[2]), np.float32)
+    for t in range(6):
+        acc += k[t] * tmp[np.clip(2 * np.arange(H2) + t - 2, 0, H - 1)]
+    ref = np.clip(acc + np.float32(0.5), 0, 255).astype(np.uint8)
+    for n_bands in (1, 3, 64):  # rows split among parallel bands: the same bytes
+        out = _half_sift(s, k, n_bands)
+        assert out.shape == ref.shape and out.dtype == np.uint8
+        diff = np.abs(out.astype(np.int16) - ref)
+        assert diff.max() <= 1 and (diff > 0).mean() < 1e-4
+        if n_bands == 1:
+            first = out
+        assert np.array_equal(out, first)
+
+
+@pytest.mark.parametrize("shape", [(301, 310, 3), (64, 33), (1, 1, 3), (7, 2)])
+def test_sum_pool_adds_each_2x2_block(shape):
+    """The multigrid's 2 x 2 sum pooling (zero-padded to even sides) is numpy's sum over the block
+    axes (within float32 rounding: the order of the additions differs) and the float64 sum rounded,
+    on values spread over many magnitudes."""
+    rng = np.random.default_rng(len(shape) * shape[0])
+    x = (rng.random(shape) * np.exp(rng.normal(0, 3, shape))).astype(np.float32)
+    H, W = shape[:2]
+    p = np.zeros((H + H % 2, W + W % 2) + shape[2:], np.float32)
+    p[:H, :W] = x
+    blocks = p.reshape(p.shape[0] // 2, 2, p.shape[1] // 2, 2, *shape[2:])
+    out = _sum_pool(x)
+    assert out.dtype == np.float32 and out.shape == blocks.shape[:1] + blocks.shape[2:3] + shape[2:]
+    np.testing.assert_allclose(out, blocks.sum(axis=(1, 3)), rtol=3e-7, atol=0)
+    np.testing.assert_allclose(out, blocks.astype(np.float64).sum(axis=(1, 3)), rtol=3e-7, atol=0)
+
+
+def test_gauss_newton_step_is_the_elementwise_solve():
+    """The refinement's per-pixel step (numba) against its numpy form: the 2 x 2 damped normal
+    equations by Cramer's rule, a singular or NaN determinant taken as 1, the flow clipped to
+    +-lim around the integer flow. The same bits."""
+    rng = np.random.default_rng(3)
+    H, W = 37, 29
+    terms = rng.normal(0, 1, (H, W, 7)).astype(np.float32)
+    terms[..., 0] = np.abs(terms[..., 0])
+    terms[..., 2] = np.abs(terms[..., 2])
+    terms[:3, :3, :3] = 0.0  # no data: only the damping is left
+    terms[4, 4, 1] = np.nan  # a NaN determinant (b^2 > ac, det <= 0, happens at random on many pixels)
+    fu, fv = rng.normal(0, 2, (2, H, W)).astype(np.float32)
+    iu, iv = np.rint(fu), np.rint(fv)
+    lim = np.float32(1.5)
+    a, b, c, e, f = (terms[:, :, i] for i in range(5))
+    lam = np.float32(1e-3) * (a + c) + np.float32(1e-6)
+    a, c = a + lam, c + lam
+    det = a * c - b * b
+    det = np.where(det > 0, det, np.float32(1.0))
+    ref_u = np.clip(fu + -(c * e - b * f) / det, iu - lim, iu + lim)
+    ref_v = np.clip(fv + -(a * f - b * e) / det, iv - lim, iv + lim)
+    out_u, out_v = fu.copy(), fv.copy()
+    _gauss_newton_step(terms, out_u, out_v, iu, iv, lim)
+    np.testing.assert_array_equal(out_u, ref_u)
+    np.testing.assert_array_equal(out_v, ref_v)
 
 
 def test_grayscale_input():
