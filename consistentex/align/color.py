@@ -787,7 +787,6 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
     if masks.dtype != np.bool_ or masks.shape != (n, H, W):
         raise InputError(f"masks must be ({n}, {H}, {W}) bool, got {masks.shape} {masks.dtype}")
     L = config.L
-    out = images.copy()
     cs = []
     for name, c in (("c0", c0), ("c1", c1)):
         c = np.asarray(c)
@@ -796,18 +795,43 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
         if not np.isfinite(c).all():
             raise InputError(f"{name} holds NaN or infinite values; expected finite control weights")
         cs.append(c.astype(np.float64))
-    by, bx = ffd_matrix(H, L), ffd_matrix(W, L)
+    return _written(images, masks, _adjusted(images, masks, cs[0], cs[1], config), config, global_affine)
+
+
+def _adjusted(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray, config: ColorConfig) -> list:
+    """Per view, ``Î = B c1 + I B (1 - c0 - c1)`` at its mask pixels (row-major order), (K, 3)
+    float64 working colour, or None for an empty mask. The B-spline fields are evaluated on the
+    mask's bounding box only (the same values there as on the whole image)."""
+    n, H, W, _ = images.shape
+    by, bx = ffd_matrix(H, config.L), ffd_matrix(W, config.L)
+    out = []
     for v in range(n):
-        if not masks[v].any():
+        m = masks[v]
+        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        if not rows.size:
+            out.append(None)
             continue
-        f0 = np.stack([by @ cs[0][v, c] @ bx.T for c in range(3)], axis=-1)
-        f1 = np.stack([by @ cs[1][v, c] @ bx.T for c in range(3)], axis=-1)
-        I = _to_work(images[v], config.color_space)
-        adj = f1 + I * (1.0 - f0 - f1)
-        if global_affine is not None:
-            ga = np.asarray(global_affine, dtype=np.float64).reshape(3, 2)
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        byv, bxv, mv = by[box[0]], bx[box[1]], m[box]
+        f0 = np.stack([(byv @ c0[v, c] @ bxv.T)[mv] for c in range(3)], axis=-1)
+        f1 = np.stack([(byv @ c1[v, c] @ bxv.T)[mv] for c in range(3)], axis=-1)
+        I = _to_work(images[v][box][mv], config.color_space)
+        out.append(f1 + I * (1.0 - f0 - f1))
+    return out
+
+
+def _written(images: np.ndarray, masks: np.ndarray, adjusted: list, config: ColorConfig,
+             global_affine: np.ndarray | None = None) -> np.ndarray:
+    """``images`` with each view's mask pixels replaced by its :func:`_adjusted` colours (after the
+    per-channel ``global_affine (gain, offset)``, clipped to [0, 1], when given), as uint8 sRGB."""
+    out = images.copy()
+    ga = None if global_affine is None else np.asarray(global_affine, dtype=np.float64).reshape(3, 2)
+    for v, adj in enumerate(adjusted):
+        if adj is None:
+            continue
+        if ga is not None:
             adj = np.clip(adj * ga[:, 0] + ga[:, 1], 0.0, 1.0)
-        out[v][masks[v]] = _to_u8(adj[masks[v]], config.color_space)
+        out[v][masks[v]] = _to_u8(adj, config.color_space)
     return out
 
 
@@ -827,12 +851,11 @@ def shared_affine(adjusted: np.ndarray, original: np.ndarray, masks: np.ndarray,
 
 
 def _mean_residual(images_u8: np.ndarray, prob: ColorProblem) -> float:
-    f = images_u8.astype(np.float64)
-    a = f[prob.view_i, prob.p[:, 1].astype(np.int64), prob.p[:, 0].astype(np.int64)]
+    a = images_u8[prob.view_i, prob.p[:, 1].astype(np.int64), prob.p[:, 0].astype(np.int64)].astype(np.float64)
     b = np.empty_like(a)
-    for j in np.unique(prob.view_j):
+    for j in np.unique(prob.view_j):  # (one view as float64 at a time, not the whole stack)
         m = prob.view_j == j
-        b[m] = bilinear(f[j], prob.q[m, 0], prob.q[m, 1], border="replicate")
+        b[m] = bilinear(images_u8[j].astype(np.float64), prob.q[m, 0], prob.q[m, 1], border="replicate")
     return float(np.linalg.norm(a - b, axis=1).mean())
 
 
@@ -898,11 +921,12 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     t2 = time.perf_counter()
     images = np.asarray(images)
     fg = gb.mask if masks is None else (gb.mask & np.asarray(masks))
-    out = apply_color_controls(images, fg, c0, c1, config)
+    adjusted = _adjusted(images, fg, np.asarray(c0, np.float64), np.asarray(c1, np.float64), config)  # once for both
+    out = _written(images, fg, adjusted, config)
     affine = np.array([[1.0, 0.0]] * 3)
     if config.restore_global:
         affine = shared_affine(out, images, fg, config.color_space)
-        out = apply_color_controls(images, fg, c0, c1, config, global_affine=affine)
+        out = _written(images, fg, adjusted, config, global_affine=affine)
     t3 = time.perf_counter()
     return ColorResult(
         images=out, c0=c0, c1=c1, active=prob.active,

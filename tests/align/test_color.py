@@ -305,6 +305,36 @@ def test_apply_known_controls():
         np.testing.assert_array_equal(apply_color_controls(img, masks, zero, zero, ColorConfig(L=7, color_space=space)), img)
 
 
+@pytest.mark.parametrize("space", ["srgb", "linear"])
+def test_apply_varying_controls_is_the_whole_image_formula(space):
+    """Controls that vary over the lattice, masks of scattered pixels (one view empty, one a
+    corner), with and without the global gain and offset: the bounding-box evaluation gives the
+    formula evaluated on the whole image, ``B c1 + I (1 - B c0 - B c1)``, byte for byte."""
+    from consistentex.align.color import _to_u8, _to_work
+
+    rng = np.random.default_rng(7)
+    n, H, W, L = 3, 37, 45, 6
+    img = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
+    masks = rng.random((n, H, W)) < 0.3
+    masks[1] = False
+    masks[2] = False
+    masks[2, 30:, 40:] = True
+    c0, c1 = rng.normal(0, 0.2, (2, n, 3, L, L))
+    cfg = ColorConfig(L=L, color_space=space)
+    ga = np.array([[1.1, -0.02], [0.9, 0.05], [1.0, 0.0]])
+    by, bx = ffd_matrix(H, L), ffd_matrix(W, L)
+    for affine in (None, ga):
+        expect = img.copy()
+        for v in range(n):
+            f0 = np.stack([by @ c0[v, c] @ bx.T for c in range(3)], axis=-1)
+            f1 = np.stack([by @ c1[v, c] @ bx.T for c in range(3)], axis=-1)
+            adj = f1 + _to_work(img[v], space) * (1.0 - f0 - f1)
+            if affine is not None:
+                adj = np.clip(adj * affine[:, 0] + affine[:, 1], 0.0, 1.0)
+            expect[v][masks[v]] = _to_u8(adj[masks[v]], space)
+        np.testing.assert_array_equal(apply_color_controls(img, masks, c0, c1, cfg, global_affine=affine), expect)
+
+
 def test_samples_are_the_pair_masks_of_the_correspondence(ring, relit):
     """At stride 1 the samples of (i, j) are exactly pair_mask(correspondence(i, j)) and g(p)."""
     mesh, cams, gb, _ = ring
