@@ -585,6 +585,7 @@ def sweep(
     overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Config override for every case (repeatable; `consistentex config` lists them)."),
     fanout: str = typer.Option("cases", "--fanout", metavar="cases|pairs", show_default=True, help="cases: cases side by side, each case's pair flows serially in its worker (measured faster on 2 cores); pairs: the full-method cases one at a time, their pair flows on the cluster (the baselines still side by side)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    summary_only: bool = typer.Option(False, "--summary-only", help="Run nothing: summarize the runs finished so far (also while the sweep runs in another terminal) and print the paired table."),
 ) -> None:
     """Texture every case of MANIFEST with every method into DIR (resumable), then summarize."""
     from consistentex.tasks.store import run_lock
@@ -611,6 +612,9 @@ def sweep(
             _check_scheduler(dask_address)
         from consistentex.flows.sweep_plan import summarize_if_finished
 
+        if summary_only:
+            _summary_only(manifest, out, methods, overrides, cases)
+            return
         with run_lock(out):
             # busy now: said before Prefect starts (texture_sweep holds the lock for the run)
             result = summarize_if_finished(manifest, out, methods or None, list(overrides), cases=cases)
@@ -634,6 +638,21 @@ def sweep(
             _say(f"failed: {r['case']}/{r['method']}: {r['error']}")
     if c["failed"]:
         raise typer.Exit(code=1)
+
+
+def _summary_only(manifest: str, out: str, methods: list[str], overrides: list[str], cases) -> None:
+    """``sweep --summary-only``: the summaries of the finished runs, and their paired table printed."""
+    from consistentex.flows.sweep_plan import summarize_if_finished
+    from consistentex.sweep_summary import paired_markdown
+
+    if not Path(out).is_dir():
+        _fail(f"--out {out}: no such sweep folder")
+    result = summarize_if_finished(manifest, out, methods or None, list(overrides), cases=cases, partial=True)
+    c, left = result["counts"], result["unfinished"]
+    if result["rows"]:
+        typer.echo(paired_markdown(result["rows"], "kind"))
+    typer.echo(f"{c['done']} done, {c['failed']} failed, {left} not finished; wrote {Path(out) / 'summary.csv'}, "
+               f"{Path(out) / 'paired.csv'}, {Path(out) / 'summary.html'}")
 
 
 #: What the demo changes from the defaults (consistentex.presets.DEMO_SETTINGS).

@@ -203,29 +203,37 @@ def label_rows(units: list[Unit], rows: list[dict]) -> list[dict]:
     return [{**r, **inconsistency(u)} for u, r in zip(units, rows)]
 
 
-def write_summaries(out_dir: Path, manifest: str, rows: list[dict], ran: int) -> dict:
+def write_summaries(out_dir: Path, manifest: str, rows: list[dict], ran: int, unfinished: int = 0) -> dict:
     """``summary.csv``, ``paired.csv`` and ``summary.html`` of the sweep's rows (in plan order);
-    returns the per-method table."""
+    ``unfinished``: runs of the sweep not among ``rows`` (a summary of a sweep still running, or
+    stopped, says so). Returns the per-method table."""
     write_summary_csv(out_dir / "summary.csv", rows)
     write_paired_csv(out_dir / "paired.csv", rows)
-    write_summary_html(out_dir / "summary.html", rows, title=f"consistentex sweep: {Path(manifest).name}",
-                       note=f"{ran} run now, {len(rows) - ran} finished before.")
+    note = f"{ran} run now, {len(rows) - ran} finished before."
+    if unfinished:
+        note = f"A partial summary: {len(rows)} runs finished, {unfinished} not (yet)."
+    write_summary_html(out_dir / "summary.html", rows, title=f"consistentex sweep: {Path(manifest).name}", note=note)
     return method_table(rows)
 
 
-def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, cases: list[Case] | None = None) -> dict | None:
+def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, cases: list[Case] | None = None,
+                          partial: bool = False) -> dict | None:
     """When every unit of the sweep is finished already (done, or failed for a config that does
     not validate), write its summaries again and return what :func:`texture_sweep` would
-    (``{"rows", "table", "counts", "ran": 0}``); else None and nothing written. Call it under the
-    sweep folder's lock."""
+    (``{"rows", "table", "counts", "ran": 0, "unfinished": 0}``); else None and nothing written.
+    Call it under the sweep folder's lock. ``partial``: summarize the units finished so far
+    whatever is left (``unfinished`` counts the rest; ``sweep.json`` is left as it is), which is
+    safe beside a sweep still running (markers and summaries are written atomically)."""
     out_dir = Path(out)
     units = plan(cases if cases is not None else load_manifest(manifest), out_dir, methods, sets)
     known, _, todo = sort_units(units)
-    if todo:
+    if todo and not partial:
         return None
-    rows = label_rows(units, [known[u.name] for u in units])
+    finished = [u for u in units if u.name in known]
+    rows = label_rows(finished, [known[u.name] for u in finished])
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
-    table = write_summaries(out_dir, manifest, rows, ran=0)
+    if not todo:
+        atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
+    table = write_summaries(out_dir, manifest, rows, ran=0, unfinished=len(todo))
     counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "failed")}
-    return {"rows": rows, "table": table, "counts": counts, "ran": 0}
+    return {"rows": rows, "table": table, "counts": counts, "ran": 0, "unfinished": len(todo)}

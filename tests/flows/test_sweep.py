@@ -132,6 +132,33 @@ def test_rerun_skips_finished_cases(swept, cases):
     assert res2["ran"] == 3
 
 
+def test_summary_only_summarizes_what_finished_and_runs_nothing(swept, cases, tmp_path):
+    """``sweep --summary-only`` on a sweep with one case unfinished (its marker gone) and one
+    method never run: the summaries hold the two finished rows, the terminal the paired table and
+    the counts; nothing runs, the sweep's record stays, and it works while the sweep's lock is held
+    (a sweep running in another terminal)."""
+    import shutil
+
+    from consistentex.tasks.store import run_lock
+
+    out = tmp_path / "out"
+    shutil.copytree(swept[0], out)
+    (out / "c2" / "average" / "case.json").unlink()
+    record = (out / "sweep.json").read_bytes()
+    stores = {p: p.stat().st_mtime_ns for p in out.glob("*/average/metrics.json")}
+    args = [sys.executable, "-m", "consistentex.flows.cli", "sweep", str(cases), "--out", str(out), "--method",
+            "average", "--method", "mvs", "--summary-only"] + [a for s in TINY for a in ("--set", s)]
+    with run_lock(out):
+        r = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert "2 done, 0 failed, 4 not finished" in r.stdout and "| average |" in r.stdout, r.stdout
+    rows = read_summary_csv(out / "summary.csv")
+    assert [(x["case"], x["method"]) for x in rows] == [("c0", "average"), ("c1", "average")]
+    assert "A partial summary: 2 runs finished, 4 not (yet)." in (out / "summary.html").read_text()
+    assert (out / "sweep.json").read_bytes() == record
+    assert {p: p.stat().st_mtime_ns for p in stores} == stores and not (out / "c0" / "mvs").exists()
+
+
 def test_bad_cases_fail_alone(tmp_path):
     from consistentex.flows.sweep import run_sweep
 
