@@ -39,13 +39,15 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "full-no-select": ("full", (SWITCHES["--no-select"],)),
     "full-no-align": ("full", (SWITCHES["--no-align"],)),
     "full-1-iter": ("full", ("alternation.iterations=1",)),
+    # the paper's loop (up to 3 alternations): the default is one (measured: benchmarks/README.md), so
+    # 'full-1-iter' is 'full' itself and this is the table's row for the alternation
+    "full-3-iter": ("full", ("alternation.iterations=3",)),
     # not in the paper's table: the alternation refining the last warp (alternation.residual)
     "full-residual": ("full", ("alternation.residual=true", "alternation.iterations=3")),
-    # the paper's loop (up to 3 alternations; the default is one, which measured as well)
-    "full-3-iter": ("full", ("alternation.iterations=3",)),
 }
 #: ``--method all``: the paper's table (every variant but those after it), in its order.
-PAPER_TABLE: tuple[str, ...] = ("average", "best-view", "mvs", "full", "full-no-select", "full-no-align", "full-1-iter")
+PAPER_TABLE: tuple[str, ...] = ("average", "best-view", "mvs", "full", "full-no-select", "full-no-align", "full-1-iter",
+                                "full-3-iter")
 
 #: What ``consistentex demo`` changes from the defaults so that the main job runs in about a minute
 #: on 2 cores (the figures behind each: benchmarks/README.md): 256 x 256 views, each view aligned with

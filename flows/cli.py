@@ -581,7 +581,7 @@ def sweep(
     out: str = typer.Option(..., "--out", metavar="DIR", help="Sweep folder: DIR/<id>/<method>/ per case, DIR/summary.csv, DIR/paired.csv, DIR/summary.html."),
     workers: int = typer.Option(2, "--workers", metavar="N", min=1, show_default=True, help="Cases in parallel on a local Dask cluster of N one-thread workers (1: in this process)."),
     dask_address: Optional[str] = typer.Option(None, "--dask-address", metavar="ADDRESS", show_default="a local cluster", help="Scheduler of an existing Dask cluster, e.g. tcp://host:8786."),
-    method: List[str] = typer.Option([], "--method", metavar="M", show_default="full", help="Method for rows without a method cell, repeatable: average, best-view, mvs, full, full-no-select, full-no-align, full-1-iter, full-residual, full-3-iter, or all."),
+    method: List[str] = typer.Option([], "--method", metavar="M", show_default="full", help="Method for rows without a method cell, repeatable: average, best-view, mvs, full, full-no-select, full-no-align, full-1-iter, full-3-iter, full-residual, or all (the first eight)."),
     overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Config override for every case (repeatable; `consistentex config` lists them)."),
     fanout: str = typer.Option("cases", "--fanout", metavar="cases|pairs", show_default=True, help="cases: cases side by side, each case's pair flows serially in its worker (measured faster on 2 cores); pairs: the full-method cases one at a time, their pair flows on the cluster (the baselines still side by side)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

@@ -357,7 +357,7 @@ def texture_sweep(manifest: str, out: str, methods: list[str] | None = None, set
     manifest : CSV or YAML manifest (:mod:`consistentex.manifest`)
     out : sweep folder (``<id>/<method>/`` per case and method, ``summary.csv``, ``summary.html``)
     methods : variant names (``average``, ``best-view``, ``mvs``, ``full``, ``full-no-select``,
-        ``full-no-align``, ``full-1-iter``, or ``all``) for rows without a ``method`` cell;
+        ``full-no-align``, ``full-1-iter``, ``full-3-iter``, ``full-residual``, or ``all``) for rows without a ``method`` cell;
         default ``full``
     sets : ``key=value`` config overrides applied to every case
     workers : local Dask cluster of this many one-thread workers (1: this process, no cluster)

@@ -109,9 +109,9 @@ def test_files_and_formats(tmp_path):
 
 
 def test_methods_and_flags():
-    assert parse_methods("all") == PAPER_TABLE == tuple(VARIANTS)[:7]  # full-residual is not in the table
+    assert parse_methods("all") == PAPER_TABLE == tuple(VARIANTS)[:8]  # full-residual is not in the table
     assert parse_methods("mvs, full mvs") == ("mvs", "full")
-    assert parse_methods(["average", "all"])[0] == "average" and len(parse_methods(["average", "all"])) == 7
+    assert parse_methods(["average", "all"])[0] == "average" and len(parse_methods(["average", "all"])) == 8
     with pytest.raises(InputError, match="unknown method"):
         parse_methods("full-no-everything")
     assert parse_flags("--iterations=2 --up=z --no-align --allow-missing-texture a.b=1") == (
