@@ -8,6 +8,7 @@ locked (one run per folder: :func:`consistentex.tasks.store.run_lock`), then the
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -585,7 +586,7 @@ def sweep(
     overrides: List[str] = typer.Option([], "--set", metavar="KEY=VALUE", help="Config override for every case (repeatable; `consistentex config` lists them)."),
     fanout: str = typer.Option("cases", "--fanout", metavar="cases|pairs", show_default=True, help="cases: cases side by side, each case's pair flows serially in its worker (measured faster on 2 cores); pairs: the full-method cases one at a time, their pair flows on the cluster (the baselines still side by side)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
-    summary_only: bool = typer.Option(False, "--summary-only", help="Run nothing: summarize the runs finished so far (also while the sweep runs in another terminal) and print the paired table."),
+    summary_only: bool = typer.Option(False, "--summary-only", help="Run nothing: summarize the runs finished so far (also while the sweep runs in another terminal) and print the paired table; without --method and --set, those of DIR/sweep.json."),
 ) -> None:
     """Texture every case of MANIFEST with every method into DIR (resumable), then summarize."""
     from consistentex.tasks.store import run_lock
@@ -608,13 +609,13 @@ def sweep(
         load_config(None, list(overrides))
         cases = load_manifest(manifest)
         methods = list(parse_methods(method))
+        if summary_only:
+            _summary_only(manifest, out, methods, list(overrides), cases)
+            return
         if dask_address:
             _check_scheduler(dask_address)
         from consistentex.flows.sweep_plan import summarize_if_finished
 
-        if summary_only:
-            _summary_only(manifest, out, methods, overrides, cases)
-            return
         with run_lock(out):
             # busy now: said before Prefect starts (texture_sweep holds the lock for the run)
             result = summarize_if_finished(manifest, out, methods or None, list(overrides), cases=cases)
@@ -647,7 +648,15 @@ def _summary_only(manifest: str, out: str, methods: list[str], overrides: list[s
 
     if not Path(out).is_dir():
         _fail(f"--out {out}: no such sweep folder")
-    result = summarize_if_finished(manifest, out, methods or None, list(overrides), cases=cases, partial=True)
+    record = Path(out) / "sweep.json"
+    if not methods and not overrides and record.is_file():
+        # the sweep's own methods and overrides: a summary of other ones would drop its runs
+        try:
+            asked = json.loads(record.read_text())
+            methods, overrides = list(asked["methods"]), list(asked["sets"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            _fail(f"{record}: not a sweep record ({exc}); give --method and --set as the sweep had them")
+    result = summarize_if_finished(manifest, out, methods or None, overrides, cases=cases, partial=True)
     c, left = result["counts"], result["unfinished"]
     if result["rows"]:
         typer.echo(paired_markdown(result["rows"], "kind"))

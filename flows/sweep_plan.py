@@ -92,15 +92,18 @@ def _one_line(exc: BaseException) -> str:
     return s[0] if s else type(exc).__name__
 
 
-def read_marker(unit: Unit) -> dict | None:
-    """The unit's ``case.json`` when it says done for this key and the run's outputs are there."""
+def read_marker(unit: Unit, status: str = "done") -> dict | None:
+    """The unit's ``case.json`` when it says ``status`` for this key (and, for done, the run's
+    outputs are there). A sweep reads only done markers: failed units run again."""
     p = unit.out / CASE_FILE
     try:
         m = json.loads(p.read_text())
     except (OSError, ValueError):
         return None
-    if m.get("status") != "done" or m.get("key") != unit.key:
+    if m.get("status") != status or m.get("key") != unit.key or "row" not in m:
         return None
+    if status != "done":
+        return m
     if not all((unit.out / f).is_file() for f in ("metrics.json", "report.html")):
         return None
     return m
@@ -216,6 +219,18 @@ def write_summaries(out_dir: Path, manifest: str, rows: list[dict], ran: int, un
     return method_table(rows)
 
 
+def _finished(units: list[Unit], partial: bool) -> tuple[dict, list[Unit]]:
+    """``(rows, todo)`` of :func:`sort_units`; ``partial``: units whose last run failed (their
+    failed marker) are rows too, not left to do."""
+    known, _, todo = sort_units(units)
+    if partial:
+        for u in list(todo):
+            if (m := read_marker(u, "failed")) is not None:
+                known[u.name] = m["row"]
+                todo.remove(u)
+    return known, todo
+
+
 def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, cases: list[Case] | None = None,
                           partial: bool = False) -> dict | None:
     """When every unit of the sweep is finished already (done, or failed for a config that does
@@ -223,17 +238,22 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
     (``{"rows", "table", "counts", "ran": 0, "unfinished": 0}``); else None and nothing written.
     Call it under the sweep folder's lock. ``partial``: summarize the units finished so far
     whatever is left (``unfinished`` counts the rest; ``sweep.json`` is left as it is), which is
-    safe beside a sweep still running (markers and summaries are written atomically)."""
+    safe beside a sweep still running (markers and summaries are written atomically); there a
+    unit whose last run failed counts as failed, not as unfinished."""
     out_dir = Path(out)
     units = plan(cases if cases is not None else load_manifest(manifest), out_dir, methods, sets)
-    known, _, todo = sort_units(units)
-    if todo and not partial:
-        return None
-    finished = [u for u in units if u.name in known]
-    rows = label_rows(finished, [known[u.name] for u in finished])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if not todo:
-        atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
-    table = write_summaries(out_dir, manifest, rows, ran=0, unfinished=len(todo))
+    for attempt in range(2):
+        known, todo = _finished(units, partial)
+        if todo and not partial:
+            return None
+        finished = [u for u in units if u.name in known]
+        rows = label_rows(finished, [known[u.name] for u in finished])
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if not partial:
+            atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
+        table = write_summaries(out_dir, manifest, rows, ran=0, unfinished=len(todo))
+        # a sweep that finished while this read its markers wrote its whole summary: write it again
+        if not todo or attempt or _finished(units, partial)[1]:
+            break
     counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "failed")}
     return {"rows": rows, "table": table, "counts": counts, "ran": 0, "unfinished": len(todo)}

@@ -159,6 +159,29 @@ def test_summary_only_summarizes_what_finished_and_runs_nothing(swept, cases, tm
     assert {p: p.stat().st_mtime_ns for p in stores} == stores and not (out / "c0" / "mvs").exists()
 
 
+def test_summary_only_takes_the_sweeps_methods_and_counts_failed_runs(swept, cases, tmp_path):
+    """Without ``--method`` and ``--set``, ``--summary-only`` summarizes the sweep's own (from
+    ``sweep.json``; with the defaults instead every run would look unfinished), and a run whose
+    last attempt failed is a failed row, not an unfinished one."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(swept[0], out)
+    marker = out / "c1" / "average" / "case.json"
+    m = json.loads(marker.read_text())
+    marker.write_text(json.dumps({"status": "failed", "key": m["key"],
+                                  "row": {**m["row"], "status": "failed", "error": "boom"}}))
+    (out / "c2" / "average" / "case.json").unlink()
+    record = (out / "sweep.json").read_bytes()
+    r = subprocess.run([sys.executable, "-m", "consistentex.flows.cli", "sweep", str(cases), "--out", str(out),
+                        "--summary-only"], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert "1 done, 1 failed, 1 not finished" in r.stdout, r.stdout
+    rows = read_summary_csv(out / "summary.csv")
+    assert [(x["case"], x["status"]) for x in rows] == [("c0", "done"), ("c1", "failed")]
+    assert rows[1]["error"] == "boom" and (out / "sweep.json").read_bytes() == record
+
+
 def test_bad_cases_fail_alone(tmp_path):
     from consistentex.flows.sweep import run_sweep
 
