@@ -549,9 +549,12 @@ def _half_sift(s, k, n_bands=1):
 
     ``n_bands`` bands of output rows run in parallel (:func:`_downsample_sift`: twice the
     threads); each keeps the x-smoothed input rows it needs in a ring of 8 (consecutive output
-    rows share 4 of their 6 input rows), so every input row is smoothed once and stays in cache
-    instead of a full-size float32 intermediate: 2x faster at 300 x 300 x 128, the same bytes as
-    the two-pass form (tests/align/test_sift_flow.py)."""
+    rows share 4 of their 6 input rows), so each input row is smoothed once per band (a band
+    smooths again the 4 rows it shares with the one before) and stays in cache instead of a
+    full-size float32 intermediate: 2x faster at 300 x 300 x 128. fastmath may fuse a
+    multiply-add, so against the two-pass numpy form it is within 1 level on rare entries
+    (tests/align/test_sift_flow.py); against the two-pass kernel it replaced, the same bytes on
+    the 512-px views measured."""
     H, W, C = s.shape
     H2, W2 = (H + 1) // 2, (W + 1) // 2
     k0, k1, k2, k3, k4, k5 = k[0], k[1], k[2], k[3], k[4], k[5]
@@ -566,6 +569,8 @@ def _half_sift(s, k, n_bands=1):
                 if held[(y + 8) % 8] != y:
                     _half_row(s, min(max(y, 0), H - 1), k, ring[(y + 8) % 8])
                     held[(y + 8) % 8] = y
+            # tap t reads input row 2Y + t - 2, held in slot (2Y + t + 6) % 8 (8 slots: a cheap
+            # modulo; 6 would do)
             r0, r1, r2 = ring[(2 * Y + 6) % 8], ring[(2 * Y + 7) % 8], ring[(2 * Y) % 8]
             r3, r4, r5 = ring[(2 * Y + 1) % 8], ring[(2 * Y + 2) % 8], ring[(2 * Y + 3) % 8]
             for X in range(W2):
@@ -656,7 +661,7 @@ def _gauss_newton_step(terms, fu, fv, iu, iv, lim):
 
 def _pooled(terms: np.ndarray, k: int) -> np.ndarray:
     """The (H, W, 7) Gauss-Newton terms summed over each pixel's k x k window (zeros outside the
-    image); one box filter over all channels (each channel on its own: the same sums)."""
+    image); one box filter over all channels (the same sums as one filter per channel, tested)."""
     if k <= 1:
         return terms
     return cv2.boxFilter(terms, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -710,8 +715,9 @@ def _sum_pool(x: np.ndarray) -> np.ndarray:
     H, W = x.shape[:2]
     p = np.zeros((H + (H & 1), W + (W & 1)) + x.shape[2:], dtype=x.dtype)
     p[:H, :W] = x
-    # the rows of each 2 x 2 block, then the two sums: 5x faster than numpy's sum over the block
-    # axes of a reshape (whose order of float32 additions depends on the shape: the same within 1 ulp)
+    # left + right within each row of a 2 x 2 block, then top + bottom: 5x faster than numpy's sum
+    # over the block axes of a reshape. The float32 additions go in another order: positive sums
+    # agree within 1 ulp, signed ones (the gradient terms) within 1 ulp of the sum of magnitudes.
     return (p[0::2, 0::2] + p[0::2, 1::2]) + (p[1::2, 0::2] + p[1::2, 1::2])
 
 

@@ -25,6 +25,7 @@ from consistentex.align.sift_flow import (
     _half_sift,
     _pass_h,
     _pass_v,
+    _pooled,
     _range_term,
     _sum_pool,
     sift_flow,
@@ -174,6 +175,28 @@ def test_sum_pool_adds_each_2x2_block(shape):
     assert out.dtype == np.float32 and out.shape == blocks.shape[:1] + blocks.shape[2:3] + shape[2:]
     np.testing.assert_allclose(out, blocks.sum(axis=(1, 3)), rtol=3e-7, atol=0)
     np.testing.assert_allclose(out, blocks.astype(np.float64).sum(axis=(1, 3)), rtol=3e-7, atol=0)
+
+
+def test_sum_pool_of_signed_values_is_the_exact_sum_within_rounding():
+    """Signed terms (the gradient sums) cancel: against the float64 sum the pooling is within
+    float32 rounding of the sum of the block's magnitudes."""
+    rng = np.random.default_rng(7)
+    x = (rng.normal(0, 1, (120, 91, 3)) * np.exp(rng.normal(0, 2, (120, 91, 3)))).astype(np.float32)
+    p = np.zeros((120, 92, 3), np.float64)
+    p[:, :91] = x
+    blocks = p.reshape(60, 2, 46, 2, 3)
+    exact, scale = blocks.sum(axis=(1, 3)), np.abs(blocks).sum(axis=(1, 3))
+    assert np.all(np.abs(_sum_pool(x) - exact) <= 2 * np.finfo(np.float32).eps * scale)
+
+
+def test_pooled_is_one_box_filter_per_channel():
+    """The 7 Gauss-Newton terms pooled by one box filter are each channel's own window sums."""
+    terms = np.random.default_rng(3).normal(0, 1, (53, 47, 7)).astype(np.float32)
+    for k in (1, 3, 5):
+        out = _pooled(terms.copy(), k)
+        ref = np.stack([cv2.boxFilter(terms[:, :, c], -1, (k, k), normalize=False,
+                                      borderType=cv2.BORDER_CONSTANT) for c in range(7)], axis=2)
+        assert np.array_equal(out, ref)
 
 
 def test_gauss_newton_step_is_the_elementwise_solve():
