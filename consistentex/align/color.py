@@ -762,7 +762,8 @@ def _controls_matrix(c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
 
 def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray,
                          config: ColorConfig | None = None, global_affine: np.ndarray | None = None) -> np.ndarray:
-    """Apply colour controls: ``Î = B c1 + I B (1 - c0 - c1)`` on the foreground of every view.
+    """Apply colour controls: ``Î = B c1 + I (1 - B c0 - B c1)`` on the foreground of every view
+    (the paper writes ``I B (1 - c0 - c1)``: the same, the B-spline weights sum to 1).
 
     Parameters
     ----------
@@ -799,7 +800,7 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
 
 
 def _adjusted(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray, config: ColorConfig) -> list:
-    """Per view, ``Î = B c1 + I B (1 - c0 - c1)`` at its mask pixels (row-major order), (K, 3)
+    """Per view, ``Î = B c1 + I (1 - B c0 - B c1)`` at its mask pixels (row-major order), (K, 3)
     float64 working colour, or None for an empty mask. The B-spline fields are evaluated on the
     mask's bounding box only (the same values there as on the whole image)."""
     n, H, W, _ = images.shape
@@ -921,6 +922,8 @@ def adjust_colors(mesh: Mesh, gb: GBuffers, cameras: list[Camera], images: np.nd
     t2 = time.perf_counter()
     images = np.asarray(images)
     fg = gb.mask if masks is None else (gb.mask & np.asarray(masks))
+    if not (np.isfinite(c0).all() and np.isfinite(c1).all()):
+        raise SolverError("the colour QP returned NaN or infinite control weights")
     adjusted = _adjusted(images, fg, np.asarray(c0, np.float64), np.asarray(c1, np.float64), config)  # once for both
     out = _written(images, fg, adjusted, config)
     affine = np.array([[1.0, 0.0]] * 3)
