@@ -28,7 +28,8 @@ def test_variants_are_distinct_valid_configs_and_the_cli_switches_make_the_same(
     # every variant a config of its own, but 'full-1-iter': one iteration is the default (measured: benchmarks/README.md)
     assert dumps["full-1-iter"] == dumps["full"]
     distinct = {str(sorted(d.items())) for k, d in dumps.items() if k != "full-1-iter"}
-    assert len(distinct) == len(VARIANTS) - 1 == len(PAPER_TABLE)
+    assert len(distinct) == len(VARIANTS) - 1
+    assert set(VARIANTS) - set(PAPER_TABLE) == {"full-residual"} and set(PAPER_TABLE) <= set(VARIANTS)
     assert dumps["full-3-iter"]["alternation"]["iterations"] == 3 and dumps["full-residual"]["alternation"]["iterations"] == 3
     assert dumps["full-no-select"] == load_config(None, [], method="full", select=False).model_dump(mode="json")
     assert dumps["full-no-align"]["alternation"]["align"] is False and dumps["full"]["alternation"]["align"] is True
