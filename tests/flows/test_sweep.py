@@ -146,8 +146,9 @@ def test_summary_only_summarizes_what_finished_and_runs_nothing(swept, cases, tm
     (out / "c2" / "average" / "case.json").unlink()
     record = (out / "sweep.json").read_bytes()
     stores = {p: p.stat().st_mtime_ns for p in out.glob("*/average/metrics.json")}
+    sets = json.loads(record)["sets"]  # TINY, or more after test_rerun_skips_finished_cases reran the sweep
     args = [sys.executable, "-m", "consistentex.flows.cli", "sweep", str(cases), "--out", str(out), "--method",
-            "average", "--method", "mvs", "--summary-only"] + [a for s in TINY for a in ("--set", s)]
+            "average", "--method", "mvs", "--summary-only"] + [a for s in sets for a in ("--set", s)]
     with run_lock(out):
         r = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO)
     assert r.returncode == 0, r.stderr
