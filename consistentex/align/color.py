@@ -802,7 +802,9 @@ def apply_color_controls(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, 
 def _adjusted(images: np.ndarray, masks: np.ndarray, c0: np.ndarray, c1: np.ndarray, config: ColorConfig) -> list:
     """Per view, ``Î = B c1 + I (1 - B c0 - B c1)`` at its mask pixels (row-major order), (K, 3)
     float64 working colour, or None for an empty mask. The B-spline fields are evaluated on the
-    mask's bounding box only (the same values there as on the whole image)."""
+    mask's bounding box only: the same values there as on the whole image where BLAS sums a
+    sub-block as it sums the whole (measured on 24 views at 512 px; a box one pixel wide goes
+    through gemv and may differ by an ulp, a byte only at an exact rounding tie)."""
     n, H, W, _ = images.shape
     by, bx = ffd_matrix(H, config.L), ffd_matrix(W, config.L)
     out = []

@@ -553,8 +553,9 @@ def _half_sift(s, k, n_bands=1):
     smooths again the 4 rows it shares with the one before) and stays in cache instead of a
     full-size float32 intermediate: 2x faster at 300 x 300 x 128. fastmath may fuse a
     multiply-add, so against the two-pass numpy form it is within 1 level on rare entries
-    (tests/align/test_sift_flow.py); against the two-pass kernel it replaced, the same bytes on
-    the 512-px views measured."""
+    (tests/align/test_sift_flow.py); against the two-pass kernel it replaced (its +0.5 in float64,
+    here in float32) the same bytes on the 512-px views measured, not guaranteed: a sum within
+    about 3e-8 of a rounding point may round the other way."""
     H, W, C = s.shape
     H2, W2 = (H + 1) // 2, (W + 1) // 2
     k0, k1, k2, k3, k4, k5 = k[0], k[1], k[2], k[3], k[4], k[5]
@@ -717,7 +718,8 @@ def _sum_pool(x: np.ndarray) -> np.ndarray:
     p[:H, :W] = x
     # left + right within each row of a 2 x 2 block, then top + bottom: 5x faster than numpy's sum
     # over the block axes of a reshape. The float32 additions go in another order: positive sums
-    # agree within 1 ulp, signed ones (the gradient terms) within 1 ulp of the sum of magnitudes.
+    # agree within 2 ulp, signed ones (the gradient terms) within about 1.5 eps of the sum of
+    # magnitudes (the tests allow rtol 3e-7 and 2 eps of the magnitudes).
     return (p[0::2, 0::2] + p[0::2, 1::2]) + (p[1::2, 0::2] + p[1::2, 1::2])
 
 

@@ -12,7 +12,7 @@ from consistentex.align.color import (ColorConfig, active_controls, adjust_color
                                       color_problem, ffd_basis, ffd_matrix, solve_color_problem)
 from consistentex.align.pairs import pair_mask, subset_gbuffers
 from consistentex.correspond import correspondence
-from consistentex.errors import ConfigError, InputError
+from consistentex.errors import ConfigError, InputError, SolverError
 from consistentex.perturb import PerturbConfig, perturb_views
 
 RING = list(range(8))  # the default rig's first ring (elevation -25 degrees), 45 degrees apart
@@ -443,6 +443,25 @@ def test_bad_input(ring, relit):
     with pytest.raises(InputError, match="c1 must be"):
         apply_color_controls(relit, gb.mask, c, c[:, :2])
 
+
+
+def test_non_finite_controls_from_the_solver_are_a_solver_error(ring, relit, monkeypatch):
+    """Controls without samples can come back NaN while the objective stays finite: adjust_colors
+    says so (SolverError) instead of writing NaN-derived views."""
+    import consistentex.align.color as color
+
+    mesh, cams, gb, _ = ring
+    solve = color.solve_color_problem
+
+    def nan_controls(prob, config, x0=None):
+        c0, c1, info = solve(prob, config, x0=x0)
+        c0 = np.array(c0, np.float64)
+        c0.flat[0] = np.nan
+        return c0, c1, info
+
+    monkeypatch.setattr(color, "solve_color_problem", nan_controls)
+    with pytest.raises(SolverError, match="NaN or infinite"):
+        adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=2))
 
 def test_config_fields_documented():
     for name, f in ColorConfig.model_fields.items():
