@@ -649,15 +649,19 @@ def _summary_only(manifest: str, out: str, methods: list[str], overrides: list[s
     if not Path(out).is_dir():
         _fail(f"--out {out}: no such sweep folder")
     record = Path(out) / "sweep.json"
-    if not methods and not overrides and record.is_file():
-        # the sweep's own methods and overrides: a summary of other ones would drop its runs
+    if (not methods or not overrides) and record.is_file():
+        # the sweep's own methods and overrides where not given: a summary of other ones would drop its runs
         try:
             asked = json.loads(record.read_text())
-            methods, overrides = list(asked["methods"]), list(asked["sets"])
+            methods = methods or list(asked["methods"])
+            overrides = overrides or list(asked["sets"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             _fail(f"{record}: not a sweep record ({exc}); give --method and --set as the sweep had them")
     result = summarize_if_finished(manifest, out, methods or None, overrides, cases=cases, partial=True)
     c, left = result["counts"], result["unfinished"]
+    if not result["rows"]:
+        _fail(f"--out {out}: no run of {manifest} with these methods and --set values has finished "
+              f"({left} not finished); nothing written")
     if result["rows"]:
         typer.echo(paired_markdown(result["rows"], "kind"))
     typer.echo(f"{c['done']} done, {c['failed']} failed, {left} not finished; wrote {Path(out) / 'summary.csv'}, "

@@ -239,7 +239,8 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
     Call it under the sweep folder's lock. ``partial``: summarize the units finished so far
     whatever is left (``unfinished`` counts the rest; ``sweep.json`` is left as it is), which is
     safe beside a sweep still running (markers and summaries are written atomically); there a
-    unit whose last run failed counts as failed, not as unfinished."""
+    unit whose last run failed counts as failed, not as unfinished (also one a running sweep
+    is retrying now), and with no unit finished nothing is written (``rows`` empty)."""
     out_dir = Path(out)
     units = plan(cases if cases is not None else load_manifest(manifest), out_dir, methods, sets)
     for attempt in range(2):
@@ -248,6 +249,9 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
             return None
         finished = [u for u in units if u.name in known]
         rows = label_rows(finished, [known[u.name] for u in finished])
+        if partial and not finished:  # other methods or sets than the sweep's: keep its summaries
+            return {"rows": [], "table": {}, "counts": {"done": 0, "failed": 0}, "ran": 0,
+                    "unfinished": len(todo)}
         out_dir.mkdir(parents=True, exist_ok=True)
         if not partial:
             atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))
