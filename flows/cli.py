@@ -662,8 +662,7 @@ def _summary_only(manifest: str, out: str, methods: list[str], overrides: list[s
     if not result["rows"]:
         _fail(f"--out {out}: no run of {manifest} with these methods and --set values has finished "
               f"({left} not finished); nothing written")
-    if result["rows"]:
-        typer.echo(paired_markdown(result["rows"], "kind"))
+    typer.echo(paired_markdown(result["rows"], "kind"))
     typer.echo(f"{c['done']} done, {c['failed']} failed, {left} not finished; wrote {Path(out) / 'summary.csv'}, "
                f"{Path(out) / 'paired.csv'}, {Path(out) / 'summary.html'}")
 

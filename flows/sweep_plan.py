@@ -250,8 +250,8 @@ def summarize_if_finished(manifest: str, out: str, methods=None, sets=None, case
         finished = [u for u in units if u.name in known]
         rows = label_rows(finished, [known[u.name] for u in finished])
         if partial and not finished:  # other methods or sets than the sweep's: keep its summaries
-            return {"rows": [], "table": {}, "counts": {"done": 0, "failed": 0}, "ran": 0,
-                    "unfinished": len(todo)}
+            table = {}
+            break
         out_dir.mkdir(parents=True, exist_ok=True)
         if not partial:
             atomic_write(out_dir / "sweep.json", sweep_record(manifest, methods, sets, units))

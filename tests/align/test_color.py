@@ -444,7 +444,6 @@ def test_bad_input(ring, relit):
         apply_color_controls(relit, gb.mask, c, c[:, :2])
 
 
-
 def test_non_finite_controls_from_the_solver_are_a_solver_error(ring, relit, monkeypatch):
     """Controls without samples can come back NaN while the objective stays finite: adjust_colors
     says so (SolverError) instead of writing NaN-derived views."""
@@ -462,6 +461,7 @@ def test_non_finite_controls_from_the_solver_are_a_solver_error(ring, relit, mon
     monkeypatch.setattr(color, "solve_color_problem", nan_controls)
     with pytest.raises(SolverError, match="NaN or infinite"):
         adjust_colors(mesh, gb, cams, relit, config=ColorConfig(stride=2))
+
 
 def test_config_fields_documented():
     for name, f in ColorConfig.model_fields.items():

@@ -183,7 +183,6 @@ def test_summary_only_takes_the_sweeps_methods_and_counts_failed_runs(swept, cas
     assert rows[1]["error"] == "boom" and (out / "sweep.json").read_bytes() == record
 
 
-
 def test_summary_only_of_runs_never_made_writes_nothing(swept, cases, tmp_path):
     """``--summary-only --method best-view`` (the sweep's ``--set`` values from its record) on a
     sweep that never ran it: one line on stderr, exit 2, and the sweep's summaries as they were."""
@@ -198,6 +197,7 @@ def test_summary_only_of_runs_never_made_writes_nothing(swept, cases, tmp_path):
     assert r.returncode == 2 and "no run of" in r.stderr and "nothing written" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert {n: (out / n).read_bytes() for n in before} == before
+
 
 def test_bad_cases_fail_alone(tmp_path):
     from consistentex.flows.sweep import run_sweep
